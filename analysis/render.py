@@ -1,0 +1,138 @@
+"""Write tables as CSV, GitHub Markdown and LaTeX (booktabs), atomically.
+
+Formatting of the Markdown and LaTeX text (the CSV keeps full precision):
+* floats → 4 significant digits (fixed notation for 1e-4 <= |x| < 1e6, else ``1.234e-05``);
+* integers → plain; NaN/None → "—" in Markdown, "---" in LaTeX.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+MD_NA = "—"
+TEX_NA = "---"
+SIG_DIGITS = 4
+
+_TEX_ESCAPES = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "#": r"\#", "_": r"\_",
+    "$": r"\$", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+}
+
+
+def atomic_write_text(path: Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` via a dot-prefixed temp file in the same folder + os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    try:
+        with open(tmp, "x", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _is_na(v: Any) -> bool:
+    if v is None or v is pd.NA or v is pd.NaT:
+        return True
+    return isinstance(v, (float, np.floating)) and math.isnan(float(v))
+
+
+def format_value(v: Any, na: str = MD_NA, sig: int = SIG_DIGITS) -> str:
+    """One cell as text: floats to ``sig`` significant digits, ints plain, NaN/None → ``na``."""
+    if _is_na(v):
+        return na
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        x = float(v)
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        if x == 0.0:
+            return "0"
+        e = math.floor(math.log10(abs(x)))
+        if -4 <= e < 6:
+            return f"{x:.{max(0, sig - 1 - e)}f}"
+        return f"{x:.{sig - 1}e}"
+    return str(v)
+
+
+def _cells(df: pd.DataFrame, na: str) -> list[list[str]]:
+    """Formatted cell text, shape (rows, cols)."""
+    cols = [df[c].tolist() for c in df.columns]
+    return [[format_value(v, na) for v in row] for row in zip(*cols, strict=True)] if cols else []
+
+
+def _numeric(s: pd.Series) -> bool:
+    return pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s)
+
+
+def to_markdown(df: pd.DataFrame) -> str:
+    """GitHub pipe table (numeric columns right-aligned); ``|`` in cells is escaped."""
+    def esc(s: str) -> str:
+        return s.replace("|", r"\|").replace("\n", " ")
+
+    header = "| " + " | ".join(esc(str(c)) for c in df.columns) + " |"
+    align = "|" + "|".join("---:" if _numeric(df[c]) else "---" for c in df.columns) + "|"
+    body = ["| " + " | ".join(esc(x) for x in row) + " |" for row in _cells(df, MD_NA)]
+    return "\n".join([header, align, *body])
+
+
+def tex_escape(s: str) -> str:
+    """Escape LaTeX specials (``\\ & % # _ $ { } ~ ^``)."""
+    return "".join(_TEX_ESCAPES.get(ch, ch) for ch in s)
+
+
+def to_latex(df: pd.DataFrame, caption: str = "", label: str | None = None) -> str:
+    """A ``table`` float around a booktabs ``tabular`` (needs ``\\usepackage{booktabs}``)."""
+    spec = "".join("r" if _numeric(df[c]) else "l" for c in df.columns)
+    lines = [r"\begin{table}[ht]", r"\centering"]
+    if caption:
+        lines.append(rf"\caption{{{tex_escape(caption)}}}")
+    if label:
+        lines.append(rf"\label{{{label}}}")
+    lines += [rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
+              " & ".join(tex_escape(str(c)) for c in df.columns) + r" \\", r"\midrule"]
+    lines += [" & ".join(tex_escape(x) for x in row) + r" \\" for row in _cells(df, TEX_NA)]
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+    return "\n".join(lines)
+
+
+def write_table(df: pd.DataFrame, out_dir: Path | str, name: str, caption: str) -> dict[str, Path]:
+    """Write ``NAME.csv`` (full precision, NaN empty), ``NAME.md`` and ``NAME.tex`` in ``out_dir``.
+
+    Returns ``{"csv": path, "md": path, "tex": path}``. Each file is replaced atomically.
+    """
+    out = Path(out_dir)
+    md = (f"**{caption}**\n\n" if caption else "") + to_markdown(df) + "\n"
+    return {
+        "csv": atomic_write_text(out / f"{name}.csv", df.to_csv(index=False)),
+        "md": atomic_write_text(out / f"{name}.md", md),
+        "tex": atomic_write_text(out / f"{name}.tex",
+                                 to_latex(df, caption, label=f"tab:{name}") + "\n"),
+    }
+
+
+def missing_section(missing_df: pd.DataFrame) -> str:
+    """Markdown bullet list of missing cells (``col=value, ...``), or ``"No missing cells."``."""
+    if missing_df is None or len(missing_df) == 0:
+        return "No missing cells."
+    cols = list(missing_df.columns)
+    rows: Iterable = zip(*(missing_df[c].tolist() for c in cols), strict=True)
+    items = [", ".join(f"{c}={format_value(v, 'null')}" for c, v in zip(cols, row, strict=True))
+             for row in rows]
+    return f"Missing cells ({len(items)}):\n\n" + "\n".join(f"- {it}" for it in items)

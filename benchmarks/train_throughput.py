@@ -1,0 +1,148 @@
+"""Optimizer steps/s of the world-model training step against a plain PyTorch baseline.
+
+Measures, side by side in one run (rounds interleaved, so background load hits all alike):
+- the project's step (`jobs.train.train_step`, the function `train` calls) in bf16 and fp32;
+- a plain fp32 loop: `nn.TransformerEncoder` (norm_first, batch_first, causal mask, GELU,
+  dropout 0) with the same d_model/layers/heads/ff, input projection, positional embedding, head,
+  AdamW and grad clipping;
+- the machine's fp32 and bf16 matmul rates (square matmuls) as a ceiling.
+
+Usage: python benchmarks/train_throughput.py [--device cpu] [--steps 20] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jobs.models.gpt import WorldModel, WorldModelConfig, param_count  # noqa: E402
+from jobs.train import TrainConfig, make_optimizer, train_step  # noqa: E402
+
+
+class PlainModel(nn.Module):
+    """The same architecture written with stock `nn.TransformerEncoder`."""
+
+    def __init__(self, cfg: WorldModelConfig) -> None:
+        super().__init__()
+        self.embed = nn.Linear(cfg.in_dim, cfg.d_model)
+        self.pos = nn.Embedding(cfg.context, cfg.d_model)
+        layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.n_head, dim_feedforward=cfg.mlp_ratio * cfg.d_model,
+                                           dropout=0.0, activation="gelu", batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, cfg.n_layer, norm=nn.LayerNorm(cfg.d_model),
+                                             enable_nested_tensor=False)
+        self.head = nn.Linear(cfg.d_model, cfg.out_dim)
+        self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(cfg.context), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        T = x.shape[1]
+        h = self.embed(x) + self.pos(torch.arange(T, device=x.device))  # (B, T, C)
+        h = self.encoder(h, mask=self.mask[:T, :T], is_causal=True)  # (B, T, C)
+        return self.head(h)  # (B, T, out_dim)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def project_step(cfg: WorldModelConfig, batch: tuple, precision: str, device: torch.device) -> Callable[[], None]:
+    model = WorldModel(cfg, torch.Generator().manual_seed(0)).to(device)
+    tcfg = TrainConfig(precision=precision)
+    opt = make_optimizer(model, tcfg)
+    return lambda: train_step(model, opt, batch, tcfg.lr, tcfg.grad_clip, precision, 1)
+
+
+def plain_step(cfg: WorldModelConfig, batch: tuple, device: torch.device) -> Callable[[], None]:
+    model = PlainModel(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-2)
+    x, y, mask = batch
+    m = mask.float()
+
+    def step() -> None:
+        pred = model(x)
+        loss = (((pred - y) ** 2).mean(-1) * m).sum() / m.sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        float(loss.detach())
+
+    return step
+
+
+def matmul_gflops(dtype: torch.dtype, device: torch.device, n: int = 2048, reps: int = 10) -> float:
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    for _ in range(2):
+        a @ b
+    sync(device)
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--steps", type=int, default=20, help="timed optimizer steps per variant per round")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (median reported)")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--context", type=int, default=32)
+    p.add_argument("--in-dim", type=int, default=57, help="token width (57 = F rung, 17 channels, 6 actions)")
+    p.add_argument("--out-dim", type=int, default=17)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    cfg = WorldModelConfig(args.in_dim, args.out_dim, context=args.context)
+    g = torch.Generator().manual_seed(0)
+    batch = (torch.randn(args.batch, args.context, args.in_dim, generator=g).to(device),
+             torch.randn(args.batch, args.context, args.out_dim, generator=g).to(device),
+             torch.ones(args.batch, args.context, dtype=torch.bool).to(device))
+    variants = {"project bf16": project_step(cfg, batch, "bf16", device),
+                "project fp32": project_step(cfg, batch, "fp32", device),
+                "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
+    print(f"device={device} threads={torch.get_num_threads()} batch={args.batch}x{args.context} "
+          f"d_model={cfg.d_model} layers={cfg.n_layer} heads={cfg.n_head} "
+          f"params={param_count(WorldModel(cfg, torch.Generator()))}")
+    for fn in variants.values():  # warm-up: allocator, oneDNN kernels, autocast caches
+        for _ in range(3):
+            fn()
+    sync(device)
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(args.rounds):
+        for name, fn in variants.items():
+            t = time.perf_counter()
+            for _ in range(args.steps):
+                fn()
+            sync(device)
+            times[name].append((time.perf_counter() - t) / args.steps)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for name, v in med.items():
+        print(f"{name:36s} {1 / v:7.2f} steps/s  {v * 1e3:7.1f} ms/step  (best round {min(times[name]) * 1e3:.1f} ms)")
+    plain = med["plain fp32 (nn.TransformerEncoder)"]
+    print(f"ratio project bf16 / plain fp32: {plain / med['project bf16']:.2f}x")
+    print(f"ratio project fp32 / plain fp32: {plain / med['project fp32']:.2f}x")
+    for dtype in (torch.float32, torch.bfloat16):
+        print(f"matmul 2048^2 {str(dtype).removeprefix('torch.'):9s} {matmul_gflops(dtype, device):8.0f} GFLOP/s")
+    flops = 6 * param_count(WorldModel(cfg, torch.Generator())) * args.batch * args.context
+    print(f"model matmul work ~{flops / 1e9:.1f} GFLOP/step (6 x params x tokens, attention excluded): "
+          f"project bf16 sustains {flops / med['project bf16'] / 1e9:.0f} GFLOP/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,19 @@
+# paper: full fidelity (SPEC values), for a GPU cluster.
+name: paper
+precision: bf16        # bf16 | fp32 autocast for world-model training/inference (fp32 kept as reference)
+device: auto           # auto | cpu | cuda
+seeds: [0, 1, 2]       # training seed = schedule seed of a cell
+rungs: [A-ZOH, F-blind, F]
+model: {d_model: 128, n_layer: 4, n_head: 4, context: 32}
+train: {lr: 3.0e-4, weight_decay: 0.01, grad_clip: 1.0, batch_size: 128, epochs: 15}
+eval: {horizon: 50, stride: 10}
+act3:
+  worlds: [reveal, causal]
+  schedules: [periodic, jitter50]
+  toy: {episodes: 2000, steps: 100, m: 2, alpha: 0.9, dt: 0.1}
+  probe: {pairs: 8, probe_seed: 12345}
+resources:             # per-task Ray resources; each task sets torch threads to its num_cpus
+  toy_data: {num_cpus: 1, num_gpus: 0}
+  train: {num_cpus: 2, num_gpus: 0.25}
+  probe: {num_cpus: 1, num_gpus: 0.1}
+ray: {num_cpus: 0, max_retries: 3}   # num_cpus 0 = all cores of a local cluster; max_retries = system failures

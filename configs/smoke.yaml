@@ -1,0 +1,19 @@
+# smoke: the full crossing with tiny budgets (tests; a few minutes on 2 cores).
+name: smoke
+precision: fp32
+device: cpu
+seeds: [0, 1, 2]
+rungs: [A-ZOH, F-blind, F]
+model: {d_model: 32, n_layer: 1, n_head: 2, context: 32}
+train: {lr: 1.0e-3, weight_decay: 0.01, grad_clip: 1.0, batch_size: 32, epochs: 2}
+eval: {horizon: 50, stride: 10}
+act3:
+  worlds: [reveal, causal]
+  schedules: [periodic, jitter50]
+  toy: {episodes: 40, steps: 100, m: 2, alpha: 0.9, dt: 0.1}
+  probe: {pairs: 2, probe_seed: 12345}
+resources:
+  toy_data: {num_cpus: 1, num_gpus: 0}
+  train: {num_cpus: 1, num_gpus: 0}
+  probe: {num_cpus: 1, num_gpus: 0}
+ray: {num_cpus: 0, max_retries: 3}

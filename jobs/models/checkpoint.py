@@ -1,0 +1,96 @@
+"""Checkpoints as safetensors + JSON, never pickle (DESIGN §4).
+
+A checkpoint file holds tensors plus its metadata JSON embedded in the safetensors header, so the
+file alone is self-consistent (one atomic rename commits weights and metadata together). The
+sibling `<name>.json` carries the same metadata for people and scripts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from jobs.models.gpt import WorldModel, WorldModelConfig
+
+META_KEY = "asyncwm.meta"  # safetensors header key holding the metadata JSON
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` via a temp file in the same folder, fsync and os.replace."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    """Atomically write `path` (.safetensors, with `meta` embedded) and `path.with_suffix('.json')`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(meta, indent=1, sort_keys=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
+    save_file(cpu, str(tmp), metadata={META_KEY: text})
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    atomic_write_bytes(path.with_suffix(".json"), text.encode())
+
+
+def load_tensors(path: Path, device: torch.device | str = "cpu") -> tuple[dict[str, torch.Tensor], dict]:
+    """Tensors and embedded metadata of a file written by `save_tensors`."""
+    with safe_open(str(path), framework="pt", device=str(device)) as f:
+        header = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if META_KEY not in header:
+        raise ValueError(f"{path} has no {META_KEY!r} metadata; not an asyncwm checkpoint")
+    return tensors, json.loads(header[META_KEY])
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    """Flatten an optimizer state dict: tensors `optim.<param index>.<name>` + JSON param groups."""
+    sd = optimizer.state_dict()
+    tensors = {f"optim.{i}.{k}": v for i, state in sd["state"].items() for k, v in state.items()}
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
+    return tensors, groups
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list[dict]) -> None:
+    """Inverse of `optimizer_tensors`."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        _, idx, name = key.split(".", 2)
+        state.setdefault(int(idx), {})[name] = value
+    fixed = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in groups]
+    optimizer.load_state_dict({"state": state, "param_groups": fixed})
+
+
+def model_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {f"model.{k}": v for k, v in model.state_dict().items()}
+
+
+def split_model_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+
+
+def load_checkpoint(workdir_or_file: Path | str, device: torch.device | str = "cpu") -> tuple[WorldModel, dict]:
+    """(model in eval mode, metadata) from `workdir/best.safetensors` or a given .safetensors file.
+
+    The metadata holds `model` (WorldModelConfig fields), `rung`, `norm` (mean/std lists), `epoch`,
+    `val_loss`, `tiers` and `periods`.
+    """
+    path = Path(workdir_or_file)
+    if path.is_dir():
+        path = path / "best.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    tensors, meta = load_tensors(path, device)
+    model = WorldModel(WorldModelConfig(**meta["model"]), torch.Generator())  # leaves the global RNG alone
+    model.load_state_dict(split_model_tensors(tensors))
+    return model.to(device).eval(), meta

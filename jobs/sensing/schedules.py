@@ -1,0 +1,76 @@
+"""Per-channel refresh schedules (SPEC §1).
+
+Every channel refreshes at t=0. The first interval after t=0 is a random phase uniform in [1, P];
+later intervals follow the schedule kind. Draws come from a `numpy.random.SeedSequence` keyed by
+(schedule entropy..., episode, channel), so an episode's schedule is reproducible from its key
+alone and no global RNG is touched.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+TIER_PERIODS: dict[str, int] = {"fast": 1, "medium": 5, "slow": 10}  # the paper's `moderate` setting
+SCHEDULES: tuple[str, ...] = ("periodic", "jitter10", "jitter50")
+
+
+def interval_bounds(kind: str, period: int) -> tuple[int, int]:
+    """Inclusive integer bounds of a post-phase refresh interval.
+
+    periodic: [P, P]; jitter10: [ceil(0.9P), floor(1.1P)]; jitter50: [ceil(P/2), floor(3P/2)].
+    Fast channels (P=1) are never jittered.
+    """
+    if kind not in SCHEDULES:
+        raise ValueError(f"unknown schedule {kind!r}; allowed: {', '.join(SCHEDULES)}")
+    if period < 1:
+        raise ValueError(f"period must be >= 1, got {period}")
+    if period == 1 or kind == "periodic":
+        return period, period
+    if kind == "jitter10":
+        # integer arithmetic avoids 0.9*10 = 8.999... style rounding
+        return max(1, math.ceil(9 * period / 10)), (11 * period) // 10
+    return max(1, math.ceil(period / 2)), (3 * period) // 2
+
+
+def channel_rng(entropy: Sequence[int], episode: int, channel: int) -> np.random.Generator:
+    """The generator of one channel's schedule in one episode."""
+    return np.random.default_rng(np.random.SeedSequence([*map(int, entropy), int(episode), int(channel)]))
+
+
+def refresh_times(kind: str, period: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted refresh steps in [0, horizon) starting with 0. (n_refresh,) int64."""
+    lo, hi = interval_bounds(kind, period)
+    times = [0]
+    t = int(rng.integers(1, period, endpoint=True)) if period > 1 else 1  # random phase in [1, P]
+    while t < horizon:
+        times.append(t)
+        t += int(rng.integers(lo, hi, endpoint=True))
+    return np.asarray(times, dtype=np.int64)
+
+
+def extra_steps(periods: np.ndarray, kind: str) -> int:
+    """Steps past the episode end needed so that every step's next refresh is known."""
+    return max(interval_bounds(kind, int(p))[1] for p in np.unique(periods)) + 1
+
+
+def episode_refresh_mask(
+    kind: str, periods: np.ndarray, n_steps: int, entropy: Sequence[int], episode: int
+) -> np.ndarray:
+    """Refresh mask of one episode: bool (n_steps + 1 + E, D), E = `extra_steps`.
+
+    Row t says which channels refresh at step t; states exist for t = 0..n_steps.
+    """
+    periods = np.asarray(periods, dtype=np.int64)
+    horizon = n_steps + 1 + extra_steps(periods, kind)
+    mask = np.zeros((horizon, len(periods)), dtype=bool)
+    for ch, p in enumerate(periods):
+        mask[refresh_times(kind, int(p), horizon, channel_rng(entropy, episode, ch)), ch] = True
+    return mask
+
+
+def refresh_mask(kind: str, periods: np.ndarray, n_steps: int, entropy: Sequence[int], n_episodes: int) -> np.ndarray:
+    """Refresh masks of episodes 0..n_episodes-1: bool (N, n_steps + 1 + E, D)."""
+    return np.stack([episode_refresh_mask(kind, periods, n_steps, entropy, e) for e in range(n_episodes)])

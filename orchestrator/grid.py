@@ -1,0 +1,90 @@
+"""Jobs, content-addressed keys and the study DAGs (DESIGN §2).
+
+A job's key hashes its stage, its resolved spec and the keys of its inputs, so the same inputs
+give the same key (done once) and any upstream change re-keys everything downstream. Keys never
+contain timestamps or profile names.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from orchestrator.config import ConfigError, section
+
+CELL_FIELDS: tuple[str, ...] = ("env", "world", "schedule", "rung", "seed", "eval_seed", "arm")
+
+
+@dataclass(frozen=True)
+class Job:
+    key: str
+    study: str
+    stage: str
+    cell: dict            # subset of CELL_FIELDS
+    spec: dict            # the resolved spec the stage computes from (includes the cell)
+    deps: dict            # role -> key of an input job
+    resources: dict       # num_cpus, num_gpus
+
+    @property
+    def name(self) -> str:
+        parts = [self.stage] + [f"{k}={self.cell[k]}" for k in CELL_FIELDS if k in self.cell]
+        return " ".join(parts)
+
+    def to_json(self) -> dict:
+        return {"key": self.key, "study": self.study, "stage": self.stage, "name": self.name, "cell": self.cell,
+                "deps": self.deps, "resources": self.resources, "spec": self.spec}
+
+    @staticmethod
+    def from_json(d: dict) -> Job:
+        return Job(d["key"], d["study"], d["stage"], d["cell"], d["spec"], d["deps"], d["resources"])
+
+
+def job_key(stage: str, spec: dict, deps: dict) -> str:
+    blob = json.dumps({"stage": stage, "spec": spec, "deps": deps}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def make_job(cfg: dict, study: str, stage: str, cell: dict, spec: dict, deps: dict | None = None) -> Job:
+    deps = dict(deps or {})
+    spec = {**spec, "cell": cell}
+    res = section(cfg, "resources", stage)
+    return Job(job_key(stage, spec, deps), study, stage, cell, spec, deps, res)
+
+
+def plan_act3(cfg: dict) -> list[Job]:
+    """12 toy_data (world x schedule x seed), 36 train and 36 probe jobs at the paper's grid."""
+    a3 = cfg["act3"]
+    jobs: list[Job] = []
+    train_spec = {"model": section(cfg, "model"), "train": section(cfg, "train"), "precision": cfg["precision"]}
+    for world in a3["worlds"]:
+        for schedule in a3["schedules"]:
+            for seed in cfg["seeds"]:
+                data = make_job(cfg, "act3", "toy_data", {"world": world, "schedule": schedule, "seed": seed},
+                                {"toy": section(cfg, "act3", "toy")})
+                jobs.append(data)
+                for rung in cfg["rungs"]:
+                    cell = {"world": world, "schedule": schedule, "rung": rung, "seed": seed}
+                    tr = make_job(cfg, "act3", "train", cell, train_spec, {"data": data.key})
+                    pr = make_job(cfg, "act3", "probe", cell,
+                                  {"probe": section(cfg, "act3", "probe"), "toy": section(cfg, "act3", "toy"),
+                                   "precision": cfg["precision"]}, {"model": tr.key})
+                    jobs += [tr, pr]
+    return jobs
+
+
+STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act3": plan_act3}
+STUDY_CHOICES: tuple[str, ...] = (*STUDIES, "all")
+
+
+def plan(cfg: dict, study: str) -> list[Job]:
+    """Every job of the study (or of all studies), dependencies before dependents, keys unique."""
+    if study not in STUDY_CHOICES:
+        raise ConfigError(f"unknown study {study!r}; allowed: {', '.join(STUDY_CHOICES)}")
+    names = list(STUDIES) if study == "all" else [study]
+    seen: dict[str, Job] = {}
+    for s in names:
+        for j in STUDIES[s](cfg):
+            seen.setdefault(j.key, j)    # a job shared by two studies is planned once
+    return list(seen.values())

@@ -1,0 +1,79 @@
+"""Live progress of a sweep: counts per study/stage, running jobs, ETA (to stderr)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter, defaultdict
+
+from orchestrator.grid import Job
+
+
+def fmt_s(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class Progress:
+    """Prints one line per finished job and a summary line at most every `every` seconds."""
+
+    def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0) -> None:
+        self.out, self.every = out, every
+        self.total = Counter((j.study, j.stage) for j in jobs)
+        self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
+        self.failed: Counter = Counter()
+        self.walls: dict[str, list[float]] = defaultdict(list)
+        self.remaining = Counter((j.stage) for j in jobs if j.key not in done)
+        self.n_total, self.n_done0 = len(jobs), len(done)
+        self.t0 = self.last = time.perf_counter()
+        self.running = 0
+        print(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run", file=out)
+
+    def started(self, job: Job) -> None:
+        self.running += 1
+
+    def finished(self, job: Job, res: dict) -> None:
+        self.running -= 1
+        self.remaining[job.stage] -= 1
+        if res["status"] == "done":
+            self.done[(job.study, job.stage)] += 1
+            if not res.get("skipped"):
+                self.walls[job.stage].append(res.get("wall_s", 0.0))
+            status = f"done in {res.get('wall_s', 0.0):.1f}s"
+        else:
+            self.failed[(job.study, job.stage)] += 1
+            status = f"FAILED: {res.get('reason', '?')}"
+        n = sum(self.done.values()) + sum(self.failed.values())
+        print(f"[{n:>4}/{self.n_total}] {job.name} {status}", file=self.out, flush=True)
+        self.tick(self.running, force=False)
+
+    def eta(self) -> float | None:
+        """Sum over stages of remaining jobs x mean wall of that stage, divided by observed parallelism."""
+        elapsed = time.perf_counter() - self.t0
+        busy = sum(sum(w) for w in self.walls.values())
+        if busy <= 0:
+            return None
+        parallel = max(1.0, busy / max(elapsed, 1e-9))
+        mean_all = busy / sum(len(w) for w in self.walls.values())
+        work = sum(n * (sum(self.walls[s]) / len(self.walls[s]) if self.walls[s] else mean_all)
+                   for s, n in self.remaining.items() if n > 0)
+        return work / parallel
+
+    def line(self) -> str:
+        parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
+                 for (st, sg), n in sorted(self.total.items())]
+        eta = self.eta()
+        el = fmt_s(time.perf_counter() - self.t0)
+        return f"progress: {' | '.join(parts)} | running {self.running} | elapsed {el}" + (f" | ETA {fmt_s(eta)}" if eta is not None else "")
+
+    def tick(self, running: int, force: bool = False) -> None:
+        self.running = running
+        now = time.perf_counter()
+        if force or now - self.last >= self.every:
+            self.last = now
+            print(self.line(), file=self.out, flush=True)
+
+    def close(self, summary) -> None:
+        print(self.line(), file=self.out)
+        print(f"finished in {fmt_s(summary.wall_s)}: {len(summary.done)} ran, {summary.skipped} skipped, "
+              f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)

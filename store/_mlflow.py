@@ -1,0 +1,140 @@
+"""Small MLflow helpers shared by :mod:`store.tracking`: names, limits, quoting, retries.
+
+Importing this module sets MLflow's environment defaults (before ``mlflow`` is imported) and
+silences the INFO chatter of database creation and migration.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+# No progress bars and no "View run at" lines (printed, with an extra get_run, on every
+# set_terminated against a server) in worker logs. MLflow reads both lazily, at call time.
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+
+from mlflow import MlflowClient  # noqa: E402
+from mlflow.entities import ViewType  # noqa: E402
+from mlflow.exceptions import MlflowException  # noqa: E402
+from mlflow.utils.validation import MAX_ENTITY_KEY_LENGTH, MAX_PARAM_VAL_LENGTH, MAX_TAG_VAL_LENGTH  # noqa: E402
+
+EXPERIMENT_PREFIX = "asyncwm-"
+KEY_TAG = "asyncwm.key"
+ERROR_TAG = "asyncwm.error"
+ATTEMPT_TAG = "asyncwm.attempt"
+SUPERSEDED_TAG = "asyncwm.superseded_by"
+TERMINAL = ("FINISHED", "FAILED", "KILLED")
+
+_T = TypeVar("_T")
+_BAD_NAME_CHARS = re.compile(r"[^/\w.\- :]")
+
+
+def quiet_mlflow_logging() -> None:
+    """Silence INFO chatter of DB creation/migration (mlflow.store.db and alembic)."""
+    for name in ("mlflow.store.db.utils", "mlflow.store.db", "alembic", "alembic.runtime.migration"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+quiet_mlflow_logging()
+
+
+def experiment_name(study: str) -> str:
+    """MLflow experiment of a study: ``asyncwm-<study>``."""
+    return f"{EXPERIMENT_PREFIX}{study}"
+
+
+def is_sqlite(uri: str) -> bool:
+    return uri.startswith("sqlite:")
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """File behind ``sqlite:///<path>`` (None for in-memory)."""
+    path = uri.split("sqlite:///", 1)[1] if uri.startswith("sqlite:///") else ""
+    path = path.split("?", 1)[0]
+    return Path(path) if path and path != ":memory:" else None
+
+
+def as_uri(location: str | Path) -> str:
+    """A local path becomes an absolute file URI; URIs pass through."""
+    text = str(location)
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:", text):
+        return text.rstrip("/")
+    return Path(text).expanduser().resolve().as_uri()
+
+
+def retry(fn: Callable[[], _T], attempts: int = 4) -> _T:
+    """Retry transient DB errors ("database is locked" beyond sqlite's busy timeout)."""
+    for i in range(attempts):
+        try:
+            return fn()
+        except MlflowException as exc:
+            if exc.error_code != "TEMPORARILY_UNAVAILABLE" or i == attempts - 1:
+                raise
+            time.sleep(0.2 * 2**i)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def clean_name(name: str) -> str:
+    """A valid MLflow metric/param/tag name: bad characters become '_', at most 250 chars."""
+    return _BAD_NAME_CHARS.sub("_", str(name))[:MAX_ENTITY_KEY_LENGTH]
+
+
+def truncate(text: str, limit: int) -> str:
+    """``text`` cut to ``limit`` characters, marking the cut."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """Nested dicts become dotted names; values become (truncated) strings."""
+    out: dict[str, str] = {}
+    for name, value in params.items():
+        full = f"{prefix}{name}"
+        if isinstance(value, Mapping) and value:
+            out.update(flatten(value, f"{full}."))
+        else:
+            out[clean_name(full)] = truncate(str(value), MAX_PARAM_VAL_LENGTH)
+    return out
+
+
+def clean_tags(tags: Mapping[str, Any]) -> dict[str, str]:
+    return {clean_name(k): truncate(str(v), MAX_TAG_VAL_LENGTH) for k, v in tags.items() if v is not None}
+
+
+def quote(value: Any) -> str:
+    """A filter-string literal."""
+    if isinstance(value, bool):
+        value = str(value)
+    if isinstance(value, int | float):
+        return repr(value)
+    text = str(value)
+    if "'" not in text:
+        return f"'{text}'"
+    if '"' not in text:
+        return f'"{text}"'
+    raise ValueError(f"cannot quote {text!r} in an MLflow filter (both quote kinds)")
+
+
+def key_filter(key: str) -> str:
+    return f"tags.`{KEY_TAG}` = {quote(key)}"
+
+
+def all_runs(client: MlflowClient, experiment_ids: list[str], filter_string: str) -> list[Any]:
+    """Every active run matching ``filter_string`` (follows page tokens)."""
+    runs: list[Any] = []
+    token: str | None = None
+    while True:
+        page = retry(
+            lambda t=token: client.search_runs(
+                experiment_ids, filter_string, ViewType.ACTIVE_ONLY, 10_000, page_token=t
+            )
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs

@@ -1,0 +1,317 @@
+"""The result dataset: one Parquet file per job, the single truth of "done".
+
+Layout (hive-partitioned, long format, one row per value)::
+
+    <root>/results/study=<study>/stage=<stage>/<key>.parquet
+
+A job commits by writing its file atomically (:mod:`store.atomic`); a job with zero rows still
+writes a zero-row file, so "committed" is exactly "the file exists". Parquet cannot be
+appended to, hence one file per job. Readers use :mod:`pyarrow.dataset` with the explicit
+:data:`RESULT_SCHEMA` and ignore names starting with ``.`` or ``_`` (temp files).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Iterable, Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from store.atomic import atomic_write
+from store.layout import Layout
+
+_REQUIRED = ("key", "study", "stage", "metric", "value")
+_TS = pa.timestamp("us", tz="UTC")
+
+#: Cell fields: which grid cell a row belongs to (unused ones are null).
+CELL_COLUMNS: tuple[str, ...] = (
+    "env", "world", "schedule", "rung", "seed", "eval_seed", "arm", "protocol", "tier", "horizon",
+)  # fmt: skip
+#: Provenance: added to every row of a job by :func:`write_result`.
+PROVENANCE_COLUMNS: tuple[str, ...] = (
+    "profile", "config_hash", "code_version", "started_at", "finished_at", "wall_s", "host",
+)  # fmt: skip
+
+RESULT_SCHEMA: pa.Schema = pa.schema(
+    [
+        pa.field("key", pa.string(), nullable=False),
+        pa.field("study", pa.string(), nullable=False),
+        pa.field("stage", pa.string(), nullable=False),
+        pa.field("env", pa.string()),
+        pa.field("world", pa.string()),
+        pa.field("schedule", pa.string()),
+        pa.field("rung", pa.string()),
+        pa.field("seed", pa.int64()),
+        pa.field("eval_seed", pa.int64()),
+        pa.field("arm", pa.string()),
+        pa.field("protocol", pa.string()),
+        pa.field("tier", pa.string()),
+        pa.field("horizon", pa.int64()),
+        pa.field("metric", pa.string(), nullable=False),
+        pa.field("value", pa.float64(), nullable=False),
+        pa.field("profile", pa.string()),
+        pa.field("config_hash", pa.string()),
+        pa.field("code_version", pa.string()),
+        pa.field("started_at", _TS),
+        pa.field("finished_at", _TS),
+        pa.field("wall_s", pa.float64()),
+        pa.field("host", pa.string()),
+    ]
+)
+COLUMNS: tuple[str, ...] = tuple(RESULT_SCHEMA.names)
+
+_PARTITIONING = ds.partitioning(pa.schema([("study", pa.string()), ("stage", pa.string())]), flavor="hive")
+# Names that become path segments: no separators, no '=', never hidden.
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+_INT_COLUMNS = frozenset(f.name for f in RESULT_SCHEMA if pa.types.is_integer(f.type))
+_TS_COLUMNS = frozenset(f.name for f in RESULT_SCHEMA if pa.types.is_timestamp(f.type))
+
+
+def check_name(kind: str, value: str) -> str:
+    """Validate a key, study or stage used in a path; returns it or raises ValueError."""
+    if not isinstance(value, str) or not _NAME_RE.match(value) or value.endswith(".parquet"):
+        raise ValueError(f"invalid {kind} {value!r}: use letters, digits and '_.+-', not starting with '.', '_' or '-'")
+    return value
+
+
+def _to_utc(column: str, value: Any) -> datetime | None:
+    """Accept datetime (naive = UTC), ISO-8601 string, or POSIX seconds."""
+    if value is None:
+        return None
+    if isinstance(value, pd.Timestamp):
+        value = value.to_pydatetime()
+    if isinstance(value, datetime):
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+    if isinstance(value, str):
+        return _to_utc(column, datetime.fromisoformat(value))
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return datetime.fromtimestamp(float(value), tz=UTC)
+    raise ValueError(f"column {column!r}: cannot read {value!r} as a timestamp")
+
+
+def _check_columns(where: str, names: Iterable[str], allowed: Iterable[str]) -> None:
+    unknown = sorted(set(names) - set(allowed))
+    if unknown:
+        raise ValueError(f"{where}: unknown column(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def build_table(
+    study: str, stage: str, key: str, rows: list[Mapping[str, Any]], provenance: Mapping[str, Any]
+) -> pa.Table:
+    """Validate rows + provenance and build a table with exactly :data:`RESULT_SCHEMA`."""
+    _check_columns("provenance", provenance, PROVENANCE_COLUMNS)
+    fixed = {"key": key, "study": study, "stage": stage}
+    records: list[dict[str, Any]] = []
+    for i, row in enumerate(rows):
+        _check_columns(f"row {i}", row, COLUMNS)
+        record: dict[str, Any] = dict.fromkeys(COLUMNS)
+        record.update(row)
+        for name, given in {**fixed, **provenance}.items():
+            if row.get(name) is not None and row[name] != given:
+                raise ValueError(f"row {i}: {name}={row[name]!r} conflicts with {given!r}")
+            record[name] = given
+        for name in _REQUIRED:
+            if record[name] is None:
+                raise ValueError(f"row {i}: column {name!r} must not be null")
+        value = record["value"]
+        if isinstance(value, bool | str) or not hasattr(value, "__float__"):
+            raise ValueError(f"row {i}: value must be a number, got {value!r}")
+        record["value"] = float(value)
+        for name in _INT_COLUMNS:
+            v = record[name]
+            if v is not None:
+                if isinstance(v, bool) or (isinstance(v, float) and not v.is_integer()):
+                    raise ValueError(f"row {i}: column {name!r} must be an integer, got {v!r}")
+                record[name] = int(v)
+        for name in _TS_COLUMNS:
+            record[name] = _to_utc(name, record[name])
+        if record["wall_s"] is not None:
+            record["wall_s"] = float(record["wall_s"])
+        records.append(record)
+    if not records:
+        return RESULT_SCHEMA.empty_table()
+    return pa.Table.from_pylist(records, schema=RESULT_SCHEMA)
+
+
+def write_result(
+    layout: Layout,
+    study: str,
+    stage: str,
+    key: str,
+    rows: list[Mapping[str, Any]],
+    provenance: Mapping[str, Any] | None = None,
+) -> Path:
+    """Commit one job: write ``results/study=<study>/stage=<stage>/<key>.parquet`` atomically.
+
+    ``rows`` carry any subset of :data:`COLUMNS` (missing ones are null; ``key``, ``study``
+    and ``stage`` are filled in); ``provenance`` (a subset of :data:`PROVENANCE_COLUMNS`) is
+    added to every row. Unknown columns, null required columns (``metric``, ``value``) and
+    bad names raise ``ValueError`` before anything is written. Zero rows still write a
+    (zero-row) file. Re-writing a key replaces the file atomically. Returns the path.
+    """
+    check_name("study", study)
+    check_name("stage", stage)
+    check_name("key", key)
+    table = build_table(study, stage, key, rows, provenance or {})
+    path = layout.result_path(study, stage, key)
+    with atomic_write(path, "wb") as fh:
+        pq.write_table(table, fh, compression="zstd")
+    return path
+
+
+def _iter_result_files(layout: Layout, study: str | None = None, stage: str | None = None):
+    """Yield ``(study, stage, key)`` of committed files, by listing names only."""
+    root = layout.results_dir
+    try:
+        study_dirs = list(os.scandir(root))
+    except FileNotFoundError:
+        return
+    for sd in study_dirs:
+        if not sd.name.startswith("study=") or not sd.is_dir():
+            continue
+        s = sd.name[len("study=") :]
+        if study is not None and s != study:
+            continue
+        try:
+            stage_dirs = list(os.scandir(sd.path))
+        except FileNotFoundError:
+            continue
+        for gd in stage_dirs:
+            if not gd.name.startswith("stage=") or not gd.is_dir():
+                continue
+            g = gd.name[len("stage=") :]
+            if stage is not None and g != stage:
+                continue
+            try:
+                names = [e.name for e in os.scandir(gd.path)]
+            except FileNotFoundError:
+                continue
+            for name in names:
+                if name.endswith(".parquet") and not name.startswith((".", "_")):
+                    yield s, g, name[: -len(".parquet")]
+
+
+def committed_keys(layout: Layout, study: str | None = None, stage: str | None = None) -> set[str]:
+    """Keys of committed jobs (file names only, no Parquet reads)."""
+    return {key for _, _, key in _iter_result_files(layout, study, stage)}
+
+
+def committed_index(layout: Layout) -> dict[str, tuple[str, str]]:
+    """Committed ``key -> (study, stage)``, by listing names only."""
+    return {key: (s, g) for s, g, key in _iter_result_files(layout)}
+
+
+def is_committed(layout: Layout, study: str, stage: str, key: str) -> bool:
+    """Whether one job's result file exists."""
+    return layout.result_path(study, stage, key).is_file()
+
+
+def _filter_expression(filters: Mapping[str, Any] | ds.Expression | None) -> ds.Expression | None:
+    """``{col: value}`` (equality; a list/tuple/set means "is in"; None means "is null")."""
+    if filters is None or isinstance(filters, ds.Expression):
+        return filters
+    _check_columns("filters", filters, COLUMNS)
+    expr: ds.Expression | None = None
+    for name, want in filters.items():
+        field = ds.field(name)
+        if want is None:
+            term = field.is_null()
+        elif isinstance(want, list | tuple | set | frozenset):
+            term = field.isin(list(want))
+        else:
+            term = field == want
+        expr = term if expr is None else expr & term
+    return expr
+
+
+def _types_mapper(dtype: pa.DataType) -> Any:
+    # Keep integer cell fields integers even with nulls (seed, horizon, ...).
+    if pa.types.is_integer(dtype):
+        return pd.Int64Dtype()
+    return None
+
+
+def read_table(
+    layout: Layout,
+    study: str | None = None,
+    stage: str | None = None,
+    filters: Mapping[str, Any] | ds.Expression | None = None,
+    columns: list[str] | None = None,
+) -> pa.Table:
+    """Read committed results as an Arrow table with :data:`RESULT_SCHEMA`.
+
+    Safe while other processes commit: temp files are hidden ('.' prefix), committed files
+    are complete (atomic rename), and a file that vanishes between listing and reading (a
+    concurrent replace/delete) makes the read retry.
+    """
+    root = layout.results_dir
+    if study is not None:
+        check_name("study", study)
+        root = root / f"study={study}"
+        if stage is not None:
+            check_name("stage", stage)
+            root = root / f"stage={stage}"
+    expr = _filter_expression(filters)
+    if study is not None:
+        extra = ds.field("study") == study
+        if stage is not None:
+            extra = extra & (ds.field("stage") == stage)
+        expr = extra if expr is None else expr & extra
+    elif stage is not None:
+        check_name("stage", stage)
+        extra = ds.field("stage") == stage
+        expr = extra if expr is None else expr & extra
+    if columns is not None:
+        _check_columns("columns", columns, COLUMNS)
+    empty = RESULT_SCHEMA.empty_table()
+    if columns is not None:
+        empty = empty.select(columns)
+    if not root.is_dir():
+        return empty
+    for attempt in range(5):
+        try:
+            dataset = ds.dataset(
+                str(root),
+                format="parquet",
+                schema=RESULT_SCHEMA,
+                # Partition fields come from the path; below results/ only the fixed part.
+                partitioning=_PARTITIONING if study is None else None,
+                ignore_prefixes=[".", "_"],
+            )
+            return dataset.to_table(columns=columns, filter=expr)
+        except (FileNotFoundError, OSError) as exc:
+            # Listing raced a replace or delete; anything else (corrupt file) is a real error.
+            if attempt == 4 or not _looks_like_vanished(exc):
+                raise
+            time.sleep(0.01 * 2**attempt)
+    return empty  # pragma: no cover
+
+
+def _looks_like_vanished(exc: BaseException) -> bool:
+    text = str(exc)
+    return isinstance(exc, FileNotFoundError) or "No such file" in text or "not found" in text
+
+
+def read_results(
+    layout: Layout,
+    study: str | None = None,
+    stage: str | None = None,
+    filters: Mapping[str, Any] | ds.Expression | None = None,
+    columns: list[str] | None = None,
+) -> pd.DataFrame:
+    """Committed results as a DataFrame (all :data:`COLUMNS` unless ``columns``).
+
+    ``filters`` is ``{column: value}`` (a list means "is in", None "is null") or a
+    ``pyarrow.dataset`` expression. Integer columns use pandas' nullable ``Int64``;
+    timestamps are tz-aware UTC.
+    """
+    table = read_table(layout, study, stage, filters, columns)
+    return table.to_pandas(types_mapper=_types_mapper)

@@ -1,0 +1,124 @@
+"""Rendering: number formatting, CSV round trip, Markdown/LaTeX text, atomic writes, report."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.render import format_value, missing_section, tex_escape, to_markdown, write_table
+from analysis.report import Section, table_section, write_report
+
+
+def _table() -> pd.DataFrame:
+    return pd.DataFrame({
+        "env": ["Ant-v4", "pooled"],
+        "tier_name": ["slow_tier", "a&b%#"],
+        "A-ZOH": [2.484138299, math.nan],
+        "F": [12345.678, 0.000012345],
+        "delta": [-0.1234567, 1.0 / 3.0],
+        "n": np.array([3, 0], dtype=np.int64),
+    })
+
+
+@pytest.mark.parametrize(
+    ("value", "text"),
+    [(2.484138299, "2.484"), (12345.678, "12346"), (0.0012345, "0.001234"), (-0.5, "-0.5000"),
+     (0.0, "0"), (1.2345e-6, "1.234e-06"), (3, "3"), (np.int64(27), "27"), (math.nan, "—"),
+     (None, "—"), (math.inf, "inf"), ("cutoff", "cutoff")],
+)
+def test_format_value(value: object, text: str) -> None:
+    assert format_value(value) == text
+
+
+def test_csv_round_trip(tmp_path: Path) -> None:
+    df = _table()
+    paths = write_table(df, tmp_path / "tables", "act1_prediction", "Prediction (zoh_skill)")
+    assert set(paths) == {"csv", "md", "tex"}
+    assert all(p.is_file() and p.parent == tmp_path / "tables" for p in paths.values())
+    assert paths["csv"].name == "act1_prediction.csv"
+    back = pd.read_csv(paths["csv"])
+    pd.testing.assert_frame_equal(back, df, check_dtype=False, check_exact=True)
+
+
+def test_markdown_text(tmp_path: Path) -> None:
+    md = write_table(_table(), tmp_path, "t", "Caption here")["md"].read_text(encoding="utf-8")
+    lines = md.strip().splitlines()
+    assert lines[0] == "**Caption here**"
+    assert lines[2] == "| env | tier_name | A-ZOH | F | delta | n |"
+    assert lines[3] == "|---|---|---:|---:|---:|---:|"
+    assert lines[4] == "| Ant-v4 | slow_tier | 2.484 | 12346 | -0.1235 | 3 |"
+    assert lines[5] == "| pooled | a&b%# | — | 1.234e-05 | 0.3333 | 0 |"
+
+
+def test_markdown_escapes_pipes() -> None:
+    assert "a\\|b" in to_markdown(pd.DataFrame({"x": ["a|b"]}))
+
+
+def test_latex_text(tmp_path: Path) -> None:
+    tex = write_table(_table(), tmp_path, "t", "50% of runs_x")["tex"].read_text(encoding="utf-8")
+    assert r"\begin{tabular}{llrrrr}" in tex
+    assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex
+    assert r"\caption{50\% of runs\_x}" in tex
+    assert r"env & tier\_name & A-ZOH & F & delta & n \\" in tex
+    assert r"pooled & a\&b\%\# & --- & 1.234e-05 & 0.3333 & 0 \\" in tex
+    assert tex_escape("a_b&c%d#e") == r"a\_b\&c\%d\#e"
+
+
+def test_atomic_overwrite_leaves_no_temp(tmp_path: Path) -> None:
+    write_table(_table(), tmp_path, "t", "first")
+    write_table(_table().iloc[:1], tmp_path, "t", "second")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.md", "t.tex"]
+    assert len(pd.read_csv(tmp_path / "t.csv")) == 1
+    assert "second" in (tmp_path / "t.md").read_text(encoding="utf-8")
+
+
+def test_missing_section() -> None:
+    assert missing_section(pd.DataFrame(columns=["env", "rung", "seed"])) == "No missing cells."
+    text = missing_section(pd.DataFrame([{"env": "Ant-v4", "rung": "F", "seed": 2},
+                                         {"env": None, "rung": "F-blind", "seed": 0}]))
+    assert text.splitlines()[0] == "Missing cells (2):"
+    assert "- env=Ant-v4, rung=F, seed=2" in text
+    assert "- env=null, rung=F-blind, seed=0" in text
+
+
+def test_write_report(tmp_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_path = tmp_path / "report" / "figures" / "dose.png"
+    fig_path.parent.mkdir(parents=True)
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [0, 1])
+    fig.savefig(fig_path)
+    plt.close(fig)
+    missing = pd.DataFrame([{"env": "Ant-v4", "rung": "F", "seed": 2}])
+    sections = [
+        table_section("Prediction <Act 1>", _table(), missing, caption="**Table 1** zoh_skill",
+                      figures=[fig_path]),
+        Section("Notes", "Plain text & more.\n\n- one\n- two"),
+    ]
+    paths = write_report(tmp_path / "report", sections, title="asyncwm report")
+    md = paths["md"].read_text(encoding="utf-8")
+    assert md.startswith("# asyncwm report\n")
+    assert "## Prediction <Act 1>" in md
+    assert "| Ant-v4 | slow_tier | 2.484 |" in md
+    assert "- env=Ant-v4, rung=F, seed=2" in md
+    assert "![dose](figures/dose.png)" in md
+    page = paths["html"].read_text(encoding="utf-8")
+    assert page.startswith("<!DOCTYPE html>")
+    assert "<h2>Prediction &lt;Act 1&gt;</h2>" in page
+    assert page.count("<table>") == 1
+    assert "<th>A-ZOH</th>" in page and '<td class="num">2.484</td>' in page
+    assert "<td>a&amp;b%#</td>" in page
+    assert "<strong>Table 1</strong>" in page
+    assert "<li>env=Ant-v4, rung=F, seed=2</li>" in page
+    assert "data:image/png;base64," in page
+    assert "<p>Plain text &amp; more.</p>" in page
+    assert sorted(p.name for p in (tmp_path / "report").iterdir()) == [
+        "figures", "report.html", "report.md"]

@@ -11,7 +11,7 @@ Choices the paper leaves open (ours, configurable where it matters):
   zero-padded, masked window. Windows are shuffled and batched (the last partial batch is kept).
 - Validation and test losses use offset-0 windows plus the zero-padded tail, so every transition
   is scored once; they run in the training precision.
-- AdamW with weight decay on >= 2-D weights only (nanoGPT), no warmup, learning rate annealed by a
+- AdamW (fused) with weight decay on >= 2-D weights only (nanoGPT), no warmup, learning rate annealed by a
   cosine from `lr` to 0 over the run's total number of optimizer steps (lr after the last step = 0).
 - No dropout; randomness is explicit: `default_rng([seed, epoch])` for windows and order, a torch
   Generator seeded with `seed` for the initial weights. Hence a resumed run equals an
@@ -141,7 +141,8 @@ def windows_per_episode(length: int, context: int) -> int:
     return 0 if length == 0 else max(1, length // context)
 
 
-def epoch_windows(lengths: np.ndarray, episodes: np.ndarray, context: int, rng: np.random.Generator | None) -> np.ndarray:
+def epoch_windows(lengths: np.ndarray, episodes: np.ndarray, context: int,
+                  rng: np.random.Generator | None) -> np.ndarray:
     """(W, 2) int64 rows (episode, start). With `rng`: a random offset per episode and a shuffle
     (training); without: offset 0 plus the padded tail so every transition is covered (scoring)."""
     rows = []
@@ -182,7 +183,8 @@ def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     params = [p for p in model.parameters() if p.requires_grad]
     groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": cfg.weight_decay},
               {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), foreach=True)
+    # fused: one kernel for the whole update (CPU and CUDA); a little faster than foreach here
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas), fused=True)
 
 
 def cosine_lr(peak: float, step: int, total: int) -> float:

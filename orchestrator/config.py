@@ -49,9 +49,20 @@ def apply_set(cfg: dict, item: str) -> None:
             old = node[part]
             if isinstance(old, dict):
                 raise ConfigError(f"--set {path!r} names a section; allowed fields: {', '.join(sorted(old))}")
-            node[part] = yaml.safe_load(raw)
+            node[part] = _parse_value(raw)
         else:
             node = node[part]
+
+
+def _parse_value(raw: str) -> Any:
+    """YAML value, with YAML 1.1's gap filled: '1e30' and '3e-4' are numbers, not strings."""
+    v = yaml.safe_load(raw)
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    return v
 
 
 def _positive(cfg: dict, path: str, kind: type = int, allow_zero: bool = False) -> None:

@@ -141,7 +141,11 @@ class WorldModel(nn.Module):
         h = self.embed(x) + self.pos(pos)  # (B, T, C)
         for block in self.blocks:
             h = block(h)  # (B, T, C)
-        return self.head(self.ln_f(h))  # (B, T, out_dim)
+        h = self.ln_f(h)  # (B, T, C)
+        # The head runs in fp32 even under bf16 autocast: its outputs are the state predictions a
+        # rollout feeds back, and bf16 would round them to ~3 significant digits. Costs ~nothing.
+        with torch.autocast(device_type=x.device.type, enabled=False):
+            return self.head(h.float())  # (B, T, out_dim)
 
 
 def param_count(model: nn.Module) -> int:

@@ -1,0 +1,117 @@
+"""End to end through every layer: CLI -> Ray (local, 2 CPUs) -> workers -> MLflow + Parquet -> report."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from mlflow import MlflowClient
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+SMALL = ["--set", "seeds=[0, 1]"]
+
+
+def cli(*args, check=True, timeout=600):
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                       timeout=timeout, env=ENV)
+    if check and p.returncode != 0:
+        raise AssertionError(f"asyncwm {' '.join(args)} -> {p.returncode}\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def result_files(root: Path) -> dict[str, float]:
+    return {str(p): p.stat().st_mtime_ns for p in (root / "results").rglob("*.parquet")}
+
+
+def all_files(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p): (p.stat().st_mtime_ns, p.stat().st_size) for p in root.rglob("*") if p.is_file()}
+
+
+def runs_by_key(root: Path) -> dict[str, list[str]]:
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exps = {e.experiment_id: e.name for e in client.search_experiments()}
+    out: dict[str, list[str]] = {}
+    for eid, name in exps.items():
+        for r in client.search_runs([eid], max_results=5000):
+            if name == "Default":
+                raise AssertionError("a run landed in the Default experiment")
+            out.setdefault(r.data.tags["asyncwm.key"], []).append(r.info.status)
+    return out
+
+
+def test_smoke_act3_end_to_end_rerun_writes_nothing(tmp_path):
+    root = tmp_path / "smoke"
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root))
+    assert "84 ran" in p.stderr
+    files = result_files(root)
+    assert len(files) == 84
+    runs = runs_by_key(root)
+    assert len(runs) == 84 and all(v == ["FINISHED"] for v in runs.values())
+    cli("report", "--profile", "smoke", "--root", str(root))
+    table = pd.read_csv(root / "report" / "tables" / "act3_probe.csv")
+    assert list(table.columns) == ["protocol", "world", "schedule", "A-ZOH", "F-blind", "F", "target", "delta",
+                                   "half_width", "n"]
+    assert len(table) == 8 and (table["n"] == 3).all()
+    assert (table.loc[table.world == "reveal", "target"] == 0).all()
+    assert (table.loc[table.world == "causal", "target"] > 0).all()
+    assert "act3_probe" in (root / "report" / "report.md").read_text() or "| protocol |" in (root / "report" / "report.md").read_text()
+    before = all_files(root)
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root))
+    assert "nothing to do" in p.stderr
+    assert all_files(root) == before                      # executes no job and writes nothing
+    st = cli("status", "--profile", "smoke", "--root", str(root)).stdout
+    assert "train" in st and "36" in st
+
+
+def test_driver_sigkill_mid_run_then_resume(tmp_path):
+    root = tmp_path / "kill"
+    args = [sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act3", "--root",
+            str(root), *SMALL]
+    proc = subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(result_files(root)) < 20:
+        time.sleep(0.2)
+    n_before = len(result_files(root))
+    os.killpg(proc.pid, signal.SIGKILL)                   # driver and everything it started
+    proc.wait()
+    assert 0 < n_before < 56
+    time.sleep(1)
+    cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL)
+    files = result_files(root)
+    keys = [Path(f).stem for f in files]
+    assert len(keys) == 56 and len(set(keys)) == 56      # 8 toy_data + 24 train + 24 probe, no duplicate
+    plan = cli("plan", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL, "--json").stdout
+    assert '"pending"' not in plan
+    runs = runs_by_key(root)
+    assert set(runs) == set(keys)
+    for statuses in runs.values():
+        assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
+
+
+def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path):
+    root = tmp_path / "nan"
+    sets = ["--set", "seeds=[0]", "--set", "act3.worlds=[reveal]", "--set", "act3.schedules=[periodic]",
+            "--set", "rungs=[F]", "--set", "train.lr=1e30"]
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
+    assert p.returncode == 1
+    assert "non-finite training loss" in p.stderr and "1 jobs blocked" in p.stderr
+    st = cli("status", "--profile", "smoke", "--root", str(root), *sets).stdout
+    assert "NonFiniteLossError" in st
+    runs = runs_by_key(root)
+    assert sorted(s for v in runs.values() for s in v) == ["FAILED", "FINISHED"]  # toy_data ok, train failed
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
+    assert "nothing" not in p.stderr and p.returncode == 1 and "re-run them with --retry-failed" in p.stderr
+    assert len(runs_by_key(root)) == 2                    # not re-run without --retry-failed
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, "--retry-failed", check=False)
+    assert p.returncode == 1
+    assert sorted(s for v in runs_by_key(root).values() for s in v) == ["FAILED", "FAILED", "FINISHED"]
+
+
+@pytest.mark.parametrize("bad", [["--study", "act0"], ["--set", "act3.toy.episodes=-5"]])
+def test_bad_input_before_any_job(tmp_path, bad):
+    p = cli("run", "--profile", "smoke", "--root", str(tmp_path / "x"), *bad, check=False)
+    assert p.returncode == 2 and not (tmp_path / "x").exists()

@@ -1,7 +1,8 @@
 """Optimizer steps/s of the world-model training step against a plain PyTorch baseline.
 
 Measures, side by side in one run (rounds interleaved, so background load hits all alike):
-- the project's step (`jobs.train.train_step`, the function `train` calls) in bf16 and fp32;
+- the project's step (`jobs.train.train_step`, the function `train` calls) in bf16 and fp32, and
+  in bf16 with `attention="sdpa"` (why the default is the explicit masked softmax);
 - a plain fp32 loop: `nn.TransformerEncoder` (norm_first, batch_first, causal mask, GELU,
   dropout 0) with the same d_model/layers/heads/ff, input projection, positional embedding, head,
   AdamW and grad clipping;
@@ -17,6 +18,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -54,8 +56,9 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def project_step(cfg: WorldModelConfig, batch: tuple, precision: str, device: torch.device) -> Callable[[], None]:
-    model = WorldModel(cfg, torch.Generator().manual_seed(0)).to(device)
+def project_step(cfg: WorldModelConfig, batch: tuple, precision: str, device: torch.device,
+                 attention: str = "manual") -> Callable[[], None]:
+    model = WorldModel(replace(cfg, attention=attention), torch.Generator().manual_seed(0)).to(device)
     tcfg = TrainConfig(precision=precision)
     opt = make_optimizer(model, tcfg)
     return lambda: train_step(model, opt, batch, tcfg.lr, tcfg.grad_clip, precision, 1)
@@ -115,6 +118,7 @@ def main(argv: list[str] | None = None) -> None:
              torch.ones(args.batch, args.context, dtype=torch.bool).to(device))
     variants = {"project bf16": project_step(cfg, batch, "bf16", device),
                 "project fp32": project_step(cfg, batch, "fp32", device),
+                "project bf16, attention=sdpa": project_step(cfg, batch, "bf16", device, "sdpa"),
                 "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
     print(f"device={device} threads={torch.get_num_threads()} batch={args.batch}x{args.context} "
           f"d_model={cfg.d_model} layers={cfg.n_layer} heads={cfg.n_head} "

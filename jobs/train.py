@@ -298,7 +298,8 @@ def train(dataset: Dataset, rung: str, model_cfg: dict, cfg: TrainConfig, seed: 
     fingerprint = json.loads(json.dumps(fingerprint))  # the form it takes in epoch.json
     best_meta = {"model": mcfg.to_dict(), "rung": rung, "norm": norm.to_json(), "tiers": list(dataset.tiers),
                  "periods": [int(p) for p in dataset.periods], "n_channels": dataset.n_channels,
-                 "n_actions": dataset.n_actions, "seed": int(seed), "train": fingerprint["train"]}
+                 "n_actions": dataset.n_actions, "seed": int(seed), "train": fingerprint["train"],
+                 "dataset": dataset.meta}
 
     progress = _resume(workdir, fingerprint, model, optimizer) or {
         "epoch": 0, "step": 0, "best_val_loss": math.inf, "best_epoch": 0, "history": [], "wall_s": 0.0}
@@ -341,7 +342,8 @@ def train(dataset: Dataset, rung: str, model_cfg: dict, cfg: TrainConfig, seed: 
         if not finished and should_stop is not None and should_stop():
             break
 
-    best_model, _ = load_checkpoint(workdir, device)
+    best_model, kept = load_checkpoint(workdir, device)  # report what the kept file really holds
     test = evaluate_loss(best_model, seqs, test_windows, cfg.context, cfg.precision)
-    return TrainOutcome(best_val_loss=best_val, best_epoch=best_epoch, test_loss=test, epochs_run=epoch, steps=step,
-                        wall_s=wall_before + time.perf_counter() - t0, history=history, finished=finished)
+    return TrainOutcome(best_val_loss=kept["val_loss"], best_epoch=kept["epoch"], test_loss=test,
+                        epochs_run=epoch, steps=step, wall_s=wall_before + time.perf_counter() - t0,
+                        history=history, finished=finished)

@@ -1,0 +1,1 @@
+"""World models: the nanoGPT-style transformer (`gpt`) and safetensors checkpoints (`checkpoint`)."""

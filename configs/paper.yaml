@@ -6,7 +6,14 @@ seeds: [0, 1, 2]       # training seed = schedule seed of a cell
 rungs: [A-ZOH, F-blind, F]
 model: {d_model: 128, n_layer: 4, n_head: 4, context: 32}
 train: {lr: 3.0e-4, weight_decay: 0.01, grad_clip: 1.0, batch_size: 128, epochs: 15}
-eval: {horizon: 50, stride: 10}
+eval: {horizon: 50, stride: 10}   # rollout start points every `stride` steps of the test episodes
+act1:
+  envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
+  schedules: [periodic, jitter10, jitter50]
+  policy: {steps: 300000, checkpoint_every: 25000, eval_every: 25000, eval_episodes: 5, seed: 0}
+  collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0}
+  model: {d_model: 128, n_layer: 4, n_head: 4}
+  train: {epochs: 15}
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]
@@ -16,4 +23,7 @@ resources:             # per-task Ray resources; each task sets torch threads to
   toy_data: {num_cpus: 1, num_gpus: 0}
   train: {num_cpus: 2, num_gpus: 0.25}
   probe: {num_cpus: 1, num_gpus: 0.1}
+  train_policy: {num_cpus: 1, num_gpus: 0}
+  collect: {num_cpus: 1, num_gpus: 0}
+  evaluate: {num_cpus: 1, num_gpus: 0.1}
 ray: {num_cpus: 0, max_retries: 3}   # num_cpus 0 = all cores of a local cluster; max_retries = system failures

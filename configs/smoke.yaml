@@ -6,7 +6,14 @@ seeds: [0, 1, 2]
 rungs: [A-ZOH, F-blind, F]
 model: {d_model: 32, n_layer: 1, n_head: 2, context: 32}
 train: {lr: 1.0e-3, weight_decay: 0.01, grad_clip: 1.0, batch_size: 32, epochs: 2}
-eval: {horizon: 50, stride: 10}
+eval: {horizon: 50, stride: 20}   # rollout start points every `stride` steps of the test episodes
+act1:
+  envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
+  schedules: [periodic, jitter10, jitter50]
+  policy: {steps: 300, checkpoint_every: 150, eval_every: 150, eval_episodes: 1, seed: 0}
+  collect: {episodes: 10, max_steps: 120, deterministic: false, seed: 0}
+  model: {d_model: 32, n_layer: 1, n_head: 2}
+  train: {epochs: 1}
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]
@@ -16,4 +23,7 @@ resources:
   toy_data: {num_cpus: 1, num_gpus: 0}
   train: {num_cpus: 1, num_gpus: 0}
   probe: {num_cpus: 1, num_gpus: 0}
+  train_policy: {num_cpus: 1, num_gpus: 0}
+  collect: {num_cpus: 1, num_gpus: 0}
+  evaluate: {num_cpus: 1, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}

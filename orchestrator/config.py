@@ -15,6 +15,7 @@ import yaml
 
 from configs import CONFIG_DIR, PROFILES
 from jobs.envs.latched import WORLDS
+from jobs.envs.mujoco import ENVS
 from jobs.probe import PROBE_SCHEDULES
 from jobs.sensing.rungs import RUNGS
 from jobs.sensing.schedules import SCHEDULES
@@ -97,18 +98,33 @@ def validate(cfg: dict) -> None:
     _choice(cfg, "device", ("auto", "cpu", "cuda"))
     _choice(cfg, "rungs", RUNGS, many=True)
     _choice(cfg, "act3.worlds", WORLDS, many=True)
+    _choice(cfg, "act1.envs", ENVS, many=True)
+    _choice(cfg, "act1.schedules", SCHEDULES, many=True)
+    if not isinstance(cfg["act1"]["collect"]["deterministic"], bool):
+        raise ConfigError("act1.collect.deterministic must be true or false")
     _choice(cfg, "act3.schedules", PROBE_SCHEDULES, many=True)
     if not isinstance(cfg["seeds"], list) or not cfg["seeds"] or any(not isinstance(s, int) or s < 0 for s in cfg["seeds"]):
         raise ConfigError(f"seeds must be a non-empty list of non-negative integers, got {cfg['seeds']!r}")
     for p in ("model.d_model", "model.n_layer", "model.n_head", "model.context", "train.batch_size",
               "train.epochs", "eval.horizon", "eval.stride", "act3.toy.episodes", "act3.toy.steps",
-              "act3.toy.m", "act3.probe.pairs"):
+              "act3.toy.m", "act3.probe.pairs", "act1.policy.steps", "act1.policy.checkpoint_every",
+              "act1.policy.eval_every", "act1.policy.eval_episodes", "act1.collect.episodes", "act1.collect.max_steps",
+              "act1.model.d_model", "act1.model.n_layer", "act1.model.n_head", "act1.train.epochs"):
         _positive(cfg, p)
     for p in ("train.lr", "train.grad_clip", "act3.toy.dt"):
         _positive(cfg, p, float)
     for p in ("train.weight_decay",):
         _positive(cfg, p, float, allow_zero=True)
     _positive(cfg, "act3.probe.probe_seed", allow_zero=True)
+    _positive(cfg, "act1.policy.seed", allow_zero=True)
+    _positive(cfg, "act1.collect.seed", allow_zero=True)
+    if cfg["act1"]["model"]["d_model"] % cfg["act1"]["model"]["n_head"]:
+        raise ConfigError("act1.model.d_model must be divisible by act1.model.n_head")
+    if cfg["act1"]["collect"]["episodes"] < 10:
+        raise ConfigError(f"act1.collect.episodes must be >= 10 (80/10/10 split), got {cfg['act1']['collect']['episodes']}")
+    need = cfg["model"]["context"] + cfg["eval"]["horizon"]
+    if cfg["act1"]["collect"]["max_steps"] < need:
+        raise ConfigError(f"act1.collect.max_steps must be >= context + eval.horizon = {need}")
     _positive(cfg, "ray.num_cpus", allow_zero=True)
     _positive(cfg, "ray.max_retries", allow_zero=True)
     if cfg["model"]["d_model"] % cfg["model"]["n_head"]:

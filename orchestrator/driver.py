@@ -100,7 +100,9 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
 
     from workers.runner import execute
     remote = ray.remote(execute)
-    progress = Progress(jobs, done, out=out)
+    cpus = float(ray.cluster_resources().get("CPU", 1.0))
+    per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
+    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
     pending: dict[ray.ObjectRef, Job] = {}
     waiting = {j.key: j for j in runnable}
     blocked: set[str] = set()

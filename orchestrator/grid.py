@@ -74,7 +74,34 @@ def plan_act3(cfg: dict) -> list[Job]:
     return jobs
 
 
-STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act3": plan_act3}
+def act1_train_spec(cfg: dict) -> dict:
+    """The world-model spec of Act 1: the profile's model/optimizer with Act 1's overrides."""
+    return {"model": {**section(cfg, "model"), **section(cfg, "act1", "model")},
+            "train": {**section(cfg, "train"), **section(cfg, "act1", "train")}, "precision": cfg["precision"]}
+
+
+def plan_act1(cfg: dict) -> list[Job]:
+    """Per env: train_policy -> collect; per (rung, schedule, seed): train -> evaluate (81 + 81)."""
+    a1 = cfg["act1"]
+    jobs: list[Job] = []
+    train_spec = act1_train_spec(cfg)
+    for env in a1["envs"]:
+        pol = make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": section(cfg, "act1", "policy")})
+        col = make_job(cfg, "act1", "collect", {"env": env}, {"collect": section(cfg, "act1", "collect")},
+                       {"policy": pol.key})
+        jobs += [pol, col]
+        for schedule in a1["schedules"]:
+            for seed in cfg["seeds"]:
+                for rung in cfg["rungs"]:
+                    cell = {"env": env, "schedule": schedule, "rung": rung, "seed": seed}
+                    tr = make_job(cfg, "act1", "train", cell, train_spec, {"data": col.key})
+                    ev = make_job(cfg, "act1", "evaluate", cell, {"eval": section(cfg, "eval"),
+                                  "precision": cfg["precision"]}, {"model": tr.key, "data": col.key})
+                    jobs += [tr, ev]
+    return jobs
+
+
+STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act3": plan_act3}
 STUDY_CHOICES: tuple[str, ...] = (*STUDIES, "all")
 
 

@@ -17,8 +17,8 @@ def fmt_s(s: float) -> str:
 class Progress:
     """Prints one line per finished job and a summary line at most every `every` seconds."""
 
-    def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0) -> None:
-        self.out, self.every = out, every
+    def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0) -> None:
+        self.out, self.every, self.slots = out, every, slots
         self.total = Counter((j.study, j.stage) for j in jobs)
         self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
         self.failed: Counter = Counter()
@@ -48,23 +48,21 @@ class Progress:
         self.tick(self.running, force=False)
 
     def eta(self) -> float | None:
-        """Sum over stages of remaining jobs x mean wall of that stage, divided by observed parallelism."""
-        elapsed = time.perf_counter() - self.t0
-        busy = sum(sum(w) for w in self.walls.values())
-        if busy <= 0:
+        """Remaining jobs x mean wall of their stage (stages not seen yet: mean of all), over the slots."""
+        done_walls = [w for ws in self.walls.values() for w in ws]
+        if not done_walls:
             return None
-        parallel = max(1.0, busy / max(elapsed, 1e-9))
-        mean_all = busy / sum(len(w) for w in self.walls.values())
+        mean_all = sum(done_walls) / len(done_walls)
         work = sum(n * (sum(self.walls[s]) / len(self.walls[s]) if self.walls[s] else mean_all)
                    for s, n in self.remaining.items() if n > 0)
-        return work / parallel
+        return work / max(1.0, self.slots)
 
     def line(self) -> str:
         parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
                  for (st, sg), n in sorted(self.total.items())]
         eta = self.eta()
         el = fmt_s(time.perf_counter() - self.t0)
-        return f"progress: {' | '.join(parts)} | running {self.running} | elapsed {el}" + (f" | ETA {fmt_s(eta)}" if eta is not None else "")
+        return f"progress: {' | '.join(parts)} | in flight {self.running} (slots {self.slots:g}) | elapsed {el}" + (f" | ETA {fmt_s(eta)}" if eta is not None else "")
 
     def tick(self, running: int, force: bool = False) -> None:
         self.running = running

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pandas as pd
 
+from analysis.act1 import dose_response_figure, horizon_table, prediction_table, skill_horizon_figure
 from analysis.act3 import act3_probe_table
 from analysis.render import write_table
 from analysis.report import table_section, write_report
@@ -16,6 +17,13 @@ ACT3_CAPTION = ("Act 3 paired-world probe: peak separation of the predicted velo
                 "95% t half-width.")
 
 
+ACT1_CAPTION = ("Act 1 prediction: slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind "
+                "paired by seed with its 95% t half-width; pooled rows pool every (env, schedule, seed) pair of a "
+                "protocol.")
+ACT1_HORIZON_CAPTION = ("Act 1 delta(ttr) in slow-tier ZOH skill by rollout horizon, pooling the (env, seed) pairs "
+                        "of each protocol and schedule.")
+
+
 def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
     return pd.DataFrame([j.cell for j in jobs if j.study == study and j.stage == stage])
 
@@ -25,6 +33,19 @@ def write_reports(layout: Layout, jobs: list[Job]) -> dict:
     tables_dir = layout.report_dir / "tables"
     sections, out = [], {}
     studies = {j.study for j in jobs}
+    if "act1" in studies:
+        df = read_results(layout, study="act1", stage="evaluate")
+        cells = planned_cells(jobs, "act1", "evaluate")
+        table, missing = prediction_table(df, cells)
+        write_table(table, tables_dir, "act1_prediction", ACT1_CAPTION)
+        htable, hmissing = horizon_table(df, cells)
+        write_table(htable, tables_dir, "act1_horizon", ACT1_HORIZON_CAPTION)
+        figs = [dose_response_figure(table, layout.report_dir / "figures" / "act1_dose_response.png"),
+                skill_horizon_figure(df, layout.report_dir / "figures" / "act1_skill_horizon.png")] if not df.empty else []
+        sections.append(table_section("Act 1 — open-loop prediction on MuJoCo", table, missing, ACT1_CAPTION, figs))
+        sections.append(table_section("Act 1 — Δ(ttr) by rollout horizon", htable, hmissing, ACT1_HORIZON_CAPTION))
+        out["act1_prediction"] = (table, missing)
+        out["act1_horizon"] = (htable, hmissing)
     if "act3" in studies:
         df = read_results(layout, study="act3", stage="probe")
         table, missing = act3_probe_table(df, planned_cells(jobs, "act3", "probe"))

@@ -7,6 +7,7 @@ from the artifact folders of its dependencies and writes its own artifacts into 
 from __future__ import annotations
 
 import contextlib
+import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -67,19 +68,72 @@ def stage_toy_data(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], metrics)
 
 
+def load_training_data(job: Job, layout: Layout) -> Dataset:
+    """Act 3: the toy dataset as generated. Act 1: the raw collection seen through the cell's schedule."""
+    if job.study == "act3":
+        return Dataset.load(layout.artifacts_dir("toy_data", job.deps["data"], create=False))
+    from jobs.envs.mujoco import async_view
+    raw = Dataset.load(layout.artifacts_dir("collect", job.deps["data"], create=False))
+    return async_view(raw, job.cell["schedule"], job.cell["seed"])
+
+
+def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.policy import train_policy
+
+    p = job.spec["policy"]
+    out = train_policy(job.cell["env"], p["steps"], p["seed"], layout.artifacts_dir(job.stage, job.key),
+                       p["checkpoint_every"], p["eval_every"], p["eval_episodes"], log=ctx.log_metric)
+    metrics = {"final_eval_return": out.final_eval_return, "timesteps": out.timesteps}
+    rows = [{"metric": k, "value": float(v)} for k, v in metrics.items()]
+    return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s})
+
+
+def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.collect import collect, dataset_stats
+
+    c = job.spec["collect"]
+    ds = collect(job.cell["env"], layout.artifacts_dir("train_policy", job.deps["policy"], create=False),
+                 c["episodes"], c["max_steps"], c["seed"], deterministic=c["deterministic"])
+    ds.save(layout.artifacts_dir(job.stage, job.key))
+    stats = dataset_stats(ds)
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in stats.items()], stats)
+
+
+def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.evaluate import evaluate
+    from jobs.sensing.dataset import split_episodes
+    from jobs.train import load_checkpoint
+
+    model, meta = load_checkpoint(layout.artifacts_dir("train", job.deps["model"], create=False))
+    if meta["rung"] != job.cell["rung"]:
+        raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
+    ds = load_training_data(job, layout)
+    test = split_episodes(ds.n_episodes, meta.get("train", {}).get("split_seed", 0))["test"]
+    e = job.spec["eval"]
+    rows = evaluate(predictor(model, job.spec["precision"], ctx.device), job.cell["rung"], Norm.from_json(meta["norm"]),
+                    ds, test, stride=e["stride"], horizon=e["horizon"], context=model.cfg.context)
+    head = {f"{r['metric']}.{r['protocol']}.{r['tier']}.k{r['horizon']}": r["value"] for r in rows
+            if r["horizon"] in (5, 15, 50) and r["metric"] in ("zoh_skill", "transition_mse")}
+    return StageOutput(rows, head)
+
+
 def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.train import TrainConfig, train
 
-    ds = Dataset.load(layout.artifacts_dir("toy_data" if job.study == "act3" else "view", job.deps["data"]))
+    ds = load_training_data(job, layout)
     t = job.spec["train"]
     cfg = TrainConfig(lr=t["lr"], weight_decay=t["weight_decay"], grad_clip=t["grad_clip"], batch_size=t["batch_size"],
                       epochs=t["epochs"], context=job.spec["model"]["context"], precision=job.spec["precision"],
                       device=ctx.device)
-    out = train(ds, job.cell["rung"], job.spec["model"], cfg, job.cell["seed"], layout.artifacts_dir(job.stage, job.key),
+    workdir = layout.artifacts_dir(job.stage, job.key)
+    resume_point = workdir / "epoch.json"
+    resumed_from = json.loads(resume_point.read_text())["epoch"] if resume_point.exists() else 0
+    out = train(ds, job.cell["rung"], job.spec["model"], cfg, job.cell["seed"], workdir,
                 log=ctx.log_metric, should_stop=ctx.should_stop)
-    metrics = {"best_val_loss": out.best_val_loss, "best_epoch": out.best_epoch, "test_loss": out.test_loss,
+    metrics = {"resumed_from_epoch": resumed_from, "best_val_loss": out.best_val_loss, "best_epoch": out.best_epoch, "test_loss": out.test_loss,
                "epochs_run": out.epochs_run, "optimizer_steps": out.steps, "train_wall_s": out.wall_s}
-    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], metrics)
+    attempt_only = {"resumed_from_epoch", "train_wall_s"}   # MLflow only: results stay attempt-independent
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items() if k not in attempt_only], metrics)
 
 
 def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
@@ -99,6 +153,9 @@ def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
 
 
 STAGES: dict[str, Callable[[Job, Layout, StageContext], StageOutput]] = {
+    "train_policy": stage_train_policy,
+    "collect": stage_collect,
+    "evaluate": stage_evaluate,
     "toy_data": stage_toy_data,
     "train": stage_train,
     "probe": stage_probe,

@@ -1,0 +1,100 @@
+"""MuJoCo adapters of Act 1 (SPEC §5): env construction, tier maps and asynchronous views.
+
+Tier maps by sensor semantics (our choice, SPEC §5). Index semantics, verified against the
+gymnasium 1.4 sources (`gymnasium/envs/mujoco/*_v4.py`, `_get_obs`) with the default
+`exclude_current_positions_from_observation=True` (and `use_contact_forces=False` for Ant):
+
+- `Ant-v4` obs (27) = qpos[2:] (13: root z, root quaternion w,x,y,z, 8 hip/ankle angles) then
+  qvel (14: root linear velocity x,y,z, root angular velocity x,y,z, 8 joint velocities).
+  medium = obs 0-4 (height + orientation), slow = obs 13-18 (qvel[0:6]), fast = the rest.
+- `HalfCheetah-v4` obs (17) = qpos[1:] (8: rootz, rooty, 6 joint angles) then qvel (9: rootx,
+  rootz, rooty velocities, 6 joint velocities). medium = obs 0-1, slow = obs 8-10, fast = the rest.
+- `Walker2d-v4`: the same layout as HalfCheetah, except that qvel is clipped to [-10, 10] in the
+  observation (so the recorded slow channels are clipped velocities).
+
+The state of the world model is the observation vector itself (s_t = obs_t).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+
+from jobs.sensing.dataset import Dataset
+from jobs.sensing.schedules import SCHEDULES, TIER_PERIODS, refresh_mask
+
+ENVS: tuple[str, ...] = ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4")
+
+OBS_DIM: dict[str, int] = {"Ant-v4": 27, "HalfCheetah-v4": 17, "Walker2d-v4": 17}
+ACT_DIM: dict[str, int] = {"Ant-v4": 8, "HalfCheetah-v4": 6, "Walker2d-v4": 6}
+
+# [start, stop) observation ranges of the non-fast tiers; every other channel is fast.
+TIER_RANGES: dict[str, dict[str, tuple[int, int]]] = {
+    "Ant-v4": {"medium": (0, 5), "slow": (13, 19)},          # z + quaternion; qvel[0:6]
+    "HalfCheetah-v4": {"medium": (0, 2), "slow": (8, 11)},   # rootz, rooty; qvel[0:3]
+    "Walker2d-v4": {"medium": (0, 2), "slow": (8, 11)},      # rootz, rooty; clip(qvel[0:3])
+}
+
+
+def check_env(name: str) -> str:
+    """Return `name` if it is a supported env, else raise ValueError naming the allowed values."""
+    if name not in ENVS:
+        raise ValueError(f"unknown env {name!r}; allowed: {', '.join(ENVS)}")
+    return name
+
+
+def check_schedule(schedule: str) -> str:
+    if schedule not in SCHEDULES:
+        raise ValueError(f"unknown schedule {schedule!r}; allowed: {', '.join(SCHEDULES)}")
+    return schedule
+
+
+def make_env(name: str, seed: int, max_episode_steps: int | None = None) -> gym.Env:
+    """A gymnasium MuJoCo env, reset once with `seed` (and its action space seeded).
+
+    Later `reset()` calls without a seed continue the env's own seeded stream. The v4
+    deprecation warnings are silenced: v4 is the version the paper uses.
+    """
+    check_env(name)
+    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(name, **kwargs)
+        env.reset(seed=int(seed))
+    env.action_space.seed(int(seed))
+    return env
+
+
+def tiers(env: str) -> tuple[str, ...]:
+    """Tier name of every observation channel, length obs_dim."""
+    check_env(env)
+    out = ["fast"] * OBS_DIM[env]
+    for tier, (lo, hi) in TIER_RANGES[env].items():
+        out[lo:hi] = [tier] * (hi - lo)
+    return tuple(out)
+
+
+def periods(env: str) -> np.ndarray:
+    """Nominal refresh period of every channel: (obs_dim,) int64."""
+    return np.asarray([TIER_PERIODS[t] for t in tiers(env)], dtype=np.int64)
+
+
+def schedule_entropy(seed: int, schedule: str) -> list[int]:
+    """Schedule stream of an Act 1 dataset view: `[seed, 0, schedule index]`.
+
+    Act 3 uses `[seed, 1 + world, schedule index]`, so the streams never collide.
+    """
+    return [int(seed), 0, SCHEDULES.index(check_schedule(schedule))]
+
+
+def async_view(raw: Dataset, schedule: str, seed: int) -> Dataset:
+    """The full-rate dataset seen through `schedule`, seeded by `seed`.
+
+    Episode e's refresh mask is `episode_refresh_mask(schedule, periods, T, entropy, e)` with
+    `entropy = schedule_entropy(seed, schedule)`: reproducible from (seed, episode index) alone.
+    """
+    entropy = schedule_entropy(seed, schedule)
+    mask = refresh_mask(schedule, raw.periods, raw.n_steps, entropy, raw.n_episodes)
+    return raw.with_refresh(mask, schedule=schedule, schedule_seed=int(seed), schedule_entropy=entropy)

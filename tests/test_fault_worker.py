@@ -1,0 +1,46 @@
+"""Fault injection with real processes: a Ray worker SIGKILLed mid-training (DESIGN §4)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mlflow import MlflowClient
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ONE_CELL = ["--set", "seeds=[0]", "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]",
+            "--set", "rungs=[F]", "--set", "train.epochs=40", "--set", "act3.toy.episodes=300"]
+
+
+def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
+    root = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act3",
+                             "--root", str(root), *ONE_CELL], env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    killed_at = None
+    deadline = time.time() + 240
+    while time.time() < deadline and killed_at is None:
+        for ck in (root / "artifacts" / "train").glob("*/epoch.json"):
+            epoch = json.loads(ck.read_text())["epoch"]
+            running = list((root / "ledger" / "running").glob("*.json"))
+            if epoch >= 3 and running:
+                rec = json.loads(running[0].read_text())
+                if rec.get("stage") == "train":
+                    os.kill(int(rec["pid"]), signal.SIGKILL)      # the Ray worker running the training
+                    killed_at = epoch
+        time.sleep(0.05)
+    out, _ = proc.communicate(timeout=300)
+    assert killed_at is not None, out
+    assert proc.returncode == 0, out
+    files = list((root / "results").rglob("*.parquet"))
+    assert len(files) == 3                                  # toy_data, train, probe: each committed once
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act3")
+    runs = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["stage"] == "train"]
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
+    fin = next(r for r in runs if r.info.status == "FINISHED")
+    assert fin.data.metrics["resumed_from_epoch"] >= killed_at  # continued from its last epoch checkpoint
+    assert fin.data.metrics["epochs_run"] == 40

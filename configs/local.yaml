@@ -11,7 +11,7 @@ eval: {horizon: 50, stride: 25}   # rollout start points every `stride` steps of
 act1:                 # reduced budgets (stated in the report): SAC 10K steps, 60 episodes, a smaller model
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter10, jitter50]
-  policy: {steps: 10000, checkpoint_every: 2500, eval_every: 2500, eval_episodes: 2, seed: 0}
+  policy: {steps: 10000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2, seed: 0}
   collect: {episodes: 60, max_steps: 400, deterministic: false, seed: 0}
   model: {d_model: 64, n_layer: 2, n_head: 4}
   train: {epochs: 4}

@@ -24,12 +24,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
 
 from jobs.envs.mujoco import check_env, make_env
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3 import SAC
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3 sac/policies.py clamps log std to this range
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -66,7 +71,7 @@ def _write_json(path: Path, obj: dict) -> None:
     _commit(tmp, path)
 
 
-def evaluate_return(act: Callable[[np.ndarray], np.ndarray], env, episodes: int, seed: int) -> float:
+def evaluate_return(act: Callable[[np.ndarray], np.ndarray], env: gym.Env, episodes: int, seed: int) -> float:
     """Mean return of `episodes` deterministic episodes; episode i starts from reset seed (seed, i).
 
     The same start states at every evaluation step make the learning curve less noisy.
@@ -90,7 +95,7 @@ def _default_sac_kwargs(total_steps: int) -> dict:
     return {"learning_starts": min(10_000, max(1, total_steps // 10)), "buffer_size": max(total_steps, 1)}
 
 
-def _new_model(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | None):
+def _new_model(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | None) -> SAC:
     from stable_baselines3 import SAC
 
     kwargs = {**_default_sac_kwargs(total_steps), **(sac_kwargs or {})}
@@ -99,7 +104,7 @@ def _new_model(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | No
     return SAC("MlpPolicy", make_env(env_name, seed), seed=int(seed), device="cpu", verbose=0, **kwargs)
 
 
-def _load_checkpoint(ckpt: Path, env_name: str, seed: int):
+def _load_checkpoint(ckpt: Path, env_name: str, seed: int) -> tuple[SAC, dict] | None:
     """(model, progress) from a consistent checkpoint, or None when there is none (or it is torn)."""
     from stable_baselines3 import SAC
 
@@ -116,7 +121,7 @@ def _load_checkpoint(ckpt: Path, env_name: str, seed: int):
     return model, progress
 
 
-def _save_checkpoint(model, ckpt: Path, progress: dict) -> None:
+def _save_checkpoint(model: SAC, ckpt: Path, progress: dict) -> None:
     ckpt.mkdir(parents=True, exist_ok=True)
     model.save(ckpt / "model.zip.tmp")
     model.save_replay_buffer(ckpt / "replay_buffer.pkl.tmp")
@@ -248,7 +253,7 @@ class Policy:
         return self._unscale(torch.tanh(mean + log_std.exp() * eps))
 
 
-def export_policy(model, workdir: Path, env_name: str, extra: dict | None = None) -> None:
+def export_policy(model: SAC, workdir: Path, env_name: str, extra: dict | None = None) -> None:
     """Write the actor of an SB3 SAC `model` as `policy.safetensors` + `policy.json` (atomically)."""
     from safetensors.torch import save_file
 

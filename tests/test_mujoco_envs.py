@@ -101,3 +101,9 @@ def test_schedule_reconstructed_from_seed_and_episode(schedule):
     assert (view.refresh[:, 0]).all()                                   # complete first observation
     assert (view.refresh[:, :, [i for i, t in enumerate(raw.tiers) if t == "fast"]]).all()
     assert not np.array_equal(async_view(raw, schedule, 3).refresh, view.refresh)  # seed matters
+
+
+def test_mujoco_warnings_do_not_litter_the_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    make_env("HalfCheetah-v4", 0).close()  # its v4 XML triggers MuJoCo's `settotalmass` warning
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from jobs.sensing.dataset import Dataset
@@ -51,13 +52,30 @@ def check_schedule(schedule: str) -> str:
     return schedule
 
 
+def _mujoco_warning(message: str) -> None:
+    category = DeprecationWarning if "deprecated" in message else RuntimeWarning
+    warnings.warn(f"MuJoCo: {message.strip()}", category, stacklevel=2)
+
+
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to Python `warnings` instead of `MUJOCO_LOG.TXT` in the cwd.
+
+    MuJoCo's default handler appends to that file wherever a job happens to run; a handler
+    that someone else installed is left alone.
+    """
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
 def make_env(name: str, seed: int, max_episode_steps: int | None = None) -> gym.Env:
     """A gymnasium MuJoCo env, reset once with `seed` (and its action space seeded).
 
     Later `reset()` calls without a seed continue the env's own seeded stream. The v4
-    deprecation warnings are silenced: v4 is the version the paper uses.
+    deprecation warnings (gymnasium's and the v4 XML's `settotalmass`) are silenced: v4 is the
+    version the paper uses.
     """
     check_env(name)
+    route_mujoco_warnings()
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)

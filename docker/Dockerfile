@@ -1,0 +1,77 @@
+# syntax=docker/dockerfile:1
+# asyncwm image: one image for the Ray head, the Ray workers, the MLflow server and the driver.
+#
+# Build (from the repository root; compose.yaml does the same):
+#   docker build -f docker/Dockerfile -t asyncwm:latest .
+#
+# Base image: python:3.11-slim-bookworm, not nvidia/cuda:*-runtime.
+#   * The CUDA user-space libraries come with the torch wheel: PyPI's Linux x86_64 torch wheel
+#     is the CUDA build and pulls cuBLAS/cuDNN/NCCL/the CUDA runtime as nvidia-* wheels, so a
+#     CUDA base image would only add a second, unused copy of the same libraries (several GB).
+#     The host's driver (libcuda, libnvidia-ml, libEGL_nvidia) is mounted at run time by the
+#     NVIDIA Container Toolkit for containers that reserve a GPU.
+#   * The project needs Python >= 3.11 (pyproject.toml); nvidia/cuda:12.x-ubuntu22.04 ships 3.10.
+#   * It is the same Debian release (bookworm) and Python minor as the development machine.
+#   * The same image runs on CPU-only hosts (Ray head, MLflow, driver): torch falls back to CPU
+#     and MuJoCo's EGL falls back to Mesa's software renderer.
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+FROM ${PYTHON_IMAGE}
+
+# MuJoCo offscreen rendering through EGL (no X server):
+#   libegl1 + libopengl0 + libglvnd0  the GLVND dispatch libraries MuJoCo's EGL backend opens,
+#   libgl1 + libglfw3                 the GLFW / GLX path (MUJOCO_GL=glfw, e.g. with an X socket),
+#   libegl-mesa0 + libgl1-mesa-dri    software EGL (llvmpipe) where no NVIDIA GPU is attached.
+# procps: `ps` for `ray stack` / debugging a stuck worker.
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends \
+      ca-certificates libegl1 libopengl0 libglvnd0 libgl1 libglfw3 libegl-mesa0 libgl1-mesa-dri procps \
+ && rm -rf /var/lib/apt/lists/*
+
+# GLVND finds NVIDIA's EGL implementation through this vendor file (the toolkit mounts the
+# library itself when the "graphics" driver capability is requested).
+RUN mkdir -p /usr/share/glvnd/egl_vendor.d \
+ && printf '{"file_format_version": "1.0.0", "ICD": {"library_path": "libEGL_nvidia.so.0"}}\n' \
+      > /usr/share/glvnd/egl_vendor.d/10_nvidia.json
+
+# MUJOCO_GL/PYOPENGL_PLATFORM: headless EGL rendering. NVIDIA_DRIVER_CAPABILITIES: besides
+# compute and utility (nvidia-smi, NVML for Ray's GPU detection) mount the driver's graphics
+# (EGL) libraries. Which GPUs a container sees is left to the GPU reservation (compose.yaml
+# deploy.resources.reservations.devices / `docker run --gpus`), not set here.
+ENV MUJOCO_GL=egl \
+    PYOPENGL_PLATFORM=egl \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# Non-root user. /runs (results, artifacts, checkpoints shared by every node), /mlflow (the
+# tracking DB) and /mlflow-artifacts exist and belong to the user, so named volumes mounted
+# there start out writable by it (Docker copies the mount point's ownership into a new volume).
+ARG APP_UID=1000
+ARG APP_GID=1000
+RUN groupadd --gid "${APP_GID}" app \
+ && useradd --uid "${APP_UID}" --gid "${APP_GID}" --create-home --shell /bin/bash app \
+ && mkdir -p /app /runs /mlflow /mlflow-artifacts \
+ && chown app:app /app /runs /mlflow /mlflow-artifacts
+
+USER app
+WORKDIR /app
+COPY --chown=app:app . /app
+
+# The install is the README's: ./setup.sh (one source of truth), with a CUDA torch build.
+# torch==2.13.0 from PyPI's default index is the CUDA build on Linux x86_64 (the development
+# machine's pip is configured for the CPU build; this image uses plain PyPI). To pin another
+# CUDA variant pass e.g. --build-arg TORCH_SPEC=torch==2.13.0+cu128 together with
+# --build-arg PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cu128 (set for this RUN only,
+# i.e. for all of setup.sh; a TORCH_INDEX_URL read by setup.sh's torch line alone would be tighter).
+# `rm -rf .venv`: a build context copied without the ignore file must not reuse a host venv.
+ARG TORCH_SPEC=torch==2.13.0
+ARG PIP_EXTRA_INDEX_URL=
+RUN --mount=type=cache,target=/home/app/.cache/pip,uid=${APP_UID},gid=${APP_GID} \
+    rm -rf .venv asyncwm-runs \
+ && TORCH_SPEC="${TORCH_SPEC}" PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL}" PYTHON=python3 ./setup.sh
+
+ENV PATH=/app/.venv/bin:${PATH}
+
+# `docker run asyncwm plan --profile paper`; compose overrides the entrypoint for ray / mlflow.
+ENTRYPOINT ["asyncwm"]
+CMD ["--help"]

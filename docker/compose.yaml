@@ -1,0 +1,184 @@
+# asyncwm on one Docker host: a Ray head, N GPU Ray workers, an MLflow tracking server, and a
+# driver you start on demand. Every published port is bound to 127.0.0.1 (DESIGN §4: services
+# listen on 127.0.0.1 unless the user asks otherwise); inside the compose network the services
+# listen on 0.0.0.0 so that they can reach each other by service name.
+#
+#   docker compose -f docker/compose.yaml up -d --build              # head, 1 worker, mlflow
+#   docker compose -f docker/compose.yaml up -d --scale ray-worker=3 # more workers
+#   docker compose -f docker/compose.yaml --profile driver run --rm driver   # run the paper grid
+#   docker compose -f docker/compose.yaml --profile driver run --rm driver \
+#       status --profile paper --root /runs/paper                     # any asyncwm subcommand
+#   docker compose -f docker/compose.yaml down                        # volumes are kept
+#
+# Ray dashboard http://127.0.0.1:8265, MLflow UI http://127.0.0.1:5000 (from this host only).
+#
+# GPUs: Docker's count-based GPU reservation is not an allocator; every replica that asks for
+# `count: N` gets the host's first N GPUs, and Ray would count those GPUs once per replica. On
+# one host keep one GPU worker with all GPUs (RAY_WORKER_GPUS=all, the default): Ray packs the
+# profile's fractional GPU tasks (paper: train 0.25 GPU, probe 0.1 GPU) onto them. Scale
+# ray-worker across hosts (Swarm: one replica per GPU host), and add CPU capacity with the
+# GPU-less `ray-worker-cpu` (profile "cpu"), which is also the worker of a host without GPUs:
+#   docker compose -f docker/compose.yaml --profile cpu up -d --scale ray-worker=0 --scale ray-worker-cpu=2
+#
+# Shared store: the `runs` volume is mounted at /runs on the head, every worker, the driver
+# and (read-only) MLflow, so every node sees the same <root> (results, artifacts, checkpoints).
+# It is a local volume, i.e. shared by the containers of this host; for several hosts back it
+# with NFS (see the commented driver_opts at the bottom).
+
+x-asyncwm: &asyncwm
+  image: asyncwm:${ASYNCWM_TAG:-latest}
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  init: true             # reap Ray's child processes, forward SIGTERM
+  restart: unless-stopped
+  environment: &asyncwm-env
+    MUJOCO_GL: egl
+    RAY_DEDUP_LOGS: "0"
+    RAY_USAGE_STATS_ENABLED: "0"
+  networks: [asyncwm]
+
+services:
+  ray-head:
+    <<: *asyncwm
+    hostname: ray-head
+    # The head schedules but runs no jobs (num-cpus 0): its CPUs stay free for the GCS, the
+    # dashboard and the Ray client server that the driver connects to.
+    entrypoint: ["ray"]
+    command:
+      - start
+      - --head
+      - --block
+      - --port=6379
+      - --num-cpus=0
+      - --num-gpus=0
+      - --dashboard-host=0.0.0.0
+      - --dashboard-port=8265
+      - --ray-client-server-port=10001
+      - --disable-usage-stats
+    ports:
+      - "127.0.0.1:6379:6379"     # GCS
+      - "127.0.0.1:8265:8265"     # dashboard / job submission API
+      - "127.0.0.1:10001:10001"   # Ray client: asyncwm run --address ray://127.0.0.1:10001
+    shm_size: 2gb                 # Ray's object store lives in /dev/shm (Docker's default is 64 MB)
+    volumes:
+      - runs:/runs
+    healthcheck:
+      test: ["CMD", "ray", "health-check", "--address", "ray-head:6379"]
+      interval: 10s
+      timeout: 10s
+      retries: 12
+      start_period: 20s
+
+  ray-worker:
+    <<: *asyncwm
+    # No hostname, container_name or published port: replicas must be interchangeable.
+    entrypoint: ["ray"]
+    command:
+      - start
+      - --address=ray-head:6379
+      - --block
+      - --disable-usage-stats
+    # Ray detects the CPUs and the GPUs the reservation below makes visible.
+    shm_size: 8gb
+    volumes:
+      - runs:/runs
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    deploy:
+      replicas: 1               # or: docker compose up --scale ray-worker=N
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: ${RAY_WORKER_GPUS:-all}
+              capabilities: [gpu]
+
+  ray-worker-cpu:
+    <<: *asyncwm
+    # The same worker without a GPU reservation (a reservation fails on hosts without the
+    # NVIDIA runtime). Opt-in: profile "cpu"; scalable like ray-worker.
+    profiles: ["cpu"]
+    entrypoint: ["ray"]
+    command:
+      - start
+      - --address=ray-head:6379
+      - --block
+      - --num-gpus=0
+      - --disable-usage-stats
+    shm_size: 4gb
+    volumes:
+      - runs:/runs
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    deploy:
+      replicas: 1
+
+  mlflow:
+    <<: *asyncwm
+    hostname: mlflow
+    # Backend: sqlite on the `mlflow-db` volume, written by this one server process only
+    # (workers talk HTTP), so the sqlite pitfalls of many writers (DESIGN §4) do not arise and no
+    # database driver outside pyproject.toml is needed. --workers 1 keeps it a single writer.
+    # --allowed-hosts: MLflow rejects Host headers other than localhost/private IPs by default;
+    # the workers send "mlflow:5000".
+    entrypoint: ["mlflow"]
+    command:
+      - server
+      - --host=0.0.0.0
+      - --port=5000
+      - --workers=1
+      - --backend-store-uri=sqlite:////mlflow/mlflow.db
+      - --serve-artifacts
+      - --artifacts-destination=/mlflow-artifacts
+      - --allowed-hosts=mlflow,mlflow:*,localhost,localhost:*,127.0.0.1,127.0.0.1:*
+    ports:
+      - "127.0.0.1:5000:5000"
+    volumes:
+      - mlflow-db:/mlflow
+      - mlflow-artifacts:/mlflow-artifacts
+      - runs:/runs:ro           # artifacts that runs logged to file:///runs/... stay viewable
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://localhost:5000/health', timeout=5)"]
+      interval: 10s
+      timeout: 10s
+      retries: 12
+      start_period: 30s
+
+  driver:
+    <<: *asyncwm
+    # Started on demand only (profile "driver"); one-shot, so no restart policy.
+    profiles: ["driver"]
+    restart: "no"
+    # The driver is a Ray client of the head (it plans, skips committed keys, submits tasks and
+    # consumes them with ray.wait); `--address auto` works instead when the command runs on a
+    # Ray node, e.g. `docker compose exec ray-head asyncwm run --address auto ...`.
+    command:
+      - run
+      - --profile=paper
+      - --study=all
+      - --address=ray://ray-head:10001
+      - --tracking-uri=http://mlflow:5000
+      - --root=/runs/paper
+    volumes:
+      - runs:/runs
+    depends_on:
+      ray-head:
+        condition: service_healthy
+      mlflow:
+        condition: service_healthy
+
+networks:
+  asyncwm: {}
+
+volumes:
+  runs: {}
+  # runs:                    # several hosts: one NFS export mounted by every node
+  #   driver_opts:
+  #     type: nfs
+  #     o: "addr=nfs.example.internal,rw,nfsvers=4"
+  #     device: ":/export/asyncwm-runs"
+  mlflow-db: {}
+  mlflow-artifacts: {}

@@ -12,7 +12,7 @@ act1:                 # reduced budgets (stated in the report): SAC 10K steps, 6
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter10, jitter50]
   policy: {steps: 10000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2, seed: 0}
-  collect: {episodes: 60, max_steps: 400, deterministic: false, seed: 0}
+  collect: {episodes: 60, max_steps: 400, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 64, n_layer: 2, n_head: 4}
   train: {epochs: 4}
 act3:

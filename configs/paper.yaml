@@ -11,7 +11,7 @@ act1:
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter10, jitter50]
   policy: {steps: 300000, checkpoint_every: 25000, eval_every: 25000, eval_episodes: 5, seed: 0}
-  collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0}
+  collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 128, n_layer: 4, n_head: 4}
   train: {epochs: 15}
 act3:

@@ -11,7 +11,7 @@ act1:
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter10, jitter50]
   policy: {steps: 300, checkpoint_every: 150, eval_every: 150, eval_episodes: 1, seed: 0}
-  collect: {episodes: 10, max_steps: 120, deterministic: false, seed: 0}
+  collect: {episodes: 10, max_steps: 120, deterministic: false, seed: 0, terminate_when_unhealthy: false}
   model: {d_model: 32, n_layer: 1, n_head: 2}
   train: {epochs: 1}
 act3:

@@ -25,7 +25,7 @@ def episode_seeds(seed: int, episode: int) -> tuple[int, np.random.Generator]:
 
 
 def collect(env_name: str, policy_dir: Path, n_episodes: int, max_steps: int, seed: int,
-            deterministic: bool = False) -> Dataset:
+            deterministic: bool = False, terminate_when_unhealthy: bool = True) -> Dataset:
     """Roll the exported SAC actor in `policy_dir` for `n_episodes` episodes of up to `max_steps`.
 
     Early terminations are kept (shorter `lengths`; padding repeats the last state, actions 0).
@@ -51,7 +51,7 @@ def collect(env_name: str, policy_dir: Path, n_episodes: int, max_steps: int, se
     policy = load_policy(Path(policy_dir))
     if policy.meta["env"] != env_name:
         raise ValueError(f"policy in {policy_dir} was trained on {policy.meta['env']}, not {env_name}")
-    env = make_env(env_name, seed, max_episode_steps=max_steps)
+    env = make_env(env_name, seed, max_episode_steps=max_steps, terminate_when_unhealthy=terminate_when_unhealthy)
     episodes, returns, terminated = [], [], []
     for e in range(n_episodes):
         reset_seed, rng = episode_seeds(seed, e)

@@ -100,8 +100,9 @@ def validate(cfg: dict) -> None:
     _choice(cfg, "act3.worlds", WORLDS, many=True)
     _choice(cfg, "act1.envs", ENVS, many=True)
     _choice(cfg, "act1.schedules", SCHEDULES, many=True)
-    if not isinstance(cfg["act1"]["collect"]["deterministic"], bool):
-        raise ConfigError("act1.collect.deterministic must be true or false")
+    for flag in ("deterministic", "terminate_when_unhealthy"):
+        if not isinstance(cfg["act1"]["collect"][flag], bool):
+            raise ConfigError(f"act1.collect.{flag} must be true or false")
     _choice(cfg, "act3.schedules", PROBE_SCHEDULES, many=True)
     if not isinstance(cfg["seeds"], list) or not cfg["seeds"] or any(not isinstance(s, int) or s < 0 for s in cfg["seeds"]):
         raise ConfigError(f"seeds must be a non-empty list of non-negative integers, got {cfg['seeds']!r}")

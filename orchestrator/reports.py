@@ -28,13 +28,20 @@ def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
     return pd.DataFrame([j.cell for j in jobs if j.study == study and j.stage == stage])
 
 
+def planned_results(layout: Layout, jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
+    """Committed rows of the planned jobs only: a root may also hold results of older configs."""
+    df = read_results(layout, study=study, stage=stage)
+    keys = {j.key for j in jobs if j.study == study and j.stage == stage}
+    return df[df["key"].isin(keys)] if not df.empty else df
+
+
 def write_reports(layout: Layout, jobs: list[Job]) -> dict:
     """Writes every table whose study is planned; returns {table name: (table, missing)}."""
     tables_dir = layout.report_dir / "tables"
     sections, out = [], {}
     studies = {j.study for j in jobs}
     if "act1" in studies:
-        df = read_results(layout, study="act1", stage="evaluate")
+        df = planned_results(layout, jobs, "act1", "evaluate")
         cells = planned_cells(jobs, "act1", "evaluate")
         table, missing = prediction_table(df, cells)
         write_table(table, tables_dir, "act1_prediction", ACT1_CAPTION)
@@ -47,7 +54,7 @@ def write_reports(layout: Layout, jobs: list[Job]) -> dict:
         out["act1_prediction"] = (table, missing)
         out["act1_horizon"] = (htable, hmissing)
     if "act3" in studies:
-        df = read_results(layout, study="act3", stage="probe")
+        df = planned_results(layout, jobs, "act3", "probe")
         table, missing = act3_probe_table(df, planned_cells(jobs, "act3", "probe"))
         write_table(table, tables_dir, "act3_probe", ACT3_CAPTION)
         sections.append(table_section("Act 3 — refresh-gated positive control (paired-world probe)", table, missing,

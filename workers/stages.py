@@ -93,7 +93,8 @@ def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
 
     c = job.spec["collect"]
     ds = collect(job.cell["env"], layout.artifacts_dir("train_policy", job.deps["policy"], create=False),
-                 c["episodes"], c["max_steps"], c["seed"], deterministic=c["deterministic"])
+                 c["episodes"], c["max_steps"], c["seed"], deterministic=c["deterministic"],
+                 terminate_when_unhealthy=c["terminate_when_unhealthy"])
     ds.save(layout.artifacts_dir(job.stage, job.key))
     stats = dataset_stats(ds)
     return StageOutput([{"metric": k, "value": float(v)} for k, v in stats.items()], stats)

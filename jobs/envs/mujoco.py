@@ -67,8 +67,15 @@ def route_mujoco_warnings() -> None:
         mujoco.set_mju_user_warning(_mujoco_warning)
 
 
-def make_env(name: str, seed: int, max_episode_steps: int | None = None) -> gym.Env:
+HEALTH_TERMINATING = ("Ant-v4", "Walker2d-v4")  # envs with gymnasium's `terminate_when_unhealthy`
+
+
+def make_env(name: str, seed: int, max_episode_steps: int | None = None,
+             terminate_when_unhealthy: bool = True) -> gym.Env:
     """A gymnasium MuJoCo env, reset once with `seed` (and its action space seeded).
+
+    `terminate_when_unhealthy=False` (Ant, Walker2d only) keeps tiny-budget policies' episodes
+    long enough for 50-step rollouts; the smoke profile uses it, `local` and `paper` do not.
 
     Later `reset()` calls without a seed continue the env's own seeded stream. The v4
     deprecation warnings (gymnasium's and the v4 XML's `settotalmass`) are silenced: v4 is the
@@ -76,7 +83,9 @@ def make_env(name: str, seed: int, max_episode_steps: int | None = None) -> gym.
     """
     check_env(name)
     route_mujoco_warnings()
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    kwargs: dict = {} if max_episode_steps is None else {"max_episode_steps": int(max_episode_steps)}
+    if not terminate_when_unhealthy and name in HEALTH_TERMINATING:
+        kwargs["terminate_when_unhealthy"] = False
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         env = gym.make(name, **kwargs)

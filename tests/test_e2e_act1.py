@@ -1,0 +1,55 @@
+"""Act 1 through every layer with tiny budgets: the DAG, the tables, determinism of a job key."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ONE = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[jitter50]", "--set", "seeds=[0]",
+       "--set", "rungs=[F]"]
+
+
+def cli(*args):
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True, timeout=900,
+                       env=ENV)
+    assert p.returncode == 0, f"{p.stdout}\n{p.stderr}"
+    return p
+
+
+def values(root: Path) -> dict:
+    out = {}
+    for f in sorted((root / "results").rglob("*.parquet")):
+        t = pq.read_table(f).to_pandas()
+        cols = ["metric", "protocol", "tier", "horizon"]
+        out[f.name] = sorted(map(tuple, t[cols + ["value"]].astype(str).values.tolist()))
+    return out
+
+
+def test_same_job_key_twice_gives_identical_metrics(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for root in (a, b):
+        cli("run", "--profile", "smoke", "--study", "act1", "--root", str(root), *ONE)
+    va, vb = values(a), values(b)
+    assert set(va) == set(vb) and len(va) == 4            # train_policy, collect, train, evaluate
+    assert va == vb                                        # same keys, bit-identical values
+
+
+def test_smoke_act1_dag_and_tables(tmp_path):
+    root = tmp_path / "s"
+    p = cli("run", "--profile", "smoke", "--study", "act1", "--root", str(root))
+    assert "168 ran" in p.stderr
+    cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
+    t = pd.read_csv(root / "report" / "tables" / "act1_prediction.csv")
+    assert list(t.columns) == ["protocol", "env", "schedule", "A-ZOH", "F-blind", "F", "delta", "half_width", "n"]
+    assert len(t) == 2 * 9 + 2 and (t[t.env != "pooled"]["n"] == 3).all()
+    assert (t[t.env == "pooled"]["n"] == 27).all()
+    h = pd.read_csv(root / "report" / "tables" / "act1_horizon.csv")
+    assert len(h) == 2 * 2 * 3 and (h["n"] == 9).all()
+    for name in ("act1_dose_response.png", "act1_skill_horizon.png"):
+        assert (root / "report" / "figures" / name).stat().st_size > 1000
+    md = (root / "report" / "report.md").read_text()
+    assert "Act 1" in md and "act1_dose_response.png" in md

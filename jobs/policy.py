@@ -177,6 +177,8 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     act = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
     callback = _episode_logger(log)
     fresh_chunk = True  # a chunk starts here: reset the env and re-seed from (seed, step)
+    from stable_baselines3.common.logger import Logger
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3 would otherwise litter /tmp with SB3-* dirs
     while done < total_steps:
         t0 = time.perf_counter()
         if fresh_chunk:

@@ -1,4 +1,4 @@
-"""`asyncwm` command line: plan | run | status | report (DESIGN §3)."""
+"""`asyncwm` command line: plan | run | status | report | query (DESIGN §3)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p = sub.add_parser("report", help="write tables, figures and report.md from the store")
     _common(p)
+    from orchestrator.query import add_query_parser
+    add_query_parser(sub)
     return ap
 
 
@@ -51,6 +53,9 @@ def root_of(args) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.cmd == "query":
+        from orchestrator.query import cmd_query
+        return cmd_query(args)
     try:
         cfg = load_profile(args.profile, args.sets)
         jobs = plan(cfg, args.study)

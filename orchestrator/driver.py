@@ -22,8 +22,6 @@ from orchestrator.progress import Progress
 from store import ledger
 from store.layout import Layout
 from store.results import committed_keys
-from store.reconcile import reconcile_runs
-from store.tracking import init_tracking
 
 
 @dataclass
@@ -89,9 +87,13 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
+    from store.reconcile import reconcile_runs   # MLflow is imported only when there is work to do
+    from store.tracking import init_tracking
     tracking_uri = tracking_uri or layout.mlflow_uri
     studies = sorted({j.study for j in jobs})
-    exp_ids = init_tracking(tracking_uri, layout.mlartifacts_uri, studies)
+    # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
+    artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
+    exp_ids = init_tracking(tracking_uri, artifact_root, studies)
     reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
     provenance = {"profile": cfg["name"], "config_hash": config_hash(cfg), "code_version": code_version(),
                   "device": cfg["device"], "driver_host": socket.gethostname()}

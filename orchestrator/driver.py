@@ -87,7 +87,7 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
-    from store.reconcile import reconcile_runs   # MLflow is imported only when there is work to do
+    from store.reconcile import reconcile_runs  # MLflow is imported only when there is work to do
     from store.tracking import init_tracking
     tracking_uri = tracking_uri or layout.mlflow_uri
     studies = sorted({j.study for j in jobs})

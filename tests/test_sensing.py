@@ -7,8 +7,7 @@ import torch
 from jobs.sensing.dataset import Norm, split_episodes
 from jobs.sensing.features import hold, schedule_features
 from jobs.sensing.rungs import RUNGS, encode, token_dim
-from jobs.sensing.schedules import (episode_refresh_mask, extra_steps, interval_bounds, refresh_mask,
-                                    refresh_times)
+from jobs.sensing.schedules import episode_refresh_mask, extra_steps, interval_bounds, refresh_mask, refresh_times
 
 
 def test_figure2_period4_staleness_and_ttr():

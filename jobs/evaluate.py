@@ -138,14 +138,17 @@ def tier_scores(preds: np.ndarray, ep: Episodes, t0: np.ndarray, tiers: tuple[st
 
 
 def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: np.ndarray, stride: int,
-             horizon: int = 50, context: int = 32, batch: int = 1024) -> list[dict]:
-    """Both protocols, every tier, horizons 1..H on the given (test) episodes."""
+             horizon: int = 50, context: int = 32, batch: int = 1024,
+             protocols: tuple[str, ...] = PROTOCOLS) -> list[dict]:
+    """Every protocol (default both), every tier, horizons 1..H on the given (test) episodes."""
+    for protocol in protocols:
+        check_protocol(protocol)
     ep_idx, t0 = start_points(ds.lengths, episodes, stride, horizon, context)
     if ep_idx.size == 0:
         raise ValueError("no rollout start point fits: episodes shorter than context + horizon")
     ep = Episodes.build(ds.states, ds.actions, ds.refresh, ds.periods, norm)
     rows: list[dict] = []
-    for protocol in PROTOCOLS:
+    for protocol in protocols:
         preds = np.concatenate([
             rollout(predict, rung, _take(ep, ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context)
             for i in range(0, len(ep_idx), batch)])

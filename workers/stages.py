@@ -115,7 +115,10 @@ def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
                     ds, test, stride=e["stride"], horizon=e["horizon"], context=model.cfg.context)
     head = {f"{r['metric']}.{r['protocol']}.{r['tier']}.k{r['horizon']}": r["value"] for r in rows
             if r["horizon"] in (5, 15, 50) and r["metric"] in ("zoh_skill", "transition_mse")}
-    return StageOutput(rows, head)
+    from jobs.evaluate import start_points
+    n_start = len(start_points(ds.lengths, test, e["stride"], e["horizon"], model.cfg.context)[0])
+    head["start_points"] = n_start    # test episodes shorter than context + horizon contribute none
+    return StageOutput(rows + [{"metric": "start_points", "value": float(n_start)}], head)
 
 
 def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:

@@ -15,6 +15,13 @@ act1:                 # reduced budgets (stated in the README/report): SAC 15K s
   collect: {episodes: 200, max_steps: 400, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 64, n_layer: 2, n_head: 4}
   train: {epochs: 15}
+finetune:              # reduced: 1 epoch of 8 optimizer steps per arm
+  schedules: [periodic, jitter50]
+  arms: [aligned, teacher_forced]
+  epochs: 1
+  lr: 1.0e-4
+  rollout_batch: 16
+  steps_per_epoch: 8
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]
@@ -26,5 +33,6 @@ resources:
   probe: {num_cpus: 1, num_gpus: 0}
   train_policy: {num_cpus: 1, num_gpus: 0}
   collect: {num_cpus: 1, num_gpus: 0}
+  finetune: {num_cpus: 1, num_gpus: 0}
   evaluate: {num_cpus: 1, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}

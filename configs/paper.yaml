@@ -14,6 +14,13 @@ act1:
   collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 128, n_layer: 4, n_head: 4}
   train: {epochs: 15}
+finetune:
+  schedules: [periodic, jitter50]
+  arms: [aligned, teacher_forced]
+  epochs: 5
+  lr: 1.0e-4
+  rollout_batch: 32
+  steps_per_epoch: 0      # 0 = one teacher-forced epoch of windows, for both arms
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]
@@ -25,5 +32,6 @@ resources:             # per-task Ray resources; each task sets torch threads to
   probe: {num_cpus: 1, num_gpus: 0.1}
   train_policy: {num_cpus: 1, num_gpus: 0}
   collect: {num_cpus: 1, num_gpus: 0}
+  finetune: {num_cpus: 1, num_gpus: 0.25}
   evaluate: {num_cpus: 1, num_gpus: 0.1}
 ray: {num_cpus: 0, max_retries: 3}   # num_cpus 0 = all cores of a local cluster; max_retries = system failures

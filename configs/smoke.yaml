@@ -14,6 +14,13 @@ act1:
   collect: {episodes: 10, max_steps: 120, deterministic: false, seed: 0, terminate_when_unhealthy: false}
   model: {d_model: 32, n_layer: 1, n_head: 2}
   train: {epochs: 1}
+finetune:
+  schedules: [periodic, jitter50]
+  arms: [aligned, teacher_forced]
+  epochs: 1
+  lr: 1.0e-4
+  rollout_batch: 8
+  steps_per_epoch: 2
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]
@@ -25,5 +32,6 @@ resources:
   probe: {num_cpus: 1, num_gpus: 0}
   train_policy: {num_cpus: 1, num_gpus: 0}
   collect: {num_cpus: 1, num_gpus: 0}
+  finetune: {num_cpus: 1, num_gpus: 0}
   evaluate: {num_cpus: 1, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}

@@ -16,6 +16,7 @@ import yaml
 from configs import CONFIG_DIR, PROFILES
 from jobs.envs.latched import WORLDS
 from jobs.envs.mujoco import ENVS
+from jobs.finetune import ARMS
 from jobs.probe import PROBE_SCHEDULES
 from jobs.sensing.rungs import RUNGS
 from jobs.sensing.schedules import SCHEDULES
@@ -100,6 +101,12 @@ def validate(cfg: dict) -> None:
     _choice(cfg, "act3.worlds", WORLDS, many=True)
     _choice(cfg, "act1.envs", ENVS, many=True)
     _choice(cfg, "act1.schedules", SCHEDULES, many=True)
+    _choice(cfg, "finetune.schedules", SCHEDULES, many=True)
+    _choice(cfg, "finetune.arms", ARMS, many=True)
+    _positive(cfg, "finetune.epochs")
+    _positive(cfg, "finetune.rollout_batch")
+    _positive(cfg, "finetune.lr", float)
+    _positive(cfg, "finetune.steps_per_epoch", allow_zero=True)
     for flag in ("deterministic", "terminate_when_unhealthy"):
         if not isinstance(cfg["act1"]["collect"][flag], bool):
             raise ConfigError(f"act1.collect.{flag} must be true or false")

@@ -101,7 +101,26 @@ def plan_act1(cfg: dict) -> list[Job]:
     return jobs
 
 
-STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act3": plan_act3}
+def plan_finetune(cfg: dict) -> list[Job]:
+    """Per Act 1 (rung, env, schedule in finetune.schedules, seed) x arm: finetune -> evaluate,
+    each finetune on its own base `train` job (the Act 1 job itself: same key, trained once)."""
+    base = plan_act1({**cfg, "act1": {**cfg["act1"], "schedules": cfg["finetune"]["schedules"]}})
+    ft_spec = {"finetune": section(cfg, "finetune"), "train": act1_train_spec(cfg)["train"],
+               "precision": cfg["precision"]}
+    ft_spec["finetune"].pop("schedules")
+    ft_spec["finetune"].pop("arms")
+    jobs: list[Job] = list(base)
+    for tr in (j for j in base if j.stage == "train"):
+        for arm in cfg["finetune"]["arms"]:
+            cell = {**tr.cell, "arm": arm}
+            ft = make_job(cfg, "finetune", "finetune", cell, ft_spec, {"model": tr.key, "data": tr.deps["data"]})
+            ev = make_job(cfg, "finetune", "evaluate", cell, {"eval": section(cfg, "eval"), "precision": cfg["precision"]},
+                          {"model": ft.key, "data": tr.deps["data"]})
+            jobs += [ft, ev]
+    return jobs
+
+
+STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act3": plan_act3, "finetune": plan_finetune}
 STUDY_CHOICES: tuple[str, ...] = (*STUDIES, "all")
 
 

@@ -6,6 +6,7 @@ import pandas as pd
 
 from analysis.act1 import dose_response_figure, horizon_table, prediction_table, skill_horizon_figure
 from analysis.act3 import act3_probe_table
+from analysis.finetune import finetune_table
 from analysis.render import write_table
 from analysis.report import table_section, write_report
 from orchestrator.grid import Job
@@ -22,6 +23,12 @@ ACT1_CAPTION = ("Act 1 prediction: slow-tier ZOH skill at k=50 (rung means over 
                 "protocol.")
 ACT1_HORIZON_CAPTION = ("Act 1 delta(ttr) in slow-tier ZOH skill by rollout horizon, pooling the (env, seed) pairs "
                         "of each protocol and schedule.")
+
+
+FINETUNE_CAPTION = ("Fine-tuning appendix (slow tier, k=50): gate = aligned - teacher_forced paired by (rung, "
+                    "schedule, seed); dttr = F - F-blind within the aligned arm (jitter50, periodic) and before "
+                    "fine-tuning (base Act 1 checkpoints, periodic + jitter50); positive = helped (the error metric's "
+                    "differences are taken the other way round); gate_flag marks a gate interval containing 0.")
 
 
 def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
@@ -60,6 +67,13 @@ def write_reports(layout: Layout, jobs: list[Job]) -> dict:
         sections.append(table_section("Act 3 — refresh-gated positive control (paired-world probe)", table, missing,
                                       ACT3_CAPTION))
         out["act3_probe"] = (table, missing)
+    if "finetune" in studies:
+        ft = planned_results(layout, jobs, "finetune", "evaluate")
+        base = planned_results(layout, jobs, "act1", "evaluate")
+        table, missing = finetune_table(ft, base, planned_cells(jobs, "finetune", "evaluate"))
+        write_table(table, tables_dir, "finetune", FINETUNE_CAPTION)
+        sections.append(table_section("Fine-tuning appendix — gate and Δ(ttr)", table, missing, FINETUNE_CAPTION))
+        out["finetune"] = (table, missing)
     paths = write_report(layout.report_dir, sections)
     out["paths"] = paths
     return out

@@ -72,6 +72,7 @@ def load_training_data(job: Job, layout: Layout) -> Dataset:
     """Act 3: the toy dataset as generated. Act 1: the raw collection seen through the cell's schedule."""
     if job.study == "act3":
         return Dataset.load(layout.artifacts_dir("toy_data", job.deps["data"], create=False))
+    # act1 and finetune: the dependency "data" is the collect job
     from jobs.envs.mujoco import async_view
     raw = Dataset.load(layout.artifacts_dir("collect", job.deps["data"], create=False))
     return async_view(raw, job.cell["schedule"], job.cell["seed"])
@@ -105,7 +106,8 @@ def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.sensing.dataset import split_episodes
     from jobs.train import load_checkpoint
 
-    model, meta = load_checkpoint(layout.artifacts_dir("train", job.deps["model"], create=False))
+    model_stage = "finetune" if job.study == "finetune" else "train"
+    model, meta = load_checkpoint(layout.artifacts_dir(model_stage, job.deps["model"], create=False))
     if meta["rung"] != job.cell["rung"]:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     ds = load_training_data(job, layout)
@@ -156,7 +158,23 @@ def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     return StageOutput(rows, metrics)
 
 
+def stage_finetune(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.finetune import FinetuneConfig, finetune
+
+    f, t = job.spec["finetune"], job.spec["train"]
+    cfg = FinetuneConfig(arm=job.cell["arm"], epochs=f["epochs"], lr=f["lr"], weight_decay=t["weight_decay"],
+                         grad_clip=t["grad_clip"], batch_size=t["batch_size"], rollout_batch=f["rollout_batch"],
+                         steps_per_epoch=f["steps_per_epoch"] or None, precision=job.spec["precision"], device=ctx.device)
+    out = finetune(layout.artifacts_dir("train", job.deps["model"], create=False), load_training_data(job, layout), cfg,
+                   job.cell["seed"], layout.artifacts_dir(job.stage, job.key), log=ctx.log_metric,
+                   should_stop=ctx.should_stop)
+    metrics = {"best_epoch": out.best_epoch, "best_val_skill": out.best_val_skill, "base_val_skill": out.base_val_skill,
+               "epochs_run": out.epochs_run, "optimizer_steps": out.steps}
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], {**metrics, "ft_wall_s": out.wall_s})
+
+
 STAGES: dict[str, Callable[[Job, Layout, StageContext], StageOutput]] = {
+    "finetune": stage_finetune,
     "train_policy": stage_train_policy,
     "collect": stage_collect,
     "evaluate": stage_evaluate,

@@ -1,0 +1,68 @@
+"""Fine-tuning table with hand-worked values: gate, Δ(ttr), sign flip for the error metric, flags."""
+
+import itertools
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from analysis.finetune import finetune_table
+
+ENVS = ["Ant-v4", "HalfCheetah-v4"]
+
+
+def frame(value, arms=("aligned", "teacher_forced")):
+    rows = []
+    for metric, prot, env, sch, rung, seed, arm in itertools.product(
+            ["zoh_skill", "transition_mse"], ["cutoff", "sensor_faithful"], ENVS, ["periodic", "jitter50"],
+            ["A-ZOH", "F-blind", "F"], [0, 1, 2], arms):
+        rows.append({"stage": "evaluate", "metric": metric, "protocol": prot, "env": env, "schedule": sch,
+                     "rung": rung, "seed": seed, "arm": arm, "tier": "slow", "horizon": 50,
+                     "value": value(metric, sch, rung, seed, arm)})
+    return pd.DataFrame(rows)
+
+
+def value(metric, sch, rung, seed, arm):
+    v = 0.5 + 0.1 * seed
+    if arm == "aligned":
+        v += 0.05 * (seed + 1)            # gate differences 0.05, 0.10, 0.15 per (env, rung, schedule)
+    if rung == "F" and sch == "jitter50" and arm == "aligned":
+        v += 0.02
+    return v
+
+
+def test_gate_and_dttr_hand_worked_and_sign_flip():
+    ft = frame(value)
+    base = frame(lambda m, s, r, x, a: 0.5 + (0.01 if r == "F" else 0.0), arms=(None,))
+    table, missing = finetune_table(ft, base)
+    assert missing.empty
+    row = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "Ant-v4")].iloc[0]
+    # gate pairs: 3 rungs x 2 schedules x 3 seeds; F/jitter50 adds 0.02 to 3 of them
+    d = np.array([0.05 * (s + 1) + (0.02 if (r == "F" and sch == "jitter50") else 0.0)
+                  for r in ["A-ZOH", "F-blind", "F"] for sch in ["periodic", "jitter50"] for s in [0, 1, 2]])
+    assert row["gate"] == pytest.approx(d.mean()) and row["gate_n"] == 18
+    assert row["gate_half_width"] == pytest.approx(stats.t.ppf(0.975, 17) * d.std(ddof=1) / np.sqrt(18))
+    assert row["gate_flag"] == ""
+    assert row["dttr_jitter50"] == pytest.approx(0.02) and row["dttr_jitter50_n"] == 3
+    assert row["dttr_periodic"] == pytest.approx(0.0)
+    assert row["dttr_before"] == pytest.approx(0.01) and row["dttr_before_n"] == 6
+    err = table[(table.metric == "transition_mse") & (table.protocol == "cutoff") & (table.env == "Ant-v4")].iloc[0]
+    assert err["gate"] == pytest.approx(-d.mean())                   # higher error = worse: sign flipped
+    assert err["dttr_jitter50"] == pytest.approx(-0.02)
+    pooled = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "pooled")].iloc[0]
+    assert pooled["gate_n"] == 36 and pooled["dttr_jitter50_n"] == 6 and pooled["dttr_before_n"] == 12
+
+
+def test_zero_gate_flagged_and_missing_listed():
+    ft = frame(lambda m, s, r, x, a: 0.5 + 0.1 * x + (0.01 * (-1) ** x if a == "aligned" else 0.0))
+    ft = ft[~((ft.env == "Ant-v4") & (ft.rung == "F") & (ft.seed == 2) & (ft.arm == "aligned")
+              & (ft.schedule == "jitter50"))]
+    exp = pd.DataFrame([{"env": e, "schedule": s, "rung": r, "seed": x, "arm": a} for e, s, r, x, a in
+                        itertools.product(ENVS, ["periodic", "jitter50"], ["A-ZOH", "F-blind", "F"], [0, 1, 2],
+                                          ["aligned", "teacher_forced"])])
+    table, missing = finetune_table(ft, ft.iloc[:0], exp)
+    assert (table[table.env != "pooled"]["gate_flag"] == "gate CI contains 0").all()
+    assert len(missing) == 4                                          # 2 metrics x 2 protocols
+    row = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "Ant-v4")].iloc[0]
+    assert row["gate_n"] == 17 and row["dttr_jitter50_n"] == 2 and row["dttr_before_n"] == 0

@@ -65,7 +65,8 @@ def start_ray(cfg: dict, address: str | None) -> bool:
         ray.init(address=address, logging_level="WARNING", log_to_driver=True)
         return True
     n = cfg["ray"]["num_cpus"] or os.cpu_count() or 1
-    ray.init(num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=True)
+    # address="local": always a fresh local cluster, never one some other process started here
+    ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=True)
     return True
 
 

@@ -139,7 +139,9 @@ def cluster(monkeypatch):
         c.wait_for_nodes()
         yield c
     finally:
+        t0 = time.time()
         c.shutdown()
+        print("CLUSTER STOP", time.time() - t0, flush=True)
 
 
 @pytest.fixture
@@ -168,7 +170,9 @@ def mlflow_server(tmp_path):
             time.sleep(0.5)
         yield {"uri": uri, "port": port, "proc": proc}
     finally:
+        t0 = time.time()
         stop_session(proc)
+        print("MLFLOW STOP", time.time() - t0, flush=True)
         log.close()
 
 

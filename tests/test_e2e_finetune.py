@@ -1,0 +1,40 @@
+"""The fine-tuning appendix through every layer (tiny budgets, one env, one seed)."""
+
+import os
+import subprocess
+import sys
+
+import pandas as pd
+
+from orchestrator.config import load_profile
+from orchestrator.grid import plan
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+SMALL = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "seeds=[0, 1]"]
+
+
+def test_paper_finetune_plan_each_on_its_own_base():
+    jobs = plan(load_profile("paper"), "finetune")
+    ft = [j for j in jobs if j.stage == "finetune"]
+    trains = {j.key: j for j in jobs if j.stage == "train"}
+    assert len(ft) == 108
+    assert {j.cell["schedule"] for j in ft} == {"periodic", "jitter50"}
+    for j in ft:
+        base = trains[j.deps["model"]]
+        assert {k: v for k, v in j.cell.items() if k != "arm"} == base.cell
+    bases = [j.deps["model"] for j in ft]
+    assert len(set(bases)) == 54 and all(bases.count(b) == 2 for b in set(bases))   # both arms share a base
+
+
+def test_smoke_finetune_to_table(tmp_path):
+    root = tmp_path / "ft"
+    for args in (["run"], ["report"]):
+        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study",
+                            "finetune", "--root", str(root), *SMALL], capture_output=True, text=True, timeout=900,
+                           env=ENV)
+        assert p.returncode == 0, p.stdout + p.stderr
+    t = pd.read_csv(root / "report" / "tables" / "finetune.csv")
+    assert len(t) == 2 * 2 * 2                                  # metric x protocol x (env, pooled)
+    assert (t[t.env == "HalfCheetah-v4"]["gate_n"] == 12).all()  # 3 rungs x 2 schedules x 2 seeds
+    assert (t["dttr_jitter50_n"] == 2).all() and (t["dttr_before_n"] == 4).all()
+    assert "Fine-tuning appendix" in (root / "report" / "report.md").read_text()

@@ -14,10 +14,12 @@ from store._mlflow import KEY_TAG, all_runs, retry
 
 
 def reconcile_runs(tracking_uri: str, experiment_ids: list[str], committed: set[str],
-                   live: set[str] = frozenset()) -> dict[str, int]:
-    """Resolve RUNNING runs; `live` keys (jobs running right now elsewhere) are left alone."""
+                   live: set[str] = frozenset(), key: str | None = None) -> dict[str, int]:
+    """Resolve RUNNING runs (of one `key` only, if given); `live` keys (jobs running right now
+    elsewhere) are left alone."""
     client = MlflowClient(tracking_uri=tracking_uri)
-    stale = all_runs(client, experiment_ids, "attributes.status = 'RUNNING'")
+    where = "attributes.status = 'RUNNING'" + (f" and tags.`{KEY_TAG}` = '{key}'" if key else "")
+    stale = all_runs(client, experiment_ids, where)
     counts = {"finished": 0, "killed": 0}
     if not stale:
         return counts

@@ -291,3 +291,19 @@ def test_server_uri(tmp_path: Path, migrated_db: Path) -> None:
     finally:
         server.terminate()
         server.wait(30)
+
+
+def test_reconcile_closes_a_committed_key_left_running(tmp_path):
+    """A worker killed between its commit and run.finish leaves RUNNING; reconcile makes it FINISHED."""
+    from store.reconcile import reconcile_runs
+    from store.tracking import JobRun, init_tracking
+
+    uri = f"sqlite:///{tmp_path}/m.db"
+    eid = init_tracking(uri, tmp_path / "art", ["act3"])["act3"]
+    JobRun.start(uri, eid, "k1", "a", {"stage": "train"}, {})      # committed, never finished
+    JobRun.start(uri, eid, "k2", "b", {"stage": "train"}, {})      # not committed
+    assert reconcile_runs(uri, [eid], committed={"k1"}, key="k1") == {"finished": 1, "killed": 0}
+    assert reconcile_runs(uri, [eid], committed={"k1"}) == {"finished": 0, "killed": 1}
+    from mlflow import MlflowClient
+    st = {r.data.tags["asyncwm.key"]: r.info.status for r in MlflowClient(uri).search_runs([eid])}
+    assert st == {"k1": "FINISHED", "k2": "KILLED"}

@@ -139,9 +139,7 @@ def cluster(monkeypatch):
         c.wait_for_nodes()
         yield c
     finally:
-        t0 = time.time()
         c.shutdown()
-        print("CLUSTER STOP", time.time() - t0, flush=True)
 
 
 @pytest.fixture
@@ -153,7 +151,9 @@ def mlflow_server(tmp_path):
                              "--backend-store-uri", f"sqlite:///{tmp_path}/srv.db",
                              "--artifacts-destination", str(tmp_path / "art")],
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                            env={**os.environ, "MLFLOW_TRACKING_URI": ""})
+                            # no job-execution runner (10 huey consumers: slow to start and stop here)
+                            env={**{k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"},
+                                 "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
     uri = f"http://127.0.0.1:{port}"
     try:
         deadline = time.time() + 120
@@ -170,9 +170,7 @@ def mlflow_server(tmp_path):
             time.sleep(0.5)
         yield {"uri": uri, "port": port, "proc": proc}
     finally:
-        t0 = time.time()
         stop_session(proc)
-        print("MLFLOW STOP", time.time() - t0, flush=True)
         log.close()
 
 
@@ -260,6 +258,7 @@ def test_cluster_plus_mlflow_server_full_smoke_act3(tmp_path, cluster, mlflow_se
     assert mlflow_server["port"] in watch.ports()                   # the MLflow server
     assert any(name.startswith("ray::") for name in seen), sorted(watch.seen)   # task workers were sampled
     assert len({pid for _, _, name, pid in watch.seen if name == "raylet"}) == 2   # both nodes
+    print("listening sockets seen:", *sorted(watch.seen), sep="\n  ")
     assert watch.non_loopback() == [], watch.non_loopback()
 
 
@@ -278,6 +277,7 @@ def test_local_cluster_started_by_driver_binds_loopback(tmp_path, procs):
     assert "3 ran" in out, out
     seen = watch.names()
     assert {"gcs_server", "raylet"} <= seen, sorted(watch.seen)
+    print("listening sockets seen:", *sorted(watch.seen), sep="\n  ")
     assert watch.non_loopback() == [], watch.non_loopback()
     plan = json.loads(subprocess.run(cli_args("plan", "--profile", "smoke", "--study", "act3", "--root", str(root),
                                               *one_cell, "--json"), env=env, capture_output=True, text=True,

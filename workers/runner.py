@@ -53,6 +53,9 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
     job = Job.from_json(job_json)
     layout = Layout(Path(root))
     if is_committed(layout, job.study, job.stage, job.key):
+        # a retry of an attempt killed between its commit and its MLflow finish: close that run
+        from store.reconcile import reconcile_runs
+        reconcile_runs(tracking_uri, [experiment_id], committed={job.key}, key=job.key)
         return {"key": job.key, "status": "done", "skipped": True, "wall_s": 0.0}
     threads = max(1, int(round(job.resources.get("num_cpus", 1) or 1)))
     torch.set_num_threads(threads)

@@ -37,6 +37,8 @@ What is reused across candidates and CEM iterations (computed once per decision)
   tokens then keep their positions and each step runs one new token per candidate against the
   cached keys/values (H token passes per iteration). Exact for the model it runs, but the first
   predictions see C-H real tokens (20 for H=12, 7 for H=25) instead of C-1.
+- `context_mode="recompute"` (exact, a baseline): the sliding window recomputed in full every
+  step (real tokens included), batched over candidates and members; same numbers as "sliding".
 - `precision="bf16"`: matmul inputs and weights in bfloat16 (fp32 accumulation in oneDNN/AMX or
   cuBLAS), residual stream, LayerNorm, softmax and the output head in fp32 (the head as in
   `WorldModel`). The SAC actor always runs in fp32.
@@ -65,7 +67,7 @@ from jobs.envs.rewards import trajectory_return
 from jobs.models.gpt import WorldModel
 from jobs.sensing.rungs import check_rung, encode
 
-CONTEXT_MODES: tuple[str, ...] = ("sliding", "growing")
+CONTEXT_MODES: tuple[str, ...] = ("sliding", "growing", "recompute")
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
 
 
@@ -234,7 +236,8 @@ class EnsembleDynamics:
             raise ValueError(f"ensemble members must share one rung, got {sorted(rungs)}")
         self.rung = check_rung(rungs.pop())
         self.device = torch.device(device)
-        self.gpt = StackedGPT([m.to(self.device) for m, _ in models], precision)
+        self.models = [m.to(self.device).eval() for m, _ in models]
+        self.gpt = StackedGPT(self.models, precision)
         self.C = self.gpt.cfg.context
         if context_mode == "growing" and self.H > self.C:
             raise ValueError(f"growing context needs horizon ({self.H}) <= context ({self.C})")
@@ -277,6 +280,13 @@ class EnsembleDynamics:
         self.base_action = self.actor(now)
         self.now_held_n = self._norm(self._t(ctx.now_held))                     # (M, D) buffer at t
         # prefixes: P_k real tokens at positions 0..P_k-1, sliding (per k) or growing (one)
+        if self.mode == "recompute":
+            self.P = [max(0, min(L, self.C - 1 - k)) for k in range(self.H)]
+            self.real_n = real  # (M, L, in) or None: re-fed whole every step
+            self.prefix_kv = None
+            self.stale_ahead, self.ttr_ahead = self._t(ctx.stale_ahead), self._t(ctx.ttr_ahead)
+            self.refresh_ahead = self._t(ctx.refresh).bool()
+            return
         if self.mode == "sliding":
             self.P = [max(0, min(L, self.C - 1 - k)) for k in range(self.H)]
         else:
@@ -315,7 +325,15 @@ class EnsembleDynamics:
         for k in range(H):
             ex = lambda x: x.expand(M, N, self.D)  # noqa: E731
             tok = encode(self.rung, buf, ex(self.stale_ahead[k]), ex(self.ttr_ahead[k]), a)  # (M, N, in)
-            if self.mode == "sliding":
+            if self.mode == "recompute":
+                tokens.append(tok)
+                S = min(k + 1, self.C - self.P[k])
+                window = torch.stack(tokens[-S:], dim=2)                        # (M, N, S, in)
+                if self.P[k]:
+                    past = self.real_n[:, None, self.real_n.shape[1] - self.P[k]:].expand(M, N, -1, -1)
+                    window = torch.cat([past, window], dim=2)                   # (M, N, P_k + S, in)
+                pred_n, _ = self.gpt.forward(window, 0, last_only=True)
+            elif self.mode == "sliding":
                 tokens.append(tok)
                 S = min(k + 1, self.C - self.P[k])
                 pred_n, _ = self.gpt.forward(torch.stack(tokens[-S:], dim=2), self.P[k], self._prefix(k), None,
@@ -337,6 +355,43 @@ class EnsembleDynamics:
     def __call__(self, residuals: torch.Tensor) -> torch.Tensor:
         """Pessimistic score: min over members of each candidate's imagined return. (H, N, A) -> (N,)."""
         return self.rollout(residuals)[2].min(dim=0).values
+
+    @torch.no_grad()
+    def naive_rollout(self, residuals: torch.Tensor, candidates: list[int] | None = None) -> torch.Tensor:
+        """Reference implementation: every (member, candidate) separately, `WorldModel.forward` on the
+        whole window at every step (no caching, no batching). Returns (M, n) imagined returns.
+
+        Same semantics as `rollout` (after `begin`), written the plain way; the tests check that
+        the two agree and `benchmarks/planner.py` times it. fp32 only.
+        """
+        ctx = self.ctx
+        cand = list(range(residuals.shape[1])) if candidates is None else list(candidates)
+        real = self._real_tokens(ctx) if ctx.held.shape[0] else None                # (M, L, in)
+        out = torch.zeros(self.M, len(cand))
+        for m, model in enumerate(self.models):
+            mean, std = self.mean[m], self.std[m]
+            for j, n in enumerate(cand):
+                r = residuals[:, n].to(self.device, torch.float32)                  # (H, A)
+                s = self.state_estimate
+                a = self.actor.clip(self.base_action + r[0])
+                buf = (self._t(ctx.now_held) - mean) / std
+                past = [] if real is None else list(real[m])
+                if self.mode == "growing":
+                    past = past[len(past) - self.P[0]:] if self.P[0] else []
+                imagined, states, acts = [], [s], []
+                for k in range(self.H):
+                    tok = encode(self.rung, buf, self.stale_ahead[k], self.ttr_ahead[k], a)
+                    imagined.append(tok)
+                    window = torch.stack(past + imagined)[-self.C:]                    # (<=C, in)
+                    pred_n = model(window[None])[0, -1]
+                    pred = pred_n * std + mean
+                    states.append(pred)
+                    acts.append(a)
+                    if k + 1 < self.H:
+                        buf = torch.where(self.refresh_ahead[k + 1], pred_n, buf)
+                        a = self.actor.clip(self.actor(pred) + r[k + 1])
+                out[m, j] = trajectory_return(self.env, torch.stack(states), torch.stack(acts), self.velocity)
+        return out
 
 
 def obs_from_state(env: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:

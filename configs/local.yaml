@@ -8,13 +8,13 @@ rungs: [A-ZOH, F-blind, F]
 model: {d_model: 128, n_layer: 4, n_head: 4, context: 32}
 train: {lr: 3.0e-4, weight_decay: 0.01, grad_clip: 1.0, batch_size: 128, epochs: 15}
 eval: {horizon: 50, stride: 25}   # rollout start points every `stride` steps of the test episodes
-act1:                 # reduced budgets (stated in the README/report): SAC 15K steps, 200 x 400-step episodes, d_model 64 / 2 layers
+act1:                 # reduced budgets (stated in the README/report): SAC 10K steps, 150 x 400-step episodes, d_model 64 / 2 layers, 10 epochs
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter10, jitter50]
-  policy: {steps: 15000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2, seed: 0}
-  collect: {episodes: 200, max_steps: 400, deterministic: false, seed: 0, terminate_when_unhealthy: true}
+  policy: {steps: 10000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2, seed: 0}
+  collect: {episodes: 150, max_steps: 400, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 64, n_layer: 2, n_head: 4}
-  train: {epochs: 15}
+  train: {epochs: 10}
 finetune:              # reduced: 1 epoch of 8 optimizer steps per arm
   schedules: [periodic, jitter50]
   arms: [aligned, teacher_forced]

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import save_file
 
 from jobs import control as control_mod
 from jobs.control import ControlConfig, control, control_episode, reference_control, reset_seed, schedule_entropy
 from jobs.envs.mujoco import make_env, periods
 from jobs.models.gpt import WorldModel, WorldModelConfig
 from jobs.planning.cem import CEMConfig
-from jobs.policy import ActorNet, Policy
+from jobs.policy import ActorNet, Policy, load_policy
 from jobs.sensing.features import hold, schedule_features
 from jobs.sensing.rungs import token_dim
 from jobs.sensing.schedules import episode_refresh_mask
@@ -41,6 +43,19 @@ def tiny_policy() -> Policy:
     torch.manual_seed(0)
     return Policy(ActorNet(D, A, [16]).requires_grad_(False), -np.ones(A, np.float32), np.ones(A, np.float32),
                   {"env": ENV})
+
+
+def test_runs_with_an_actor_in_jobs_policy_export_format(tmp_path):
+    """A hand-built actor written in `export_policy`'s file format and read back by `load_policy`."""
+    net = tiny_policy().net
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp_path / "policy.safetensors"))
+    meta = {"env": ENV, "obs_dim": D, "act_dim": A, "net_arch": [16], "activation": "ReLU",
+            "action_low": [-1.0] * A, "action_high": [1.0] * A}
+    (tmp_path / "policy.json").write_text(json.dumps(meta))
+    policy = load_policy(tmp_path)
+    cfg = replace(TINY, max_steps=5)
+    assert control_episode(ENV, "F", tiny_models(), policy, "periodic", 0, 0, cfg) == \
+        control_episode(ENV, "F", tiny_models(), tiny_policy(), "periodic", 0, 0, cfg)
 
 
 @pytest.mark.parametrize("rung", ["F", "A-ZOH"])

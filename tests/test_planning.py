@@ -17,6 +17,7 @@ from jobs.planning.dynamics import AsyncContext, EnsembleDynamics, SimulatorDyna
 from jobs.policy import ActorNet, Policy
 from jobs.sensing.rungs import token_dim
 
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """Tiny tensors: one thread avoids oversubscription on a loaded machine (and fixes reductions)."""
@@ -161,12 +162,15 @@ def test_stacked_forward_matches_each_model_with_and_without_prefix_cache():
     prefix = [(k[:, :, 0], v[:, :, 0]) for k, v in kv]
     out, _ = gpt.forward(x[:, :, 5:], 5, prefix, None, last_only=True)
     assert torch.allclose(out[:, :, 0], ref[:, :, -1], atol=1e-5)
-    cache = None
+    cache = gpt.new_cache(4, 3)
     for j in range(5, 8):  # growing window, one token at a time against the cache
-        out, new = gpt.forward(x[:, :, j:j + 1], j, prefix, cache)
-        cache = new if cache is None else [(torch.cat([c[0], n[0]], 3), torch.cat([c[1], n[1]], 3))
-                                           for c, n in zip(cache, new, strict=True)]
+        out, _ = gpt.forward(x[:, :, j:j + 1], j, prefix, cache)
         assert torch.allclose(out[:, :, 0], ref[:, :, j], atol=1e-5)
+    cache = gpt.new_cache(4, 3)  # two tokens then one: causal within the new tokens, cache after
+    out, _ = gpt.forward(x[:, :, 5:7], 5, prefix, cache)
+    assert torch.allclose(out, ref[:, :, 5:7], atol=1e-5)
+    out, _ = gpt.forward(x[:, :, 7:8], 7, prefix, cache)
+    assert torch.allclose(out[:, :, 0], ref[:, :, 7], atol=1e-5) and cache.n == 3
 
 
 @pytest.mark.parametrize("rung", ["F", "A-ZOH", "F-blind"])
@@ -245,7 +249,6 @@ def test_simulator_dynamics_reproduce_the_real_env():
     sim.begin()
     r = 0.3 * (2 * torch.rand(6, 3, A, generator=torch.Generator().manual_seed(0)) - 1)
     states, actions, returns = sim.rollout(r)
-    total = 0.0
     for k in range(6):  # the real env, driven by the same feedback law on candidate 1
         obs = env.unwrapped._get_obs()
         assert np.allclose(states[k, 1].numpy(), obs, atol=1e-5)
@@ -256,4 +259,3 @@ def test_simulator_dynamics_reproduce_the_real_env():
     assert torch.allclose(returns, trajectory_return(ENV, states, actions))
     sim.close()
     env.close()
-    del total

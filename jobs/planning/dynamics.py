@@ -114,14 +114,31 @@ class AsyncContext:
                             refresh[t:t + horizon], stale[t:t + horizon], ttr[t:t + horizon])
 
 
+class KVCache:
+    """Preallocated per-candidate keys/values of the imagined tokens, per layer (M, nh, N, cap, hs)."""
+
+    def __init__(self, n_layer: int, M: int, nh: int, N: int, cap: int, hs: int, dtype: torch.dtype,
+                 device: torch.device) -> None:
+        self.k = [torch.empty(M, nh, N, cap, hs, dtype=dtype, device=device) for _ in range(n_layer)]
+        self.v = [torch.empty_like(t) for t in self.k]
+        self.n = 0  # tokens stored
+
+    def write(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Store the new tokens' k, v (M, nh, N, S, hs) after the cached ones; return all of them."""
+        S = k.shape[-2]
+        self.k[layer][..., self.n:self.n + S, :] = k
+        self.v[layer][..., self.n:self.n + S, :] = v
+        return self.k[layer][..., :self.n + S, :], self.v[layer][..., :self.n + S, :]
+
+
 class StackedGPT:
     """The forward pass of M same-shape `WorldModel`s with stacked weights (leading member axis).
 
     `forward(x, pos0, prefix, cache)`: new tokens x (M, N, S, in) at positions pos0..pos0+S-1
     attend causally to themselves, to the shared per-member `prefix` keys/values (per layer,
-    (M, nh, P, hs) each, positions 0..P-1) and to the per-candidate `cache` (per layer,
-    (M, nh, N, S_prev, hs)), then return next-state predictions (M, N, S or 1, D) and the new
-    tokens' keys/values per layer (M, nh, N, S, hs).
+    (M, nh, P, hs) each, positions 0..P-1) and to the imagined tokens already in `cache` (a
+    `KVCache`, which then also stores the new ones); returns next-state predictions
+    (M, N, S or 1, D) and the new tokens' keys/values per layer (M, nh, N, S, hs).
     """
 
     def __init__(self, models: list[WorldModel], precision: str = "fp32") -> None:
@@ -145,6 +162,9 @@ class StackedGPT:
         self.pos = p["pos.weight"]  # (M, C, d_model)
         self._masks: dict = {}
 
+    def new_cache(self, N: int, cap: int) -> KVCache:
+        return KVCache(self.cfg.n_layer, self.M, self.nh, N, cap, self.hs, self.cdt, self.pos.device)
+
     def _linear(self, x: torch.Tensor, name: str) -> torch.Tensor:
         """(M, ..., i) -> (M, ..., o), one batched matmul over members."""
         w = self.w[name]
@@ -157,45 +177,39 @@ class StackedGPT:
         return F.layer_norm(x.float(), x.shape[-1:]) * w.view(shape) + b.view(shape)
 
     def _causal(self, Sq: int, Sk: int, device: torch.device) -> torch.Tensor:
+        """(Sq, Sk) bool: the last Sq of Sk tokens each see the keys up to themselves."""
         key = (Sq, Sk, str(device))
         if key not in self._masks:
             self._masks[key] = torch.ones(Sk, Sk, dtype=torch.bool, device=device).tril()[Sk - Sq:]
         return self._masks[key]
 
-    def _attend(self, q, k, v, prefix, cache) -> torch.Tensor:
-        """q (M, nh, N, Sq, hs) of the last Sq of the Sk new tokens k, v (M, nh, N, Sk, hs) -> (M, N, Sq, C).
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, prefix) -> torch.Tensor:
+        """q (M, nh, N, Sq, hs) of the last Sq of the Sk tokens k, v (M, nh, N, Sk, hs) -> (M, N, Sq, C).
 
-        Scores against the shared prefix, the per-candidate cache and the new tokens (causal) are
-        concatenated for one softmax; the shared prefix folds N into the matmul rows.
+        One softmax over the shared prefix's keys and the candidate's own (causal), computed in two
+        parts (shared max and normalizer) so that nothing is concatenated; the shared prefix folds
+        N into the matmul rows.
         """
         M, nh, N, Sq, hs = q.shape
         Sk = k.shape[-2]
-        scores, values = [], []
-        if prefix is not None and prefix[0].shape[-2] > 0:
-            kp, vp = prefix  # (M, nh, P, hs)
-            scores.append((q.reshape(M, nh, N * Sq, hs) @ kp.transpose(-2, -1)).view(M, nh, N, Sq, -1))
-            values.append(vp)
-        if cache is not None and cache[0].shape[-2] > 0:
-            kc, vc = cache  # (M, nh, N, S_prev, hs)
-            scores.append(q @ kc.transpose(-2, -1))  # (M, nh, N, Sq, S_prev)
-            values.append(vc)
-        causal = self._causal(Sq, Sk, q.device)  # (Sq, Sk)
-        scores.append((q @ k.transpose(-2, -1)).masked_fill(~causal, float("-inf")))  # (M, nh, N, Sq, Sk)
-        values.append(v)
-        att = torch.softmax(torch.cat(scores, dim=-1).float() * (1.0 / math.sqrt(hs)), dim=-1).to(q.dtype)
-        y, start = None, 0
-        for sc, val in zip(scores, values, strict=True):
-            a = att[..., start:start + sc.shape[-1]]
-            start += sc.shape[-1]
-            if val.ndim == 4:  # shared prefix values (M, nh, P, hs)
-                term = (a.reshape(M, nh, N * Sq, -1) @ val).view(M, nh, N, Sq, hs)
-            else:
-                term = a @ val
-            y = term if y is None else y + term
+        scale = 1.0 / math.sqrt(hs)
+        own = (q @ k.transpose(-2, -1)).float() * scale  # (M, nh, N, Sq, Sk)
+        if Sq > 1:
+            own = own.masked_fill(~self._causal(Sq, Sk, q.device), float("-inf"))
+        if prefix is None or prefix[0].shape[-2] == 0:
+            return (torch.softmax(own, dim=-1).to(v.dtype) @ v).permute(0, 2, 3, 1, 4).reshape(M, N, Sq, nh * hs)
+        kp, vp = prefix  # (M, nh, P, hs)
+        pre = (q.reshape(M, nh, N * Sq, hs) @ kp.transpose(-2, -1)).float() * scale  # (M, nh, N*Sq, P)
+        mx = torch.maximum(own.amax(dim=-1), pre.amax(dim=-1).view(M, nh, N, Sq))  # (M, nh, N, Sq)
+        e_own = torch.exp(own - mx[..., None])
+        e_pre = torch.exp(pre - mx.view(M, nh, N * Sq, 1))
+        z = e_own.sum(dim=-1) + e_pre.sum(dim=-1).view(M, nh, N, Sq)  # softmax normalizer
+        y = (e_own.to(v.dtype) @ v).float() + (e_pre.to(vp.dtype) @ vp).float().view(M, nh, N, Sq, hs)
+        y = y / z[..., None]
         return y.permute(0, 2, 3, 1, 4).reshape(M, N, Sq, nh * hs)  # (M, N, Sq, C)
 
     @torch.no_grad()
-    def forward(self, x: torch.Tensor, pos0: int, prefix: list | None = None, cache: list | None = None,
+    def forward(self, x: torch.Tensor, pos0: int, prefix: list | None = None, cache: KVCache | None = None,
                 last_only: bool = False) -> tuple[torch.Tensor, list]:
         M, N, S, _ = x.shape
         if pos0 + S > self.cfg.context:
@@ -209,12 +223,16 @@ class StackedGPT:
             qkv = self._linear(a, f"{name}.attn.qkv").view(M, N, S, 3, self.nh, self.hs)
             q, k, v = qkv.permute(3, 0, 4, 1, 2, 5).contiguous().unbind(0)  # 3 x (M, nh, N, S, hs), one copy
             new_kv.append((k, v))
+            if cache is not None:  # attend to the cached imagined tokens too
+                k, v = cache.write(i, k, v)
             if last_only and i == L - 1:  # only the last token's output is needed from here on
                 q, h = q[..., -1:, :], h[:, :, -1:]
-            y = self._attend(q, k, v, None if prefix is None else prefix[i], None if cache is None else cache[i])
+            y = self._attend(q, k, v, None if prefix is None else prefix[i])
             h = h + self._linear(y, f"{name}.attn.proj").float()
             m = F.gelu(self._linear(self._layer_norm(h, f"{name}.ln_2"), f"{name}.mlp.fc"))
             h = h + self._linear(m, f"{name}.mlp.proj").float()
+        if cache is not None:
+            cache.n += S
         h = self._layer_norm(h, "ln_f")
         out = torch.baddbmm(self.b["head"].unsqueeze(1), h.reshape(M, -1, h.shape[-1]), self.w["head"])
         return out.view(M, N, h.shape[2], -1), new_kv
@@ -321,7 +339,8 @@ class EnsembleDynamics:
         M = self.M
         a = self.actor.clip(self.base_action + r[0]).expand(M, N, -1)           # (M, N, A)
         buf = self.now_held_n[:, None, :].expand(M, N, self.D)                  # (M, N, D)
-        states, actions, tokens, cache = [self.state_estimate.expand(M, N, self.D)], [], [], None
+        states, actions, tokens = [self.state_estimate.expand(M, N, self.D)], [], []
+        cache = self.gpt.new_cache(N, H) if self.mode == "growing" else None
         for k in range(H):
             ex = lambda x: x.expand(M, N, self.D)  # noqa: E731
             tok = encode(self.rung, buf, ex(self.stale_ahead[k]), ex(self.ttr_ahead[k]), a)  # (M, N, in)
@@ -339,9 +358,7 @@ class EnsembleDynamics:
                 pred_n, _ = self.gpt.forward(torch.stack(tokens[-S:], dim=2), self.P[k], self._prefix(k), None,
                                              last_only=True)
             else:
-                pred_n, kv = self.gpt.forward(tok.unsqueeze(2), self.P[k] + k, self._prefix(k), cache)
-                cache = kv if cache is None else [(torch.cat([c[0], n[0]], 3), torch.cat([c[1], n[1]], 3))
-                                                  for c, n in zip(cache, kv, strict=True)]
+                pred_n, _ = self.gpt.forward(tok.unsqueeze(2), self.P[k] + k, self._prefix(k), cache)
             pred_n = pred_n[:, :, -1]                                           # (M, N, D) s_{t+k+1}
             pred = pred_n * self.std[:, None] + self.mean[:, None]
             states.append(pred)

@@ -1,0 +1,197 @@
+"""Time of one CEM decision with the learned ensemble, against a naive per-candidate loop.
+
+Paper settings by default: 256 candidates, 50 elites, 5 iterations, horizon 12, 3 ensemble
+members, the paper model (d_model 128, 4 layers, 4 heads, context 32), Ant dims (obs 27, act 8),
+rung F, SAC actor [256, 256]. Weights are random (timing does not depend on them); the decision
+is taken at a steady-state step (t = 100: a full 32-token real context).
+
+Measured in one run, per context mode (`jobs.planning.dynamics`):
+- `begin` (per-decision caches) + `cem_plan` = one decision; the share of it spent in model
+  calls (`StackedGPT.forward`, timed by wrapping it, CUDA-synchronized);
+- the naive loop (`EnsembleDynamics.naive_rollout`: each member and candidate separately, the
+  whole window through `WorldModel.forward` every imagined step) on `--naive-candidates`
+  candidates for one iteration, EXTRAPOLATED linearly to candidates x iterations;
+- analytic FLOPs of the model calls of one decision (matmuls incl. attention; the actor and
+  elementwise ops excluded) for the naive full windows, "sliding" (exact, prefix reuse) and
+  "growing" (KV cache, approximate context), and the achieved rate.
+
+Usage: python benchmarks/planner.py [--modes sliding,growing] [--precision fp32,bf16]
+       [--threads 2] [--horizon 12] [--candidates 256] [--device cpu] [--repeats 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jobs.models.gpt import WorldModel, WorldModelConfig  # noqa: E402
+from jobs.planning.cem import CEMConfig, cem_plan  # noqa: E402
+from jobs.planning.dynamics import CONTEXT_MODES, AsyncContext, EnsembleDynamics, StackedGPT  # noqa: E402
+from jobs.policy import ActorNet, Policy  # noqa: E402
+from jobs.sensing.rungs import token_dim  # noqa: E402
+
+
+def token_flops(cfg: WorldModelConfig, keys: int, full_layers: int | None = None) -> float:
+    """Matmul FLOPs of one token through the model attending to `keys` keys (2 per multiply-add).
+
+    `full_layers` < n_layer: the token only contributes keys/values in the remaining layers (the
+    last layer's non-final tokens under `last_only`)."""
+    C, L = cfg.d_model, cfg.n_layer
+    full = L if full_layers is None else full_layers
+    qkv = 2 * C * 3 * C
+    rest = 2 * C * C + 2 * 2 * C * cfg.mlp_ratio * C + 2 * 2 * keys * C  # proj, MLP, QK^T and AV
+    return 2 * cfg.in_dim * C + L * qkv + full * rest + (2 * C * cfg.out_dim if full == L else 0)
+
+
+def decision_flops(cfg: WorldModelConfig, mode: str, H: int, N: int, M: int, iters: int) -> float:
+    """Model-call FLOPs of one decision in steady state (full real context)."""
+    C = cfg.context
+    per_iter = 0.0
+    for k in range(H):
+        if mode == "naive":  # full window, every token to the output
+            T = C
+            per_iter += sum(token_flops(cfg, j + 1) for j in range(T))
+        elif mode in ("sliding", "recompute"):
+            P = max(0, C - 1 - k) if mode == "sliding" else 0
+            T = min(k + 1, C) if mode == "sliding" else C
+            per_iter += sum(token_flops(cfg, P + j + 1, cfg.n_layer - 1) for j in range(T - 1))
+            per_iter += token_flops(cfg, P + T)
+        else:  # growing: one new token against P + k cached keys
+            P = C - H
+            per_iter += token_flops(cfg, P + k + 1)
+    return per_iter * N * M * iters
+
+
+def build(args) -> tuple[list, Policy, AsyncContext]:
+    D, A = args.obs, args.act
+    cfg = WorldModelConfig(in_dim=token_dim(args.rung, D, A), out_dim=D, d_model=128, n_layer=4, n_head=4, context=32)
+    models = [(WorldModel(cfg, torch.Generator().manual_seed(i)).eval(),
+               {"rung": args.rung, "norm": {"mean": [0.0] * D, "std": [1.0] * D}}) for i in range(args.members)]
+    torch.manual_seed(0)
+    policy = Policy(ActorNet(D, A, [256, 256]).requires_grad_(False), -np.ones(A, np.float32), np.ones(A, np.float32), {})
+    rng = np.random.default_rng(0)
+    t, H, T = 100, args.horizon, 100 + args.horizon + 1
+    ctx = AsyncContext.from_episode(t, rng.normal(size=(T, D)).astype(np.float32), rng.uniform(-1, 1, (T, A)),
+                                    rng.random((T, D)) < 0.3, rng.random((T, D)).astype(np.float32),
+                                    rng.random((T, D)).astype(np.float32), cfg.context, H)
+    return models, policy, ctx
+
+
+class ModelTimer:
+    """Wraps StackedGPT.forward to accumulate its wall time (synchronizing CUDA)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.total, self.calls, self.device = 0.0, 0, device
+        self._orig = StackedGPT.forward
+
+    def sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def __enter__(self):
+        timer = self
+
+        def timed(gpt, *a, **k):
+            timer.sync()
+            t0 = time.perf_counter()
+            out = timer._orig(gpt, *a, **k)
+            timer.sync()
+            timer.total += time.perf_counter() - t0
+            timer.calls += 1
+            return out
+
+        StackedGPT.forward = timed
+        return self
+
+    def __exit__(self, *exc) -> None:
+        StackedGPT.forward = self._orig
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 1)[1])
+    p.add_argument("--modes", default="sliding,growing", help=f"comma list of {CONTEXT_MODES}")
+    p.add_argument("--precision", default="fp32,bf16", help="comma list of fp32, bf16")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--horizon", type=int, default=12)
+    p.add_argument("--candidates", type=int, default=256)
+    p.add_argument("--elites", type=int, default=50)
+    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--members", type=int, default=3)
+    p.add_argument("--obs", type=int, default=27, help="state channels (Ant: 27)")
+    p.add_argument("--act", type=int, default=8, help="action dims (Ant: 8)")
+    p.add_argument("--rung", default="F")
+    p.add_argument("--repeats", type=int, default=2, help="timed decisions per setting (after one warm-up)")
+    p.add_argument("--naive-candidates", type=int, default=8, help="candidates the naive loop runs (then extrapolated)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", type=Path, help="also write the results here")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    models, policy, ctx = build(args)
+    cfg_m = models[0][0].cfg
+    cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon)
+    N, M, I, H = args.candidates, args.members, args.iterations, args.horizon
+    print(f"device {device} threads {args.threads} | N={N} elites={args.elites} iters={I} H={H} members={M} "
+          f"| model d128 L4 ctx32 in={cfg_m.in_dim} out={cfg_m.out_dim} | torch {torch.__version__}")
+    results: dict = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "runs": []}
+    flops = {m: decision_flops(cfg_m, m, H, N, M, I) for m in ("naive", "recompute", "sliding", "growing")}
+    print("model-call GFLOP per decision: " + ", ".join(f"{k} {v / 1e9:.0f}" for k, v in flops.items()))
+
+    # naive per-candidate loop: one iteration on a subset of candidates, extrapolated
+    dyn = EnsembleDynamics("Ant-v4" if args.obs == 27 else "HalfCheetah-v4", models, policy, H, "sliding", "fp32", device=device)
+    dyn.begin(ctx)
+    r = torch.zeros(H, N, args.act, device=device)
+    n_naive = min(args.naive_candidates, N)
+    dyn.naive_rollout(r, list(range(1)))  # warm-up
+    t0 = time.perf_counter()
+    dyn.naive_rollout(r, list(range(n_naive)))
+    per_cand = (time.perf_counter() - t0) / n_naive
+    naive_decision = per_cand * N * I
+    print(f"naive loop: {per_cand * 1e3:.1f} ms per candidate-iteration ({M} members x {H} steps, "
+          f"{n_naive} candidates timed) -> EXTRAPOLATED {naive_decision:.1f} s per decision")
+    results["naive"] = {"s_per_candidate_iteration": per_cand, "extrapolated_decision_s": naive_decision}
+
+    for mode in args.modes.split(","):
+        for precision in args.precision.split(","):
+            dyn = EnsembleDynamics("Ant-v4" if args.obs == 27 else "HalfCheetah-v4", models, policy, H, mode,
+                                   precision, device=device)
+            times, shares = [], []
+            for rep in range(args.repeats + 1):
+                gen = torch.Generator(device=device).manual_seed(rep)
+                with ModelTimer(device) as timer:
+                    timer.sync()
+                    t0 = time.perf_counter()
+                    dyn.begin(ctx)
+                    cem_plan(dyn, torch.zeros(H, args.act, device=device), cem, gen)
+                    timer.sync()
+                    dt = time.perf_counter() - t0
+                if rep:  # rep 0 is the warm-up
+                    times.append(dt)
+                    shares.append(timer.total / dt)
+            med = statistics.median(times)
+            f = flops[mode]
+            row = {"mode": mode, "precision": precision, "decision_s": med, "all_s": times,
+                   "model_share": statistics.median(shares), "model_calls": timer.calls,
+                   "gflop": f / 1e9, "gflops_per_s": f / 1e9 / (med * statistics.median(shares)),
+                   "speedup_vs_naive_extrapolated": naive_decision / med}
+            results["runs"].append(row)
+            print(f"{mode:>9} {precision}: {med:.3f} s per decision (runs {', '.join(f'{x:.3f}' for x in times)}), "
+                  f"model calls {row['model_share'] * 100:.0f}% ({timer.calls} calls), {row['gflop']:.0f} GFLOP "
+                  f"-> {row['gflops_per_s']:.0f} GFLOP/s in model calls; naive (extrapolated) / this = "
+                  f"{row['speedup_vs_naive_extrapolated']:.0f}x")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_status(args, cfg, jobs, layout)
     if args.cmd == "report":
         from orchestrator.reports import write_reports
-        out = write_reports(layout, jobs)
+        out = write_reports(layout, jobs, cfg)
         for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
             print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
         print(f"report: {out['paths']['md']}")

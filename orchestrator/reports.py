@@ -8,7 +8,7 @@ from analysis.act1 import dose_response_figure, horizon_table, prediction_table,
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
 from analysis.render import write_table
-from analysis.report import table_section, write_report
+from analysis.report import Section, table_section, write_report
 from orchestrator.grid import Job
 from store.layout import Layout
 from store.results import read_results
@@ -42,10 +42,32 @@ def planned_results(layout: Layout, jobs: list[Job], study: str, stage: str) -> 
     return df[df["key"].isin(keys)] if not df.empty else df
 
 
-def write_reports(layout: Layout, jobs: list[Job]) -> dict:
+def budget_section(cfg: dict) -> Section:
+    """Every profile value that differs from the paper profile, side by side (what was shrunk)."""
+    from orchestrator.config import load_profile
+    paper = load_profile("paper")
+
+    def leaves(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from leaves(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+    ref = dict(leaves(paper))
+    diff = [(k, v, ref.get(k)) for k, v in leaves(cfg) if k != "name" and ref.get(k) != v]
+    if not diff:
+        body = "This report uses the paper profile's budgets (SPEC values)."
+    else:
+        body = (f"Profile `{cfg['name']}` differs from the paper profile in these fields "
+                "(budgets shrunk to fit this machine, or execution settings):\n\n| field | this profile | paper |\n|---|---|---|\n"
+                + "\n".join(f"| `{k}` | {v} | {p} |" for k, v, p in diff))
+    return Section("Budgets", body)
+
+
+def write_reports(layout: Layout, jobs: list[Job], cfg: dict | None = None) -> dict:
     """Writes every table whose study is planned; returns {table name: (table, missing)}."""
     tables_dir = layout.report_dir / "tables"
-    sections, out = [], {}
+    sections, out = ([budget_section(cfg)] if cfg else []), {}
     studies = {j.study for j in jobs}
     if "act1" in studies:
         df = planned_results(layout, jobs, "act1", "evaluate")

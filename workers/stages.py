@@ -82,11 +82,14 @@ def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutp
     from jobs.policy import train_policy
 
     p = job.spec["policy"]
-    out = train_policy(job.cell["env"], p["steps"], p["seed"], layout.artifacts_dir(job.stage, job.key),
+    workdir = layout.artifacts_dir(job.stage, job.key)
+    resume_point = workdir / "ckpt" / "progress.json"
+    resumed_from = json.loads(resume_point.read_text())["timesteps"] if resume_point.exists() else 0
+    out = train_policy(job.cell["env"], p["steps"], p["seed"], workdir,
                        p["checkpoint_every"], p["eval_every"], p["eval_episodes"], log=ctx.log_metric)
     metrics = {"final_eval_return": out.final_eval_return, "timesteps": out.timesteps}
     rows = [{"metric": k, "value": float(v)} for k, v in metrics.items()]
-    return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s})
+    return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s, "resumed_from_step": resumed_from})
 
 
 def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:

@@ -321,6 +321,7 @@ class EnsembleDynamics:
             self.prefix_kv = [(k.transpose(1, 2), v.transpose(1, 2)) for k, v in kv]  # (M, rows, nh, Pmax, hs)
         self.stale_ahead, self.ttr_ahead = self._t(ctx.stale_ahead), self._t(ctx.ttr_ahead)
         self.refresh_ahead = self._t(ctx.refresh).bool()
+        self.prefixes = [self._prefix(k) for k in range(self.H)]  # per step, reused by every iteration
 
     def _prefix(self, k: int) -> list | None:
         P = self.P[k]
@@ -355,10 +356,10 @@ class EnsembleDynamics:
             elif self.mode == "sliding":
                 tokens.append(tok)
                 S = min(k + 1, self.C - self.P[k])
-                pred_n, _ = self.gpt.forward(torch.stack(tokens[-S:], dim=2), self.P[k], self._prefix(k), None,
+                pred_n, _ = self.gpt.forward(torch.stack(tokens[-S:], dim=2), self.P[k], self.prefixes[k], None,
                                              last_only=True)
             else:
-                pred_n, _ = self.gpt.forward(tok.unsqueeze(2), self.P[k] + k, self._prefix(k), cache)
+                pred_n, _ = self.gpt.forward(tok.unsqueeze(2), self.P[k] + k, self.prefixes[k], cache)
             pred_n = pred_n[:, :, -1]                                           # (M, N, D) s_{t+k+1}
             pred = pred_n * self.std[:, None] + self.mean[:, None]
             states.append(pred)

@@ -47,22 +47,23 @@ class Progress:
         print(f"[{n:>4}/{self.n_total}] {job.name} {status}", file=self.out, flush=True)
         self.tick(self.running, force=False)
 
-    def eta(self) -> float | None:
-        """Remaining jobs x mean wall of their stage (stages not seen yet: mean of all), over the slots."""
-        done_walls = [w for ws in self.walls.values() for w in ws]
-        if not done_walls:
+    def eta(self) -> tuple[float, list[str]] | None:
+        """(remaining jobs of timed stages x their mean wall / slots, stages not timed yet)."""
+        if not any(self.walls.values()):
             return None
-        mean_all = sum(done_walls) / len(done_walls)
-        work = sum(n * (sum(self.walls[s]) / len(self.walls[s]) if self.walls[s] else mean_all)
-                   for s, n in self.remaining.items() if n > 0)
-        return work / max(1.0, self.slots)
+        work = sum(n * sum(self.walls[s]) / len(self.walls[s]) for s, n in self.remaining.items() if n > 0 and self.walls[s])
+        unseen = sorted(s for s, n in self.remaining.items() if n > 0 and not self.walls[s])
+        return work / max(1.0, self.slots), unseen
 
     def line(self) -> str:
         parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
                  for (st, sg), n in sorted(self.total.items())]
         eta = self.eta()
         el = fmt_s(time.perf_counter() - self.t0)
-        return f"progress: {' | '.join(parts)} | in flight {self.running} (slots {self.slots:g}) | elapsed {el}" + (f" | ETA {fmt_s(eta)}" if eta is not None else "")
+        tail = ""
+        if eta is not None:
+            tail = f" | ETA {fmt_s(eta[0])}" + (f" + untimed stages ({', '.join(eta[1])})" if eta[1] else "")
+        return f"progress: {' | '.join(parts)} | in flight {self.running} (slots {self.slots:g}) | elapsed {el}{tail}"
 
     def tick(self, running: int, force: bool = False) -> None:
         self.running = running

@@ -15,6 +15,18 @@ act1:                 # reduced budgets (stated in the README/report): SAC 10K s
   collect: {episodes: 150, max_steps: 400, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 64, n_layer: 2, n_head: 4}
   train: {epochs: 10}
+act2:                  # reduced (stated in the report): 1 episode of 60 steps, 64 candidates x 3 iterations, horizon 6
+  envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
+  schedules: [periodic, jitter50]
+  eval_seeds: {Ant-v4: 6, HalfCheetah-v4: 3, Walker2d-v4: 3}
+  reference_seeds: 3
+  episodes: 1
+  max_steps: 60
+  cem: {candidates: 64, elites: 12, iterations: 3, beta: 0.3}
+  horizon: {Ant-v4: 6, HalfCheetah-v4: 6, Walker2d-v4: 6}
+  context_mode: sliding
+  velocity: mean
+  terminate_when_unhealthy: true
 finetune:              # reduced: 1 epoch of 8 optimizer steps per arm
   schedules: [periodic, jitter50]
   arms: [aligned, teacher_forced]
@@ -35,4 +47,6 @@ resources:
   collect: {num_cpus: 1, num_gpus: 0}
   finetune: {num_cpus: 1, num_gpus: 0}
   evaluate: {num_cpus: 1, num_gpus: 0}
+  control: {num_cpus: 1, num_gpus: 0}
+  reference_control: {num_cpus: 1, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}

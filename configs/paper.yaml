@@ -14,6 +14,18 @@ act1:
   collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 128, n_layer: 4, n_head: 4}
   train: {epochs: 15}
+act2:                  # closed-loop CEM control on Act 1's policies and checkpoints (SPEC §6)
+  envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
+  schedules: [periodic, jitter50]
+  eval_seeds: {Ant-v4: 6, HalfCheetah-v4: 3, Walker2d-v4: 3}   # evaluation seeds 0..n-1 per env
+  reference_seeds: 3     # evaluation seeds of the simulator (reference) planner per env
+  episodes: 5            # episodes per evaluation seed
+  max_steps: 500
+  cem: {candidates: 256, elites: 50, iterations: 5, beta: 0.3}
+  horizon: {Ant-v4: 12, HalfCheetah-v4: 25, Walker2d-v4: 12}
+  context_mode: sliding  # sliding (exact 32-token window) | growing (KV cache, shorter real context) | recompute
+  velocity: mean         # forward velocity from the mean of the before/after velocity readings
+  terminate_when_unhealthy: true
 finetune:
   schedules: [periodic, jitter50]
   arms: [aligned, teacher_forced]
@@ -34,4 +46,6 @@ resources:             # per-task Ray resources; each task sets torch threads to
   collect: {num_cpus: 1, num_gpus: 0}
   finetune: {num_cpus: 1, num_gpus: 0.25}
   evaluate: {num_cpus: 1, num_gpus: 0.1}
+  control: {num_cpus: 1, num_gpus: 0.25}
+  reference_control: {num_cpus: 2, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}   # num_cpus 0 = all cores of a local cluster; max_retries = system failures

@@ -14,6 +14,18 @@ act1:
   collect: {episodes: 10, max_steps: 120, deterministic: false, seed: 0, terminate_when_unhealthy: false}
   model: {d_model: 32, n_layer: 1, n_head: 2}
   train: {epochs: 1}
+act2:
+  envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
+  schedules: [periodic, jitter50]
+  eval_seeds: {Ant-v4: 2, HalfCheetah-v4: 1, Walker2d-v4: 1}
+  reference_seeds: 1
+  episodes: 2
+  max_steps: 6
+  cem: {candidates: 8, elites: 2, iterations: 1, beta: 0.3}
+  horizon: {Ant-v4: 3, HalfCheetah-v4: 3, Walker2d-v4: 3}
+  context_mode: sliding
+  velocity: mean
+  terminate_when_unhealthy: false
 finetune:
   schedules: [periodic, jitter50]
   arms: [aligned, teacher_forced]
@@ -34,4 +46,6 @@ resources:
   collect: {num_cpus: 1, num_gpus: 0}
   finetune: {num_cpus: 1, num_gpus: 0}
   evaluate: {num_cpus: 1, num_gpus: 0}
+  control: {num_cpus: 1, num_gpus: 0}
+  reference_control: {num_cpus: 1, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}

@@ -47,7 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def root_of(args) -> Path:
+def root_of(args) -> Path | str:
+    """--root as an absolute path, or a filesystem URI (s3://…) kept as given."""
+    from store.remote import is_remote_uri
+    if args.root and is_remote_uri(args.root):
+        return args.root
     return Path(args.root or os.path.join("asyncwm-runs", args.profile)).resolve()
 
 
@@ -63,7 +67,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
     from store.layout import Layout
-    layout = Layout(root_of(args))
+    try:
+        layout = Layout(root_of(args))
+    except ValueError as exc:   # an unreadable filesystem URI
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 2
+    if args.cmd == "run" and layout.remote is not None and not args.tracking_uri:
+        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
+              "the default sqlite file lives under a local root)", file=sys.stderr)
+        return 2
     if args.cmd == "plan":
         return cmd_plan(args, cfg, jobs, layout)
     if args.cmd == "run":
@@ -77,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
             print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
         print(f"report: {out['paths']['md']}")
+        if layout.remote is not None:
+            print(f"uploaded to {layout.display}/report/")
         return 0
     return 2
 
@@ -98,7 +112,7 @@ def cmd_plan(args, cfg, jobs, layout) -> int:
         by_study: dict = {}
         for (st, sg), n in counts.items():
             by_study.setdefault(st, {})[sg] = n
-        json.dump({"profile": cfg["name"], "study": args.study, "root": str(layout.root), "counts": by_study,
+        json.dump({"profile": cfg["name"], "study": args.study, "root": layout.display, "counts": by_study,
                    "states": dict(Counter(states.values())),
                    "jobs": [{**{k: v for k, v in j.to_json().items() if k != "spec"}, "state": states[j.key]}
                             for j in jobs]}, sys.stdout, indent=1)

@@ -111,6 +111,7 @@ def validate(cfg: dict) -> None:
         if not isinstance(cfg["act1"]["collect"][flag], bool):
             raise ConfigError(f"act1.collect.{flag} must be true or false")
     _choice(cfg, "act3.schedules", PROBE_SCHEDULES, many=True)
+    _validate_act2(cfg)
     if not isinstance(cfg["seeds"], list) or not cfg["seeds"] or any(not isinstance(s, int) or s < 0 for s in cfg["seeds"]):
         raise ConfigError(f"seeds must be a non-empty list of non-negative integers, got {cfg['seeds']!r}")
     for p in ("model.d_model", "model.n_layer", "model.n_head", "model.context", "train.batch_size",
@@ -148,6 +149,33 @@ def validate(cfg: dict) -> None:
         _positive(cfg, f"resources.{stage}.num_gpus", float, allow_zero=True)
         if res["num_cpus"] == 0 and res["num_gpus"] == 0:
             raise ConfigError(f"resources.{stage} requests nothing; give num_cpus or num_gpus > 0")
+
+
+def _validate_act2(cfg: dict) -> None:
+    from jobs.envs.rewards import VELOCITY_MODES
+    from jobs.planning.dynamics import CONTEXT_MODES
+
+    _choice(cfg, "act2.envs", ENVS, many=True)
+    _choice(cfg, "act2.schedules", SCHEDULES, many=True)
+    _choice(cfg, "act2.context_mode", CONTEXT_MODES)
+    _choice(cfg, "act2.velocity", VELOCITY_MODES)
+    for p in ("act2.reference_seeds", "act2.episodes", "act2.max_steps", "act2.cem.candidates", "act2.cem.elites",
+              "act2.cem.iterations"):
+        _positive(cfg, p)
+    _positive(cfg, "act2.cem.beta", float)
+    for env in ENVS:
+        _positive(cfg, f"act2.eval_seeds.{env}")
+        _positive(cfg, f"act2.horizon.{env}")
+    a2 = cfg["act2"]
+    if a2["cem"]["elites"] > a2["cem"]["candidates"]:
+        raise ConfigError(f"act2.cem.elites ({a2['cem']['elites']}) must be <= act2.cem.candidates "
+                          f"({a2['cem']['candidates']})")
+    if not isinstance(a2["terminate_when_unhealthy"], bool):
+        raise ConfigError("act2.terminate_when_unhealthy must be true or false")
+    if a2["context_mode"] == "growing":
+        for env in ENVS:
+            if a2["horizon"][env] > cfg["model"]["context"]:
+                raise ConfigError(f"act2.horizon.{env} must be <= model.context with context_mode growing")
 
 
 def _same_tree(ref: dict, cfg: dict, where: str) -> None:

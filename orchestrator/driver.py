@@ -83,7 +83,7 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
         failed_before = {}
     todo = [j for j in jobs if j.key not in done]
     if not todo:
-        print(f"nothing to do: all {len(jobs)} jobs are committed under {layout.root}", file=out)
+        print(f"nothing to do: all {len(jobs)} jobs are committed under {layout.display}", file=out)
         return summary
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
@@ -119,7 +119,7 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
                 elif all(d in done for d in j.deps.values()):
                     ref = remote.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
                                          max_retries=cfg["ray"]["max_retries"], retry_exceptions=False,
-                                         name=j.name).remote(j.to_json(), str(layout.root), tracking_uri,
+                                         name=j.name).remote(j.to_json(), layout.location, tracking_uri,
                                                              exp_ids[j.study], provenance)
                     pending[ref] = j
                     progress.started(j)

@@ -120,7 +120,44 @@ def plan_finetune(cfg: dict) -> list[Job]:
     return jobs
 
 
-STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act3": plan_act3, "finetune": plan_finetune}
+def control_spec(cfg: dict, env: str) -> dict:
+    """What a control or reference job of `env` computes with (the env's horizon resolved)."""
+    a2 = section(cfg, "act2")
+    return {"cem": {**a2["cem"], "horizon": a2["horizon"][env]}, "episodes": a2["episodes"],
+            "max_steps": a2["max_steps"], "velocity": a2["velocity"],
+            "terminate_when_unhealthy": a2["terminate_when_unhealthy"]}
+
+
+def plan_act2(cfg: dict) -> list[Job]:
+    """Per (env, schedule, rung) x evaluation seed: one control job on the cell's three seed
+    checkpoints (Act 1's `train` jobs, trained once) and the env's policy; per env x reference
+    seed: one reference_control job on the simulator. Paper: 72 control + 9 reference."""
+    a2 = cfg["act2"]
+    base = plan_act1({**cfg, "act1": {**cfg["act1"], "envs": a2["envs"], "schedules": a2["schedules"]}})
+    base = [j for j in base if j.stage != "evaluate"]   # control needs the policy and checkpoints only
+    jobs: list[Job] = list(base)
+    policy = {j.cell["env"]: j.key for j in base if j.stage == "train_policy"}
+    trains = {(j.cell["env"], j.cell["schedule"], j.cell["rung"], j.cell["seed"]): j.key
+              for j in base if j.stage == "train"}
+    for env in a2["envs"]:
+        spec = control_spec(cfg, env)
+        for schedule in a2["schedules"]:
+            for rung in cfg["rungs"]:
+                models = {f"model.{seed}": trains[(env, schedule, rung, seed)] for seed in cfg["seeds"]}
+                for eval_seed in range(a2["eval_seeds"][env]):
+                    cell = {"env": env, "schedule": schedule, "rung": rung, "eval_seed": eval_seed}
+                    jobs.append(make_job(cfg, "act2", "control", cell,
+                                         {"control": {**spec, "context_mode": a2["context_mode"]},
+                                          "precision": cfg["precision"]},
+                                         {"policy": policy[env], **models}))
+        for eval_seed in range(a2["reference_seeds"]):
+            jobs.append(make_job(cfg, "act2", "reference_control", {"env": env, "eval_seed": eval_seed},
+                                 {"control": spec}, {"policy": policy[env]}))
+    return jobs
+
+
+STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act2": plan_act2, "act3": plan_act3,
+                                                   "finetune": plan_finetune}
 STUDY_CHOICES: tuple[str, ...] = (*STUDIES, "all")
 
 

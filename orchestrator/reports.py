@@ -5,6 +5,7 @@ from __future__ import annotations
 import pandas as pd
 
 from analysis.act1 import dose_response_figure, horizon_table, prediction_table, skill_horizon_figure
+from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
 from analysis.render import write_table
@@ -25,10 +26,19 @@ ACT1_HORIZON_CAPTION = ("Act 1 delta(ttr) in slow-tier ZOH skill by rollout hori
                         "of each protocol and schedule.")
 
 
+ACT2_CAPTION = ("Act 2 closed-loop CEM control: mean episode return per rung (mean over evaluation seeds of "
+                "each seed's episode mean), delta = F - F-blind paired by evaluation seed with its 95% t half-width, "
+                "and the simulator reference planner's mean return per env; pooled rows pair every (env, evaluation "
+                "seed) of a schedule, so envs with large returns dominate them.")
+
+
 FINETUNE_CAPTION = ("Fine-tuning appendix (slow tier, k=50): gate = aligned - teacher_forced paired by (rung, "
                     "schedule, seed); dttr = F - F-blind within the aligned arm (jitter50, periodic) and before "
                     "fine-tuning (base Act 1 checkpoints, periodic + jitter50); positive = helped (the error metric's "
                     "differences are taken the other way round); gate_flag marks a gate interval containing 0.")
+
+
+TABLE_STAGES = {("act1", "evaluate"), ("act2", "control"), ("act3", "probe"), ("finetune", "evaluate")}
 
 
 def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
@@ -68,7 +78,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: dict | None = None) -> d
     """Writes every table whose study is planned; returns {table name: (table, missing)}."""
     tables_dir = layout.report_dir / "tables"
     sections, out = ([budget_section(cfg)] if cfg else []), {}
-    studies = {j.study for j in jobs}
+    studies = {j.study for j in jobs if (j.study, j.stage) in TABLE_STAGES}  # act2 plans act1 jobs, no act1 table
     if "act1" in studies:
         df = planned_results(layout, jobs, "act1", "evaluate")
         cells = planned_cells(jobs, "act1", "evaluate")
@@ -82,6 +92,14 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: dict | None = None) -> d
         sections.append(table_section("Act 1 — Δ(ttr) by rollout horizon", htable, hmissing, ACT1_HORIZON_CAPTION))
         out["act1_prediction"] = (table, missing)
         out["act1_horizon"] = (htable, hmissing)
+    if "act2" in studies:
+        table, missing = control_table(planned_results(layout, jobs, "act2", "control"),
+                                       planned_results(layout, jobs, "act2", "reference_control"),
+                                       planned_cells(jobs, "act2", "control"),
+                                       planned_cells(jobs, "act2", "reference_control"))
+        write_table(table, tables_dir, "act2_control", ACT2_CAPTION)
+        sections.append(table_section("Act 2 — closed-loop CEM control", table, missing, ACT2_CAPTION))
+        out["act2_control"] = (table, missing)
     if "act3" in studies:
         df = planned_results(layout, jobs, "act3", "probe")
         table, missing = act3_probe_table(df, planned_cells(jobs, "act3", "probe"))
@@ -97,5 +115,6 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: dict | None = None) -> d
         sections.append(table_section("Fine-tuning appendix — gate and Δ(ttr)", table, missing, FINETUNE_CAPTION))
         out["finetune"] = (table, missing)
     paths = write_report(layout.report_dir, sections)
+    layout.push_report()   # remote root: the report also lands under <uri>/report/
     out["paths"] = paths
     return out

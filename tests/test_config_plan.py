@@ -47,6 +47,11 @@ def test_keys_are_content_addresses():
     (["act3.worlds=[dream]"], "allowed: reveal, causal"),
     (["act3.toy.episodes=0"], "act3.toy.episodes"),
     (["train.lr=-0.1"], "train.lr must be a positive number"),
+    (["act2.context_mode=cached"], "allowed: sliding, growing, recompute"),
+    (["act2.eval_seeds.Ant-v4=0"], "act2.eval_seeds.Ant-v4 must be a positive integer"),
+    (["act2.cem.elites=300"], "must be <= act2.cem.candidates"),
+    (["act2.schedules=[jitter30]"], "allowed: periodic, jitter10, jitter50"),
+    (["act2.envs=[Hopper-v4]"], "act2.envs: unknown value 'Hopper-v4'"),
 ])
 def test_bad_overrides_name_field_and_allowed_values(sets, needle):
     with pytest.raises(ConfigError, match=needle.replace("[", r"\[").replace(".", r"\.")):

@@ -13,7 +13,6 @@ import socket
 import time
 import traceback
 from datetime import UTC, datetime
-from pathlib import Path
 
 from orchestrator.grid import Job
 from store import ledger
@@ -51,7 +50,7 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
     from workers.stages import STAGES, StageContext, resolve_device
 
     job = Job.from_json(job_json)
-    layout = Layout(Path(root))
+    layout = Layout(root)   # a path or a filesystem URI (store.remote)
     if is_committed(layout, job.study, job.stage, job.key):
         # a retry of an attempt killed between its commit and its MLflow finish: close that run
         from store.reconcile import reconcile_runs
@@ -76,6 +75,7 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
             run.log_metrics(out.metrics)
         wall = time.perf_counter() - t0
         rows = [{**job.cell, **r} for r in out.rows]
+        layout.push_artifacts(job.stage, job.key)   # remote root: artifacts land before the result commits
         write_result(layout, job.study, job.stage, job.key, rows,
                      {**_prov(provenance), "started_at": started, "finished_at": datetime.now(UTC), "wall_s": wall,
                       "host": host})

@@ -1,0 +1,54 @@
+"""Act 2 control table (SPEC §6, §9): closed-loop returns per rung and the simulator reference.
+
+Per (env, schedule): rung means of the per-evaluation-seed mean episode return (the mean over
+the seeds of each rung), delta = F − F-blind paired by evaluation seed with its 95% t
+half-width, n = complete pairs, and `reference` = the simulator planner's mean return for the
+env (mean over its evaluation seeds of their episode means; schedule-free, so repeated on both
+schedule rows). Pooled rows (env = pooled, one per schedule) pair every (env, evaluation seed)
+of a schedule; returns of different envs have different scales, so the pooled delta is
+dominated by the envs with large returns (stated in the caption).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+from analysis.tables import POOLED, RUNGS, rung_contrast_table
+
+COLUMNS = ["env", "schedule", *RUNGS, "delta", "half_width", "n", "reference"]
+
+
+def seed_means(df: pd.DataFrame, stage: str, by: list[str]) -> pd.DataFrame:
+    """Mean `return` over the episodes of each (by..., eval_seed), from one stage's rows."""
+    d = df[(df["stage"] == stage) & (df["metric"] == "return")] if not df.empty else df
+    if d.empty:
+        return pd.DataFrame(columns=[*by, "eval_seed", "value"])
+    return d.groupby([*by, "eval_seed"], as_index=False, dropna=False)["value"].mean()
+
+
+def control_table(control: pd.DataFrame, reference: pd.DataFrame, cells: pd.DataFrame | None = None,
+                  reference_cells: pd.DataFrame | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """control: control-stage rows; reference: reference_control rows (long format).
+
+    `cells` / `reference_cells`: the planned cells (env, schedule, rung, eval_seed) and
+    (env, eval_seed); every planned cell without a committed result is listed in `missing`
+    (column `stage` says which), never dropped.
+    """
+    per_seed = seed_means(control, "control", ["env", "schedule", "rung"])
+    exp = cells[["env", "schedule", "rung", "eval_seed"]] if cells is not None and not cells.empty else None
+    table, missing = rung_contrast_table(per_seed, ["env", "schedule"], "eval_seed", RUNGS, ("F", "F-blind"), exp,
+                                         pool_over=["env"])
+    missing.insert(0, "stage", "control")
+    ref = seed_means(reference, "reference_control", ["env"])
+    ref_mean = ref.groupby("env")["value"].mean().to_dict() if not ref.empty else {}
+    table["reference"] = [ref_mean.get(e, math.nan) if e != POOLED else math.nan for e in table["env"]]
+    if reference_cells is not None and not reference_cells.empty:
+        have = set(zip(ref["env"].astype(str), ref["eval_seed"].astype(int), strict=True)) if not ref.empty else set()
+        ref_missing = [{"stage": "reference_control", "env": e, "eval_seed": int(s)}
+                       for e, s in zip(reference_cells["env"], reference_cells["eval_seed"], strict=True)
+                       if (str(e), int(s)) not in have]
+        if ref_missing:
+            missing = pd.concat([missing, pd.DataFrame(ref_missing)], ignore_index=True)
+    return table[COLUMNS], missing

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from store.remote import COMPLETE, RemoteRoot, is_remote_uri
+
 
 @dataclass(frozen=True)
 class Layout:
@@ -18,14 +20,42 @@ class Layout:
     ``<root>/ledger/``                  JSON records of running and failed jobs
 
     Properties only compute paths; :meth:`artifacts_dir` and :meth:`ensure` create folders.
+
+    ``root`` may also be a pyarrow filesystem URI (``s3://bucket/prefix?…``): then
+    :attr:`remote` holds the filesystem, results and ledger records live there, and ``root``
+    is this node's cache folder for artifacts and the report (see :mod:`store.remote`).
     """
 
     root: Path
     tracking_uri_override: str | None = None
+    remote: RemoteRoot | None = None
 
     def __post_init__(self) -> None:
+        if self.remote is None and is_remote_uri(self.root):
+            object.__setattr__(self, "remote", RemoteRoot(str(self.root)))
+        if self.remote is not None:
+            object.__setattr__(self, "root", self.remote.cache)
+            return
+        root = str(self.root)
+        if root.startswith("file://"):
+            from urllib.parse import unquote, urlparse
+            root = unquote(urlparse(root).path)
         # Absolute, so that a sqlite URI and file URIs stay valid whatever the worker's cwd.
-        object.__setattr__(self, "root", Path(self.root).expanduser().resolve())
+        object.__setattr__(self, "root", Path(root).expanduser().resolve())
+
+    @property
+    def location(self) -> str:
+        """What names this store to other processes and nodes: the URI, or the absolute path."""
+        return self.remote.uri if self.remote is not None else str(self.root)
+
+    @property
+    def display(self) -> str:
+        """`location` for people: a URI without its query (which may carry credentials)."""
+        return self.location.split("?", 1)[0]
+
+    def rel(self, path: Path) -> str:
+        """`path` (under ``root``) relative to the root, '/'-separated (a remote store's key)."""
+        return Path(path).relative_to(self.root).as_posix()
 
     @property
     def results_dir(self) -> Path:
@@ -37,11 +67,35 @@ class Layout:
         return self.results_dir / f"study={study}" / f"stage={stage}" / f"{key}.parquet"
 
     def artifacts_dir(self, stage: str, key: str, create: bool = True) -> Path:
-        """``<root>/artifacts/<stage>/<key>/``, created on demand."""
+        """``<root>/artifacts/<stage>/<key>/``, created on demand.
+
+        Remote root: ``create=False`` asks for a dependency's committed artifacts, downloaded
+        into the cache unless a complete copy is there; ``create=True`` is the job's own folder
+        (the cache's copy, holding this node's resume points, or the remote one if none).
+        """
         path = self.root / "artifacts" / stage / key
+        if self.remote is not None:
+            rel = self.rel(path)
+            if not create and not (path / COMPLETE).exists():
+                self.remote.pull_dir(rel, path)
+            elif create and not path.exists():
+                self.remote.pull_dir(rel, path)
         if create:
             path.mkdir(parents=True, exist_ok=True)
         return path
+
+    def push_artifacts(self, stage: str, key: str) -> int:
+        """Remote root: upload the job's own artifact folder (before its result commits)."""
+        path = self.root / "artifacts" / stage / key
+        if self.remote is None or not path.is_dir():
+            return 0
+        return self.remote.push_dir(path, self.rel(path))
+
+    def push_report(self) -> int:
+        """Remote root: upload ``report/`` to ``<uri>/report/``."""
+        if self.remote is None or not self.report_dir.is_dir():
+            return 0
+        return self.remote.push_dir(self.report_dir, "report")
 
     @property
     def mlflow_db(self) -> Path:
@@ -77,6 +131,8 @@ class Layout:
 
     def ensure(self) -> Layout:
         """Create the top-level folders (idempotent); returns ``self``."""
+        if self.remote is not None:
+            self.remote.make_dirs(["results", "ledger/running", "ledger/failed", "artifacts"])
         for path in (self.results_dir, self.mlartifacts, self.report_dir, self.ledger_dir):
             path.mkdir(parents=True, exist_ok=True)
         (self.root / "artifacts").mkdir(parents=True, exist_ok=True)

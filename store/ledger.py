@@ -36,22 +36,41 @@ def _failed_dir(layout: Layout) -> Path:
     return layout.ledger_dir / "failed"
 
 
-def _write(path: Path, record: dict[str, Any]) -> Path:
-    text = json.dumps(record, indent=2, sort_keys=True, default=str)
-    return atomic_write_text(path, text + "\n")
+def _write(layout: Layout, path: Path, record: dict[str, Any]) -> Path:
+    text = json.dumps(record, indent=2, sort_keys=True, default=str) + "\n"
+    if layout.remote is not None:   # one object PUT: atomic
+        layout.remote.write_bytes(layout.rel(path), text.encode())
+        return path
+    return atomic_write_text(path, text)
 
 
-def _read_all(directory: Path) -> list[dict[str, Any]]:
+def _read_text(layout: Layout, path: Path) -> str:
+    """FileNotFoundError when absent."""
+    if layout.remote is not None:
+        return layout.remote.read_bytes(layout.rel(path)).decode("utf-8")
+    return path.read_text(encoding="utf-8")
+
+
+def _unlink(layout: Layout, path: Path) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        if layout.remote is not None:
+            layout.remote.delete(layout.rel(path))
+        else:
+            path.unlink()
+
+
+def _read_all(layout: Layout, directory: Path) -> list[dict[str, Any]]:
     records: list[dict[str, Any]] = []
     try:
-        names = sorted(os.listdir(directory))
+        names = layout.remote.list_files(layout.rel(directory)) if layout.remote is not None else \
+            sorted(os.listdir(directory))
     except FileNotFoundError:
         return records
     for name in names:
         if name.startswith(".") or not name.endswith(".json"):
             continue
         try:
-            record = json.loads((directory / name).read_text(encoding="utf-8"))
+            record = json.loads(_read_text(layout, directory / name))
         except (FileNotFoundError, json.JSONDecodeError):
             continue  # cleared meanwhile (or not ours)
         if isinstance(record, dict):
@@ -79,20 +98,19 @@ def mark_running(layout: Layout, key: str, info: dict[str, Any] | None = None) -
     record = {"pid": os.getpid(), "host": socket.gethostname(), "started_at": _now()}
     record.update(info or {})
     record["key"] = key
-    return _write(_running_dir(layout) / f"{key}.json", record)
+    return _write(layout, _running_dir(layout) / f"{key}.json", record)
 
 
 def clear_running(layout: Layout, key: str) -> None:
     """Remove the running record of ``key`` (no error when there is none)."""
     check_name("key", key)
-    with contextlib.suppress(FileNotFoundError):
-        (_running_dir(layout) / f"{key}.json").unlink()
+    _unlink(layout, _running_dir(layout) / f"{key}.json")
 
 
 def running(layout: Layout) -> list[dict[str, Any]]:
     """Running records, each with ``alive``: True/False when it ran on this host, else None."""
     here = socket.gethostname()
-    records = _read_all(_running_dir(layout))
+    records = _read_all(layout, _running_dir(layout))
     for record in records:
         pid = record.get("pid")
         if record.get("host") == here and isinstance(pid, int):
@@ -112,7 +130,7 @@ def record_failure(layout: Layout, key: str, info: dict[str, Any] | None, reason
     path = _failed_dir(layout) / f"{key}.json"
     previous: dict[str, Any] = {}
     with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
-        previous = json.loads(path.read_text(encoding="utf-8"))
+        previous = json.loads(_read_text(layout, path))
     if len(traceback) > MAX_TRACEBACK_CHARS:
         traceback = "...\n" + traceback[-MAX_TRACEBACK_CHARS:]
     record: dict[str, Any] = {"pid": os.getpid(), "host": socket.gethostname()}
@@ -126,21 +144,21 @@ def record_failure(layout: Layout, key: str, info: dict[str, Any] | None, reason
         first_failed_at=previous.get("first_failed_at", previous.get("failed_at", now)),
         attempts=int(previous.get("attempts", 0)) + 1,
     )
-    out = _write(path, record)
+    out = _write(layout, path, record)
     clear_running(layout, key)
     return out
 
 
 def failures(layout: Layout) -> list[dict[str, Any]]:
     """Failure records (one per key, the latest attempt), oldest first."""
-    return sorted(_read_all(_failed_dir(layout)), key=lambda r: str(r.get("failed_at", "")))
+    return sorted(_read_all(layout, _failed_dir(layout)), key=lambda r: str(r.get("failed_at", "")))
 
 
 def failure(layout: Layout, key: str) -> dict[str, Any] | None:
     """The failure record of one key, or None."""
     check_name("key", key)
     try:
-        return json.loads((_failed_dir(layout) / f"{key}.json").read_text(encoding="utf-8"))
+        return json.loads(_read_text(layout, _failed_dir(layout) / f"{key}.json"))
     except (FileNotFoundError, json.JSONDecodeError):
         return None
 
@@ -148,5 +166,4 @@ def failure(layout: Layout, key: str) -> dict[str, Any] | None:
 def clear_failure(layout: Layout, key: str) -> None:
     """Forget the failure of ``key`` (e.g. when it is retried and commits)."""
     check_name("key", key)
-    with contextlib.suppress(FileNotFoundError):
-        (_failed_dir(layout) / f"{key}.json").unlink()
+    _unlink(layout, _failed_dir(layout) / f"{key}.json")

@@ -23,6 +23,7 @@ from typing import Any
 import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
+import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from store.atomic import atomic_write
@@ -162,13 +163,32 @@ def write_result(
     check_name("key", key)
     table = build_table(study, stage, key, rows, provenance or {})
     path = layout.result_path(study, stage, key)
+    if layout.remote is not None:  # an object PUT is atomic: the file appears whole or not at all
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        layout.remote.write_bytes(layout.rel(path), sink.getvalue().to_pybytes())
+        return path
     with atomic_write(path, "wb") as fh:
         pq.write_table(table, fh, compression="zstd")
     return path
 
 
+def _iter_remote_files(layout: Layout, study: str | None, stage: str | None):
+    for rel in layout.remote.list_files("results", recursive=True):
+        parts = rel.split("/")
+        if (len(parts) != 3 or not parts[0].startswith("study=") or not parts[1].startswith("stage=")
+                or not parts[2].endswith(".parquet") or parts[2].startswith((".", "_"))):
+            continue
+        s, g = parts[0][len("study="):], parts[1][len("stage="):]
+        if (study is None or s == study) and (stage is None or g == stage):
+            yield s, g, parts[2][: -len(".parquet")]
+
+
 def _iter_result_files(layout: Layout, study: str | None = None, stage: str | None = None):
     """Yield ``(study, stage, key)`` of committed files, by listing names only."""
+    if layout.remote is not None:
+        yield from _iter_remote_files(layout, study, stage)
+        return
     root = layout.results_dir
     try:
         study_dirs = list(os.scandir(root))
@@ -211,6 +231,8 @@ def committed_index(layout: Layout) -> dict[str, tuple[str, str]]:
 
 def is_committed(layout: Layout, study: str, stage: str, key: str) -> bool:
     """Whether one job's result file exists."""
+    if layout.remote is not None:
+        return layout.remote.exists(layout.rel(layout.result_path(study, stage, key)))
     return layout.result_path(study, stage, key).is_file()
 
 
@@ -274,12 +296,20 @@ def read_table(
     empty = RESULT_SCHEMA.empty_table()
     if columns is not None:
         empty = empty.select(columns)
-    if not root.is_dir():
+    fs = None
+    if layout.remote is not None:
+        fs, source = layout.remote.fs, layout.remote.path(layout.rel(root))
+        if fs.get_file_info(source).type != pafs.FileType.Directory:
+            return empty
+    elif not root.is_dir():
         return empty
+    else:
+        source = str(root)
     for attempt in range(5):
         try:
             dataset = ds.dataset(
-                str(root),
+                source,
+                filesystem=fs,
                 format="parquet",
                 schema=RESULT_SCHEMA,
                 # Partition fields come from the path; below results/ only the fixed part.

@@ -1,0 +1,127 @@
+"""A store root on a pyarrow filesystem (``s3://bucket/prefix?…``, ``gs://…``, ``hdfs://…``).
+
+With a URI root every node reads and writes the same store without a shared mount:
+
+- results (Parquet) and ledger records (JSON) are written straight to the filesystem. An object
+  store PUT is atomic (an object appears whole or not at all), which gives what the local store
+  gets from temp file + rename; readers use ``pyarrow.dataset`` with the same filesystem.
+- artifacts (datasets, checkpoints) are produced and consumed by the job code as local folders:
+  each node keeps a cache, ``$ASYNCWM_CACHE`` (default ``~/.cache/asyncwm``) / ``<hash of the
+  URI>/``. A job's own folder is uploaded when the job finishes, *before* its result commits,
+  so a committed result implies complete artifacts; a dependency's folder is downloaded into a
+  temp folder and renamed into place, then marked complete (:data:`COMPLETE`), so a cached copy
+  is never half a download. Keys are content addresses, so a complete copy never goes stale.
+- mid-job checkpoints (epoch / SAC / episode resume points) stay in the node's cache: a killed
+  job resumes from them when Ray retries it on the same node, and starts over on another node.
+- the report is written to the cache and uploaded to ``<uri>/report/``.
+
+Credentials and endpoints come from the URI's query (``endpoint_override``, ``scheme``,
+``region``, …) or the filesystem's usual environment (``AWS_ACCESS_KEY_ID`` …), as pyarrow
+documents for ``FileSystem.from_uri``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+COMPLETE = ".asyncwm-complete"   # marker: this cached folder is a full copy of the remote one
+
+
+def is_remote_uri(root: str | os.PathLike) -> bool:
+    """True for a filesystem URI other than a plain path or ``file://``."""
+    s = str(root)
+    return "://" in s and not s.startswith("file://")
+
+
+def _skip(name: str) -> bool:
+    """Temp files and markers never travel."""
+    return name.startswith(".")
+
+
+class RemoteRoot:
+    """The filesystem and base path of a URI root, plus this node's cache folder."""
+
+    def __init__(self, uri: str, cache_base: str | os.PathLike | None = None) -> None:
+        self.uri = uri
+        try:
+            self.fs, self.base = pafs.FileSystem.from_uri(uri)
+        except (ValueError, OSError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+            raise ValueError(f"cannot open store root {uri!r}: {exc}") from exc
+        self.base = self.base.rstrip("/")
+        base = Path(cache_base or os.environ.get("ASYNCWM_CACHE") or Path.home() / ".cache" / "asyncwm")
+        self.cache = (base / hashlib.sha256(uri.encode()).hexdigest()[:16]).expanduser().resolve()
+
+    def path(self, rel: str) -> str:
+        return f"{self.base}/{rel}" if rel else self.base
+
+    # -- files -----------------------------------------------------------------------------
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        with self.fs.open_output_stream(self.path(rel)) as out:
+            out.write(data)
+
+    def read_bytes(self, rel: str) -> bytes:
+        try:
+            with self.fs.open_input_stream(self.path(rel)) as f:
+                return f.read()
+        except OSError as exc:
+            if not self.exists(rel):
+                raise FileNotFoundError(self.path(rel)) from exc
+            raise
+
+    def exists(self, rel: str) -> bool:
+        return self.fs.get_file_info(self.path(rel)).type == pafs.FileType.File
+
+    def delete(self, rel: str) -> None:
+        """Delete a file; FileNotFoundError when there is none."""
+        if not self.exists(rel):
+            raise FileNotFoundError(self.path(rel))
+        self.fs.delete_file(self.path(rel))
+
+    def list_files(self, rel: str, recursive: bool = False) -> list[str]:
+        """Paths (relative to `rel`) of the files under `rel`; [] when it does not exist."""
+        prefix = self.path(rel).rstrip("/") + "/"
+        infos = self.fs.get_file_info(pafs.FileSelector(self.path(rel), allow_not_found=True, recursive=recursive))
+        return sorted(i.path[len(prefix):] for i in infos if i.type == pafs.FileType.File and i.path.startswith(prefix))
+
+    def make_dirs(self, rels: list[str]) -> None:
+        for rel in rels:
+            self.fs.create_dir(self.path(rel), recursive=True)
+
+    # -- folders -----------------------------------------------------------------------------
+    def push_dir(self, local: Path, rel: str) -> int:
+        """Upload every file under `local` (temp files and markers excluded); returns the count."""
+        n = 0
+        for p in sorted(Path(local).rglob("*")):
+            if p.is_file() and not any(_skip(part) for part in p.relative_to(local).parts):
+                self.write_bytes(f"{rel}/{p.relative_to(local).as_posix()}", p.read_bytes())
+                n += 1
+        (Path(local) / COMPLETE).touch()
+        return n
+
+    def pull_dir(self, rel: str, local: Path) -> bool:
+        """Download `rel` into `local` atomically (temp folder + rename); False when `rel` is empty."""
+        files = [f for f in self.list_files(rel, recursive=True) if not any(_skip(x) for x in f.split("/"))]
+        if not files:
+            return False
+        local = Path(local)
+        local.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{local.name}.pull-", dir=local.parent))
+        try:
+            for f in files:
+                dst = tmp / f
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                dst.write_bytes(self.read_bytes(f"{rel}/{f}"))
+            (tmp / COMPLETE).touch()
+            if local.exists():
+                shutil.rmtree(local)
+            os.replace(tmp, local)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return True

@@ -1,0 +1,135 @@
+"""A store root on a pyarrow filesystem URI: S3 served by a local moto server on 127.0.0.1."""
+
+import io
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.fs as pafs
+import pytest
+
+from store import ledger
+from store.layout import Layout
+from store.remote import COMPLETE
+from store.results import committed_keys, is_committed, read_results, write_result
+
+CREDS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """moto's S3 server on 127.0.0.1; yields (endpoint, S3FileSystem)."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 30
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            break
+        except OSError:
+            assert proc.poll() is None and time.time() < deadline, "moto server did not start"
+            time.sleep(0.2)
+    fs = pafs.S3FileSystem(access_key="testing", secret_key="testing", endpoint_override=f"127.0.0.1:{port}",
+                           scheme="http", region="us-east-1", allow_bucket_creation=True)
+    yield f"127.0.0.1:{port}", fs
+    proc.terminate()
+    proc.wait(10)
+
+
+@pytest.fixture
+def bucket(s3, monkeypatch, tmp_path):
+    endpoint, fs = s3
+    name = f"b{time.time_ns() % 10**12}"
+    fs.create_dir(name)
+    for k, v in CREDS.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setenv("ASYNCWM_CACHE", str(tmp_path / "cache-a"))
+    uri = f"s3://{name}/runs?endpoint_override={endpoint}&scheme=http&region=us-east-1"
+    return uri, fs, name
+
+
+def test_store_roundtrip_on_s3(bucket, tmp_path, monkeypatch):
+    uri, fs, name = bucket
+    layout = Layout(uri).ensure()
+    assert layout.remote is not None and layout.display == f"s3://{name}/runs"
+    write_result(layout, "act3", "probe", "k1", [{"metric": "peak_separation", "value": 1.5, "rung": "F", "seed": 0}])
+    write_result(layout, "act3", "train", "k2", [])                       # a zero-row commit still counts
+    assert fs.get_file_info(f"{name}/runs/results/study=act3/stage=probe/k1.parquet").type == pafs.FileType.File
+    assert committed_keys(layout) == {"k1", "k2"} and is_committed(layout, "act3", "probe", "k1")
+    assert not is_committed(layout, "act3", "probe", "k2")
+    df = read_results(layout, study="act3")
+    assert df[["key", "metric", "value", "seed"]].to_dict("records") == \
+        [{"key": "k1", "metric": "peak_separation", "value": 1.5, "seed": 0}]
+    assert len(read_results(layout)) == 1 and read_results(layout, stage="train").empty
+    ledger.record_failure(layout, "k3", {"stage": "probe"}, "ValueError: x", "tb")
+    ledger.record_failure(layout, "k3", {"stage": "probe"}, "ValueError: y", "tb")
+    assert [(f["key"], f["reason"], f["attempts"]) for f in ledger.failures(layout)] == [("k3", "ValueError: y", 2)]
+    ledger.mark_running(layout, "k4", {"stage": "train"})
+    assert [r["key"] for r in ledger.running(layout)] == ["k4"]
+    ledger.clear_running(layout, "k4")
+    ledger.clear_failure(layout, "k3")
+    assert ledger.running(layout) == [] and ledger.failures(layout) == []
+
+    # artifacts: a job's own folder is pushed; another node's cache pulls it whole, marked complete
+    own = layout.artifacts_dir("train", "k2")
+    (own / "best.json").write_text('{"epoch": 3}')
+    (own / "sub").mkdir()
+    (own / "sub" / "w.bin").write_bytes(b"\x00\x01")
+    (own / ".best.json.tmp-1").write_text("partial")                      # temp files never travel
+    assert layout.push_artifacts("train", "k2") == 2
+    monkeypatch.setenv("ASYNCWM_CACHE", str(tmp_path / "cache-b"))
+    other = Layout(uri)
+    assert other.root != layout.root
+    dep = other.artifacts_dir("train", "k2", create=False)
+    assert (dep / "best.json").read_text() == '{"epoch": 3}' and (dep / "sub" / "w.bin").read_bytes() == b"\x00\x01"
+    assert (dep / COMPLETE).exists() and not (dep / ".best.json.tmp-1").exists()
+    assert not any(p.name.startswith(".best") for p in dep.parent.iterdir())   # no temp pull folder left
+    assert not other.artifacts_dir("train", "missing", create=False).exists()
+
+
+def cli(*args, env, timeout=600):
+    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
+    uri, fs, name = bucket
+    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a")}
+    small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20"]
+    p = cli("run", *small, "--root", uri, env=env)
+    assert p.returncode == 2 and "--tracking-uri" in p.stderr                 # sqlite under a node cache: refused
+    track = f"sqlite:///{tmp_path}/mlflow.db"
+    p = cli("run", *small, "--root", uri, "--tracking-uri", track, env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    results = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{name}/runs/results", recursive=True))
+               if i.type == pafs.FileType.File]
+    assert len(results) == 4 + 12 + 12                                   # toy_data, train, probe
+    ckpts = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{name}/runs/artifacts/train", recursive=True))
+             if i.path.endswith("best.safetensors")]
+    assert len(ckpts) == 12
+    # "another node": an empty cache; a probe re-keyed by its budget must pull the checkpoints from S3
+    env_b = {**env, "ASYNCWM_CACHE": str(tmp_path / "node-b")}
+    p = cli("run", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--tracking-uri", track, env=env_b)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "12 ran, 16 skipped, 0 failed" in p.stderr
+    pulled = list((tmp_path / "node-b").rglob("best.safetensors"))
+    assert len(pulled) == 12 and all((q.parent / COMPLETE).exists() for q in pulled)
+    p = cli("status", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--json", env=env_b)
+    assert p.returncode == 0, p.stderr
+    p = cli("report", *small, "--set", "act3.probe.pairs=3", "--root", uri, env=env_b)
+    assert p.returncode == 0 and "uploaded to s3://" in p.stdout, p.stdout + p.stderr
+    with fs.open_input_stream(f"{name}/runs/report/tables/act3_probe.csv") as f:
+        table = pd.read_csv(io.BytesIO(f.read()))
+    assert len(table) == 8 and (table["n"] == 1).all()
+    assert not list(Path(tmp_path).rglob("*.parquet"))                  # results live in S3 only, never cached

@@ -1,0 +1,45 @@
+"""`asyncwm report` and `asyncwm status` as separate processes while `asyncwm run` commits results."""
+
+import os
+import subprocess
+import sys
+import time
+
+import pandas as pd
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ARGS = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0, 1]"]
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=ENV)
+
+
+def test_report_and_status_while_a_run_writes(tmp_path):
+    root = str(tmp_path / "r")
+    run = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", *ARGS, "--root", root],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    seen_rows, reports = [], 0
+    try:
+        while run.poll() is None:
+            rep = cli("report", *ARGS, "--root", root)
+            assert rep.returncode == 0, rep.stdout + rep.stderr      # no read error on half-written state
+            assert "Traceback" not in rep.stderr
+            if run.poll() is None:
+                reports += 1
+            table = pd.read_csv(tmp_path / "r" / "report" / "tables" / "act3_probe.csv")
+            seen_rows.append(int(table["n"].sum()))
+            st = cli("status", *ARGS, "--root", root, "--json")
+            assert st.returncode == 0, st.stderr
+            time.sleep(0.5)
+        out = run.stdout.read()
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, out
+    assert reports >= 2, f"only {reports} reports overlapped the run"
+    final = cli("report", *ARGS, "--root", root)
+    assert "act3_probe: 8 rows, 0 missing cells" in final.stdout
+    assert seen_rows == sorted(seen_rows)                            # coverage only grows
+    assert int(pd.read_csv(tmp_path / "r" / "report" / "tables" / "act3_probe.csv")["n"].sum()) == 8 * 2

@@ -1,25 +1,45 @@
 """SAC policy training with periodic, resumable checkpoints (SPEC §5), and a pickle-free actor.
 
 `train_policy` trains stable-baselines3 SAC in chunks of `checkpoint_every` env steps. After each
-chunk it writes `ckpt/model.zip`, `ckpt/replay_buffer.pkl` and, last, `ckpt/progress.json` (the
-commit marker), each atomically (temp name, fsync, `os.replace`). Re-running with the same workdir
-continues from the saved step. Every chunk starts from a freshly reset training env and from RNGs
-re-seeded from `(seed, chunk start)`, so a run that is killed and resumed at a chunk boundary
-produces exactly the same policy as an uninterrupted one (cost: the training episode in progress
-is cut at each chunk boundary; its last stored transition keeps its true next state, so no false
-bootstrap target enters the buffer).
+chunk it writes a resume point that holds no pickle (DESIGN: safetensors + JSON only):
 
-Pickle: SB3's `.zip` (cloudpickled hyper-parameters) and replay buffer (`pickle`) are written and
-read back only by this module, for resuming its own job. Nothing downstream unpickles them: the
-final actor is exported as `policy.safetensors` + `policy.json` and `load_policy` rebuilds it with
-plain torch modules from those files alone.
+    ckpt/step-<n>/model.safetensors          policy.state_dict() (actor, critic, critic_target) as
+                                             `policy.*`, `log_ent_coef`, and the tensors of the
+                                             actor / critic / entropy-coefficient Adam states
+    ckpt/step-<n>/replay_buffer.safetensors  the filled rows of the buffer's arrays (observations,
+                                             next_observations, actions, rewards, dones, timeouts)
+    ckpt/step-<n>/state.json                 counters (num_timesteps, _n_updates, _episode_num,
+                                             _current_progress_remaining), buffer pos/full, the
+                                             optimizers' state-dict structure (tensors by name)
+                                             and the settings `_new_model` was built from
+    ckpt/progress.json                       timesteps, eval curve, wall time and the state folder
+
+Both safetensors files carry their step in their metadata. The folder is written as
+`step-<n>.tmp/` (files fsynced), renamed to `step-<n>/`, and only then committed by atomically
+rewriting `progress.json` (temp name, fsync, `os.replace`) to name it; older folders are removed
+after. A crash anywhere leaves `progress.json` naming one complete folder; a checkpoint whose
+files disagree on the step (or that was written with other settings, or in the former SB3
+`model.zip` + `replay_buffer.pkl` format) is ignored and training starts over. To resume,
+`_load_checkpoint` builds a fresh `_new_model(...)` (same env, seed, SAC arguments) and loads all
+of the above into it. Every chunk starts from a freshly reset training env and from RNGs
+re-seeded from `(seed, chunk start)`, so no RNG state is saved and a run that is killed and
+resumed at a chunk boundary produces exactly the same networks, optimizer states and replay
+buffer as an uninterrupted one (cost: the training episode in progress is cut at each chunk
+boundary; its last stored transition keeps its true next state, so no false bootstrap target
+enters the buffer).
+
+The final actor is exported as `policy.safetensors` + `policy.json`; `load_policy` rebuilds it
+with plain torch modules from those files alone.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
+import re
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -98,36 +118,196 @@ def _default_sac_kwargs(total_steps: int) -> dict:
 def _new_model(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | None) -> SAC:
     from stable_baselines3 import SAC
 
-    kwargs = {**_default_sac_kwargs(total_steps), **(sac_kwargs or {})}
+    # a deep copy: SB3 writes into the policy_kwargs it is given (use_sde), and the caller's
+    # settings must stay what `_settings` fingerprints
+    kwargs = copy.deepcopy({**_default_sac_kwargs(total_steps), **(sac_kwargs or {})})
     if kwargs.get("use_sde"):
         raise ValueError("sac_kwargs.use_sde is not supported (the exported actor is a plain Gaussian head)")
     return SAC("MlpPolicy", make_env(env_name, seed), seed=int(seed), device="cpu", verbose=0, **kwargs)
 
 
-def _load_checkpoint(ckpt: Path, env_name: str, seed: int) -> tuple[SAC, dict] | None:
-    """(model, progress) from a consistent checkpoint, or None when there is none (or it is torn)."""
-    from stable_baselines3 import SAC
+CKPT_STATE = "state.json"                     # counters, settings, optimizer structure, buffer pos/full
+CKPT_MODEL = "model.safetensors"             # policy (actor, critic, critic_target) + optimizer tensors
+CKPT_BUFFER = "replay_buffer.safetensors"    # the filled rows of the replay buffer's arrays
+BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+_STATE_DIR = re.compile(r"step-[0-9]+")
+COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_current_progress_remaining")  # SAC attributes
+LEGACY = ("model.zip", "replay_buffer.pkl")  # the former, pickled resume files: deleted, never read
 
-    files = [ckpt / "progress.json", ckpt / "model.zip", ckpt / "replay_buffer.pkl"]
-    if not all(f.exists() for f in files):
-        return None
-    progress = json.loads(files[0].read_text())
-    model = SAC.load(files[1], env=make_env(env_name, seed), device="cpu")
-    model.load_replay_buffer(files[2])
+
+def _settings(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | None) -> dict:
+    """What `_new_model` is built from, as JSON: a checkpoint only resumes the same settings."""
+    kwargs = {**_default_sac_kwargs(total_steps), **(sac_kwargs or {})}
+    settings = {"env": env_name, "seed": int(seed), "sac_kwargs": kwargs}
+    return json.loads(json.dumps(settings, sort_keys=True, default=repr))
+
+
+def _encode(obj, name: str, tensors: dict[str, torch.Tensor]):
+    """`obj` (an optimizer state dict: dicts, lists, tuples, tensors, scalars) as tagged JSON.
+
+    Each tensor goes into `tensors` under a dotted name and is replaced by {"tensor": name};
+    dicts keep their key types (the int parameter ids of an optimizer state) as [key, value] pairs.
+    """
+    if isinstance(obj, torch.Tensor):
+        tensors[name] = obj.detach().cpu().clone().contiguous()
+        return {"tensor": name}
+    if isinstance(obj, dict):
+        return {"dict": [[k, _encode(v, f"{name}.{k}", tensors)] for k, v in obj.items()]}
+    if isinstance(obj, (list, tuple)):
+        items = [_encode(v, f"{name}.{i}", tensors) for i, v in enumerate(obj)]
+        return {"tuple" if isinstance(obj, tuple) else "list": items}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"cannot checkpoint {type(obj).__name__} at {name}")
+
+
+def _decode(obj, tensors: dict[str, torch.Tensor]):
+    """Inverse of `_encode`; only JSON values and the named safetensors tensors come back."""
+    if not isinstance(obj, dict):
+        return obj
+    (tag, value), = obj.items()
+    if tag == "tensor":
+        return tensors[value]
+    if tag == "dict":
+        return {k: _decode(v, tensors) for k, v in value}
+    if tag in ("list", "tuple"):
+        items = [_decode(v, tensors) for v in value]
+        return tuple(items) if tag == "tuple" else items
+    raise ValueError(f"unknown checkpoint tag {tag!r}")
+
+
+def _optimizers(model: SAC) -> dict[str, torch.optim.Optimizer]:
+    opts = {"actor_optimizer": model.actor.optimizer, "critic_optimizer": model.critic.optimizer}
+    if model.ent_coef_optimizer is not None:
+        opts["ent_coef_optimizer"] = model.ent_coef_optimizer
+    return opts
+
+
+def _buffer_arrays(model: SAC) -> dict[str, np.ndarray]:
+    from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
+
     buf = model.replay_buffer
-    stored = buf.buffer_size if buf.full else buf.pos
-    if model.num_timesteps != progress["timesteps"] or stored != min(model.num_timesteps, buf.buffer_size):
-        return None  # killed between the renames of one commit: start over rather than mix steps
+    if type(buf) not in (ReplayBuffer, NStepReplayBuffer):
+        raise ValueError(f"cannot checkpoint a {type(buf).__name__} (only SB3's ReplayBuffer)")
+    return {k: getattr(buf, k) for k in BUFFER_ARRAYS if getattr(buf, k, None) is not None}
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _load_checkpoint(ckpt: Path, env_name: str, seed: int, total_steps: int,
+                     sac_kwargs: dict | None) -> tuple[SAC, dict] | None:
+    """(model, progress) from a consistent checkpoint, or None when there is none (or it is torn).
+
+    Reads JSON and safetensors only: a file that is not what its name says raises (safetensors
+    refuses anything but its own header), nothing is ever unpickled. The model is a fresh
+    `_new_model(...)` with the saved networks, optimizers, entropy coefficient, counters and
+    replay buffer loaded into it.
+    """
+    from safetensors import safe_open
+
+    try:
+        progress = json.loads((ckpt / "progress.json").read_text())
+    except FileNotFoundError:
+        return None
+    name = progress.get("state")
+    if not isinstance(name, str) or not _STATE_DIR.fullmatch(name):
+        return None  # no pointer to a state folder (e.g. a checkpoint of the former SB3-zip format)
+    folder = ckpt / name
+    if not all((folder / f).is_file() for f in (CKPT_STATE, CKPT_MODEL, CKPT_BUFFER)):
+        return None
+    state = json.loads((folder / CKPT_STATE).read_text())
+    if state.get("settings") != _settings(env_name, seed, total_steps, sac_kwargs):
+        return None  # written by a run with other settings: not a resume point of this one
+    step = int(progress["timesteps"])
+    loaded: dict[str, dict] = {}
+    for fname, framework in ((CKPT_MODEL, "pt"), (CKPT_BUFFER, "np")):
+        with safe_open(str(folder / fname), framework=framework) as f:
+            if (f.metadata() or {}).get("num_timesteps") != str(step):
+                return None  # every file names its step: files of two steps never mix
+            loaded[fname] = {k: f.get_tensor(k) for k in f.keys()}
+    if state["num_timesteps"] != step:
+        return None
+
+    model = _new_model(env_name, seed, total_steps, sac_kwargs)
+    tensors = loaded[CKPT_MODEL]
+    policy = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
+    model.policy.load_state_dict(policy, strict=True)
+    opts = _optimizers(model)
+    if set(state["optimizers"]) != set(opts):
+        raise ValueError(f"checkpoint optimizers {sorted(state['optimizers'])} != model's {sorted(opts)}")
+    for key, opt in opts.items():
+        opt.load_state_dict(_decode(state["optimizers"][key], tensors))
+    if model.log_ent_coef is not None:
+        with torch.no_grad():
+            model.log_ent_coef.copy_(tensors["log_ent_coef"])  # in place: the optimizer holds this tensor
+    for key in COUNTERS:  # only these names: the file does not choose what it sets
+        value = state["counters"][key]
+        setattr(model, key, float(value) if key == "_current_progress_remaining" else int(value))
+
+    buf, arrays, saved = model.replay_buffer, _buffer_arrays(model), loaded[CKPT_BUFFER]
+    if set(saved) != set(arrays):
+        raise ValueError(f"checkpoint buffer arrays {sorted(saved)} != model's {sorted(arrays)}")
+    stored = buf.buffer_size if state["buffer"]["full"] else int(state["buffer"]["pos"])
+    for key, target in arrays.items():
+        a = saved[key]
+        if a.dtype != target.dtype or a.shape != (stored, *target.shape[1:]):
+            raise ValueError(f"checkpoint buffer {key}: {a.dtype}{a.shape} does not fit {target.dtype}{target.shape}")
+        target[:stored] = a
+    buf.pos, buf.full = int(state["buffer"]["pos"]), bool(state["buffer"]["full"])
+    if model.num_timesteps != step or stored != min(model.num_timesteps, buf.buffer_size):
+        return None
     return model, progress
 
 
-def _save_checkpoint(model: SAC, ckpt: Path, progress: dict) -> None:
-    ckpt.mkdir(parents=True, exist_ok=True)
-    model.save(ckpt / "model.zip.tmp")
-    model.save_replay_buffer(ckpt / "replay_buffer.pkl.tmp")
-    _commit(ckpt / "replay_buffer.pkl.tmp", ckpt / "replay_buffer.pkl")
-    _commit(ckpt / "model.zip.tmp", ckpt / "model.zip")
-    _write_json(ckpt / "progress.json", progress)
+
+def _save_checkpoint(model: SAC, ckpt: Path, progress: dict, settings: dict) -> None:
+    """Write the resume point of `model` at its step, then commit it by rewriting progress.json.
+
+    All state files go into `ckpt/step-<n>.tmp/` (each fsynced), which is renamed to `ckpt/step-<n>/`;
+    only then does `progress.json` (atomic, naming the folder) switch to it, and the older folders
+    are removed. A crash at any point leaves progress.json naming one complete folder.
+    """
+    from safetensors.numpy import save_file as save_arrays
+    from safetensors.torch import save_file
+
+    step = int(model.num_timesteps)
+    name = f"step-{step}"
+    tmp, final = ckpt / f"{name}.tmp", ckpt / name
+    for stale in (tmp, final):
+        if stale.exists():
+            shutil.rmtree(stale)
+    tmp.mkdir(parents=True)
+    tensors = {f"policy.{k}": v.detach().cpu().clone().contiguous() for k, v in model.policy.state_dict().items()}
+    if model.log_ent_coef is not None:
+        tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu().clone()
+    optimizers = {key: _encode(opt.state_dict(), key, tensors) for key, opt in _optimizers(model).items()}
+    buf = model.replay_buffer
+    stored = buf.buffer_size if buf.full else buf.pos
+    arrays = {k: np.ascontiguousarray(v[:stored]) for k, v in _buffer_arrays(model).items()}
+    meta = {"num_timesteps": str(step)}
+    save_file(tensors, str(tmp / CKPT_MODEL), metadata=meta)
+    save_arrays(arrays, str(tmp / CKPT_BUFFER), metadata=meta)
+    state = {"num_timesteps": step, "settings": settings, "counters": {k: getattr(model, k) for k in COUNTERS},
+             "buffer": {"pos": int(buf.pos), "full": bool(buf.full)}, "optimizers": optimizers}
+    (tmp / CKPT_STATE).write_text(json.dumps(state))
+    for f in (CKPT_MODEL, CKPT_BUFFER, CKPT_STATE):
+        with open(tmp / f, "rb+") as fh:
+            os.fsync(fh.fileno())
+    _fsync_dir(tmp)
+    os.replace(tmp, final)
+    _fsync_dir(ckpt)
+    _write_json(ckpt / "progress.json", {**progress, "state": name})
+    for old in ckpt.iterdir():  # superseded state folders and the former format's pickled files
+        if old.is_dir() and old.name != name and _STATE_DIR.fullmatch(old.name.removesuffix(".tmp")):
+            shutil.rmtree(old)
+        elif old.is_file() and old.name in LEGACY:
+            old.unlink()
 
 
 def _episode_logger(log: Log):
@@ -164,7 +344,8 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     log = log or (lambda name, value, step: None)
     workdir = Path(workdir)
     ckpt = workdir / "ckpt"
-    loaded = _load_checkpoint(ckpt, env_name, seed)
+    settings = _settings(env_name, seed, total_steps, sac_kwargs)
+    loaded = _load_checkpoint(ckpt, env_name, seed, total_steps, sac_kwargs)
     if loaded is None:
         model, progress = _new_model(env_name, seed, total_steps, sac_kwargs), {"timesteps": 0, "curve": [], "wall_s": 0.0}
     else:
@@ -196,7 +377,7 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
         wall += time.perf_counter() - t0
         fresh_chunk = done >= next_ckpt or done >= total_steps
         if fresh_chunk:
-            _save_checkpoint(model, ckpt, {"timesteps": done, "curve": curve, "wall_s": wall})
+            _save_checkpoint(model, ckpt, {"timesteps": done, "curve": curve, "wall_s": wall}, settings)
             if done < total_steps and should_stop is not None and should_stop(done):
                 return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve, complete=False)
     final = curve[-1][1] if curve else math.nan

@@ -4,10 +4,14 @@ A malicious pickle (its `__reduce__` opens a marker file for writing) is planted
 look and beside it, in the shapes an attacker would pick: raw pickle bytes and a `torch.save` zip,
 named `best.safetensors`, `best.pt`, `best.pkl`, ... Every loader either refuses the planted file
 with an exception or ignores the file beside the real one; the marker is never created. A positive
-control shows that the payload is live (plain `pickle.loads` does create its marker).
+control shows that the payload is live (plain `pickle.loads` does create its marker). The SAC job's
+own resume point (jobs.policy: `ckpt/progress.json` + `ckpt/step-<n>/` JSON and safetensors) is
+checked the same way, file by file, beside the pickled `model.zip` / `replay_buffer.pkl` that SB3's
+own format would use.
 
-An AST scan then shows that no module of the service imports a pickle-family module or calls
-`torch.load` without `weights_only=True`. (The loopback-only binding of the Ray cluster and the
+An AST scan then shows that no module of the service imports a pickle-family module, calls
+`torch.load` without `weights_only=True`, or calls SB3's unpickling loaders (`SAC.load`,
+`load_replay_buffer`, `stable_baselines3.common.save_util`). (The loopback-only binding of the Ray cluster and the
 MLflow server is checked with real processes in tests/test_topology.py.)
 """
 
@@ -17,19 +21,21 @@ import ast
 import io
 import json
 import pickle
+import shutil
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+import safetensors.numpy
 import torch
 from safetensors import SafetensorError
 
 from jobs.models.checkpoint import load_checkpoint as models_load_checkpoint
 from jobs.models.checkpoint import load_tensors, model_tensors, save_tensors
 from jobs.models.gpt import WorldModel, WorldModelConfig
-from jobs.policy import ActorNet, load_policy
+from jobs.policy import ActorNet, _load_checkpoint, load_policy, train_policy
 from jobs.sensing.dataset import Dataset
 from jobs.train import load_checkpoint
 
@@ -185,14 +191,84 @@ def test_pickles_beside_valid_artifacts_are_never_opened(tmp_path, marker):
     write_policy(w)
     (w / "policy.pt").write_bytes(torch_zip(marker))
     (w / "ckpt").mkdir()
-    (w / "ckpt" / "replay_buffer.pkl").write_bytes(raw_pickle(marker))   # SB3's resume files (jobs.policy)
+    (w / "ckpt" / "replay_buffer.pkl").write_bytes(raw_pickle(marker))   # SB3's own resume files
     (w / "ckpt" / "model.zip").write_bytes(torch_zip(marker))
     policy = load_policy(w)
     assert policy(np.zeros((1, 3), np.float32)).shape == (1, 2)
 
 
+# -- the SAC job's resume point (jobs.policy): JSON + safetensors, nothing else is read ---------
+SAC_ENV, SAC_STEPS = "Walker2d-v4", 60
+SAC_KW = {"policy_kwargs": {"net_arch": [8]}, "batch_size": 8, "learning_starts": 10}
+SAC_FILES = ["progress.json", "step-30/state.json", "step-30/model.safetensors", "step-30/replay_buffer.safetensors"]
+
+
+@pytest.fixture(scope="module")
+def sac_ckpt(tmp_path_factory) -> Path:
+    """A real resume point: SAC trained for 30 of 60 steps (20 updates), then stopped."""
+    workdir = tmp_path_factory.mktemp("sac")
+    out = train_policy(SAC_ENV, SAC_STEPS, 0, workdir, 30, 30, 1, sac_kwargs=SAC_KW, should_stop=lambda step: True)
+    assert out.timesteps == 30 and not out.complete
+    return workdir / "ckpt"
+
+
+def load_sac(ckpt: Path):
+    return _load_checkpoint(ckpt, SAC_ENV, 0, SAC_STEPS, SAC_KW)
+
+
+def test_sac_resume_point_is_json_and_safetensors_only(sac_ckpt):
+    files = sorted(str(p.relative_to(sac_ckpt)) for p in sac_ckpt.rglob("*") if p.is_file())
+    assert files == sorted(SAC_FILES)
+    for name in files:
+        head = (sac_ckpt / name).read_bytes()[:2]
+        assert head[:1] != b"\x80" and head != b"PK", name   # neither a pickle stream nor a torch.save zip
+        if name.endswith(".json"):
+            json.loads((sac_ckpt / name).read_text())
+        else:
+            assert safetensors.numpy.load_file(str(sac_ckpt / name))   # a plain safetensors file
+    model, progress = load_sac(sac_ckpt)
+    assert model.num_timesteps == progress["timesteps"] == 30 and model._n_updates == 20
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("name", SAC_FILES)
+def test_sac_resume_loader_refuses_a_pickle_in_place_of_each_file(tmp_path, marker, fmt, name, sac_ckpt):
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(sac_ckpt, ckpt)
+    (ckpt / name).write_bytes(FORMATS[fmt](marker))
+    with pytest.raises((SafetensorError, ValueError)):   # not safetensors; not JSON (Unicode/JSONDecodeError)
+        load_sac(ckpt)
+
+
+def test_sac_resume_loader_never_opens_pickles_beside_it_or_of_the_former_format(tmp_path, marker, sac_ckpt):
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(sac_ckpt, ckpt)
+    plants = {"model.zip": torch_zip, "replay_buffer.pkl": raw_pickle, "step-30/model.pt": torch_zip,
+              "step-30/replay_buffer.pkl": raw_pickle, "step-30/optimizer.pth": torch_zip,
+              "step-30.tmp/x.pkl": raw_pickle}
+    for name, make in plants.items():
+        (ckpt / name).parent.mkdir(exist_ok=True)
+        (ckpt / name).write_bytes(make(marker))
+    model, _ = load_sac(ckpt)                                  # beside the real files: ignored
+    assert model.num_timesteps == 30
+    # a checkpoint of the former format (SB3's cloudpickled zip + pickled buffer, progress.json naming
+    # no state folder) is not a resume point: training starts over, and the pickles are deleted unread
+    old = tmp_path / "old"
+    (old / "ckpt").mkdir(parents=True)
+    (old / "ckpt" / "progress.json").write_text(json.dumps({"timesteps": 30, "curve": [], "wall_s": 1.0}))
+    for name in ("model.zip", "replay_buffer.pkl"):
+        (old / "ckpt" / name).write_bytes(plants[name](marker))
+    assert load_sac(old / "ckpt") is None
+    out = train_policy(SAC_ENV, SAC_STEPS, 0, old, 30, 30, 1, sac_kwargs=SAC_KW, should_stop=lambda step: True)
+    assert out.curve[0][0] == 30 and sorted(p.name for p in (old / "ckpt").iterdir()) == ["progress.json", "step-30"]
+
+
 # -- static scan of the service's code ---------------------------------------------------------
 PICKLE_MODULES = {"pickle", "_pickle", "cPickle", "cloudpickle", "dill", "joblib", "shelve", "marshal"}
+# SB3's loaders that unpickle: `<Algorithm>.load` (cloudpickled data in the zip), the replay buffer
+SB3_ALGORITHMS = {"SAC", "TD3", "DDPG", "PPO", "A2C", "DQN", "BaseAlgorithm", "OffPolicyAlgorithm"}
+SB3_PICKLE_CALLS = {"load_replay_buffer", "load_from_pkl", "load_from_zip_file", "json_to_data"}
+SB3_PICKLE_MODULES = {"stable_baselines3.common.save_util"}
 SCANNED = ("store", "analysis", "orchestrator", "workers", "jobs", "configs")
 
 
@@ -208,6 +284,8 @@ def unsafe_loads(source: str, filename: str = "<src>") -> list[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "torch" and any(
                 a.name == "load" for a in node.names):
             found.append(f"{where} from {node.module} import load")
+        elif isinstance(node, ast.ImportFrom) and node.module in SB3_PICKLE_MODULES:
+            found.append(f"{where} from {node.module} import ...")
         elif isinstance(node, ast.Call):
             func = node.func
             name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else ""
@@ -220,6 +298,8 @@ def unsafe_loads(source: str, filename: str = "<src>") -> list[str]:
             if name in ("read_pickle", "to_pickle", "__import__") or (name == "import_module" and node.args and (
                     isinstance(node.args[0], ast.Constant) and str(node.args[0].value) in PICKLE_MODULES)):
                 found.append(f"{where} {name}(...)")
+            if name in SB3_PICKLE_CALLS or (name == "load" and owner in SB3_ALGORITHMS):
+                found.append(f"{where} {owner + '.' if owner else ''}{name}(...) (SB3 unpickles)")
             allow = kw.get("allow_pickle")
             if allow is not None and not (isinstance(allow, ast.Constant) and allow.value is False):
                 found.append(f"{where} {name}(allow_pickle=...)")
@@ -229,10 +309,13 @@ def unsafe_loads(source: str, filename: str = "<src>") -> list[str]:
 def test_scanner_catches_what_it_looks_for():
     bad = ("import pickle\nimport cloudpickle as cp\nfrom pickle import loads\nfrom torch import load\n"
            "import torch\ntorch.load(f)\ntorch.load(f, weights_only=False)\ntorch.load(f, weights_only=flag)\n"
-           "np.load(f, allow_pickle=True)\npd.read_pickle(f)\nimportlib.import_module('dill')\n")
+           "np.load(f, allow_pickle=True)\npd.read_pickle(f)\nimportlib.import_module('dill')\n"
+           "SAC.load(p, env=env)\nmodel.load_replay_buffer(p)\n"
+           "from stable_baselines3.common.save_util import load_from_pkl\nload_from_zip_file(p)\n")
     flagged = {int(hit.split(":")[1].split()[0]) for hit in unsafe_loads(bad)}
-    assert flagged == {1, 2, 3, 4, 6, 7, 8, 9, 10, 11}, unsafe_loads(bad)   # every line but `import torch`
-    ok = "import torch\nimport json\ntorch.load(f, weights_only=True)\nnp.load(f)\njson.load(f)\nsafe_open(p)\n"
+    assert flagged == set(range(1, 16)) - {5}, unsafe_loads(bad)   # every line but `import torch`
+    ok = ("import torch\nimport json\ntorch.load(f, weights_only=True)\nnp.load(f)\njson.load(f)\nsafe_open(p)\n"
+          "SAC('MlpPolicy', env)\nmodel.policy.load_state_dict(sd)\nDataset.load(d)\n")
     assert unsafe_loads(ok) == []
 
 

@@ -11,9 +11,11 @@ Measured in one run, per context mode (`jobs.planning.dynamics`):
 - the naive loop (`EnsembleDynamics.naive_rollout`: each member and candidate separately, the
   whole window through `WorldModel.forward` every imagined step) on `--naive-candidates`
   candidates for one iteration, EXTRAPOLATED linearly to candidates x iterations;
-- analytic FLOPs of the model calls of one decision (matmuls incl. attention; the actor and
-  elementwise ops excluded) for the naive full windows, "sliding" (exact, prefix reuse) and
-  "growing" (KV cache, approximate context), and the achieved rate.
+- analytic FLOPs of the model calls of one decision (the model's matmuls incl. attention, per
+  head; the actor and elementwise ops excluded; what the implementation spends on top, e.g. the
+  prefix folded into per-head weight columns, is not counted) for the naive full windows,
+  "sliding" (exact, prefix reuse) and "growing" (KV cache, approximate context), and the
+  achieved rate (those FLOPs / time in model calls).
 
 Usage: python benchmarks/planner.py [--modes sliding,growing] [--precision fp32,bf16]
        [--threads 2] [--horizon 12] [--candidates 256] [--device cpu] [--repeats 2]
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import time
@@ -35,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jobs.models.gpt import WorldModel, WorldModelConfig  # noqa: E402
 from jobs.planning.cem import CEMConfig, cem_plan  # noqa: E402
-from jobs.planning.dynamics import CONTEXT_MODES, AsyncContext, EnsembleDynamics, StackedGPT  # noqa: E402
+from jobs.planning.dynamics import CONTEXT_MODES, AsyncContext, StackedGPT  # noqa: E402
 from jobs.policy import ActorNet, Policy  # noqa: E402
 from jobs.sensing.rungs import token_dim  # noqa: E402
 
@@ -87,11 +90,11 @@ def build(args) -> tuple[list, Policy, AsyncContext]:
 
 
 class ModelTimer:
-    """Wraps StackedGPT.forward to accumulate its wall time (synchronizing CUDA)."""
+    """Wraps `gpt_cls.forward` (StackedGPT's) to accumulate its wall time (synchronizing CUDA)."""
 
-    def __init__(self, device: torch.device) -> None:
-        self.total, self.calls, self.device = 0.0, 0, device
-        self._orig = StackedGPT.forward
+    def __init__(self, device: torch.device, gpt_cls: type = StackedGPT) -> None:
+        self.total, self.calls, self.device, self.cls = 0.0, 0, device, gpt_cls
+        self._orig = gpt_cls.forward
 
     def sync(self) -> None:
         if self.device.type == "cuda":
@@ -109,14 +112,14 @@ class ModelTimer:
             timer.calls += 1
             return out
 
-        StackedGPT.forward = timed
+        self.cls.forward = timed
         return self
 
     def __exit__(self, *exc) -> None:
-        StackedGPT.forward = self._orig
+        self.cls.forward = self._orig
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--modes", default="sliding,growing", help=f"comma list of {CONTEXT_MODES}")
@@ -131,16 +134,25 @@ def main() -> None:
     p.add_argument("--act", type=int, default=8, help="action dims (Ant: 8)")
     p.add_argument("--rung", default="F")
     p.add_argument("--repeats", type=int, default=2, help="timed decisions per setting (after one warm-up)")
-    p.add_argument("--naive-candidates", type=int, default=8, help="candidates the naive loop runs (then extrapolated)")
+    p.add_argument("--naive-candidates", type=int, default=8,
+                   help="candidates the naive loop runs (then extrapolated); 0 skips it")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", type=Path, help="also write the results here")
-    args = p.parse_args()
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace, dynamics=None) -> dict:
+    """Time the decisions and print one line per (mode, precision). `dynamics`: the module that
+    provides `EnsembleDynamics` and `StackedGPT` (default `jobs.planning.dynamics`)."""
+    if dynamics is None:
+        import jobs.planning.dynamics as dynamics
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     models, policy, ctx = build(args)
     cfg_m = models[0][0].cfg
     cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon)
     N, M, I, H = args.candidates, args.members, args.iterations, args.horizon
+    env = "Ant-v4" if args.obs == 27 else "HalfCheetah-v4"
     print(f"device {device} threads {args.threads} | N={N} elites={args.elites} iters={I} H={H} members={M} "
           f"| model d128 L4 ctx32 in={cfg_m.in_dim} out={cfg_m.out_dim} | torch {torch.__version__}")
     results: dict = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "runs": []}
@@ -148,27 +160,28 @@ def main() -> None:
     print("model-call GFLOP per decision: " + ", ".join(f"{k} {v / 1e9:.0f}" for k, v in flops.items()))
 
     # naive per-candidate loop: one iteration on a subset of candidates, extrapolated
-    dyn = EnsembleDynamics("Ant-v4" if args.obs == 27 else "HalfCheetah-v4", models, policy, H, "sliding", "fp32", device=device)
-    dyn.begin(ctx)
-    r = torch.zeros(H, N, args.act, device=device)
-    n_naive = min(args.naive_candidates, N)
-    dyn.naive_rollout(r, list(range(1)))  # warm-up
-    t0 = time.perf_counter()
-    dyn.naive_rollout(r, list(range(n_naive)))
-    per_cand = (time.perf_counter() - t0) / n_naive
-    naive_decision = per_cand * N * I
-    print(f"naive loop: {per_cand * 1e3:.1f} ms per candidate-iteration ({M} members x {H} steps, "
-          f"{n_naive} candidates timed) -> EXTRAPOLATED {naive_decision:.1f} s per decision")
-    results["naive"] = {"s_per_candidate_iteration": per_cand, "extrapolated_decision_s": naive_decision}
+    naive_decision = float("nan")
+    if args.naive_candidates:
+        dyn = dynamics.EnsembleDynamics(env, models, policy, H, "sliding", "fp32", device=device)
+        dyn.begin(ctx)
+        r = torch.zeros(H, N, args.act, device=device)
+        n_naive = min(args.naive_candidates, N)
+        dyn.naive_rollout(r, list(range(1)))  # warm-up
+        t0 = time.perf_counter()
+        dyn.naive_rollout(r, list(range(n_naive)))
+        per_cand = (time.perf_counter() - t0) / n_naive
+        naive_decision = per_cand * N * I
+        print(f"naive loop: {per_cand * 1e3:.1f} ms per candidate-iteration ({M} members x {H} steps, "
+              f"{n_naive} candidates timed) -> EXTRAPOLATED {naive_decision:.1f} s per decision")
+        results["naive"] = {"s_per_candidate_iteration": per_cand, "extrapolated_decision_s": naive_decision}
 
     for mode in args.modes.split(","):
         for precision in args.precision.split(","):
-            dyn = EnsembleDynamics("Ant-v4" if args.obs == 27 else "HalfCheetah-v4", models, policy, H, mode,
-                                   precision, device=device)
+            dyn = dynamics.EnsembleDynamics(env, models, policy, H, mode, precision, device=device)
             times, shares = [], []
             for rep in range(args.repeats + 1):
                 gen = torch.Generator(device=device).manual_seed(rep)
-                with ModelTimer(device) as timer:
+                with ModelTimer(device, dynamics.StackedGPT) as timer:
                     timer.sync()
                     t0 = time.perf_counter()
                     dyn.begin(ctx)
@@ -185,12 +198,18 @@ def main() -> None:
                    "gflop": f / 1e9, "gflops_per_s": f / 1e9 / (med * statistics.median(shares)),
                    "speedup_vs_naive_extrapolated": naive_decision / med}
             results["runs"].append(row)
+            vs_naive = "" if math.isnan(naive_decision) else \
+                f"; naive (extrapolated) / this = {row['speedup_vs_naive_extrapolated']:.0f}x"
             print(f"{mode:>9} {precision}: {med:.3f} s per decision (runs {', '.join(f'{x:.3f}' for x in times)}), "
                   f"model calls {row['model_share'] * 100:.0f}% ({timer.calls} calls), {row['gflop']:.0f} GFLOP "
-                  f"-> {row['gflops_per_s']:.0f} GFLOP/s in model calls; naive (extrapolated) / this = "
-                  f"{row['speedup_vs_naive_extrapolated']:.0f}x")
+                  f"-> {row['gflops_per_s']:.0f} GFLOP/s in model calls{vs_naive}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
+    return results
+
+
+def main() -> None:
+    run(parse_args())
 
 
 if __name__ == "__main__":

@@ -149,28 +149,35 @@ def random_context(t: int, horizon: int, context: int, seed: int = 0) -> AsyncCo
     return AsyncContext.from_episode(t, held, actions, refresh, stale, ttr, context, horizon)
 
 
-def test_stacked_forward_matches_each_model_with_and_without_prefix_cache():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_stacked_forward_matches_each_model_with_and_without_prefix_cache(precision):
     models = [m for m, _ in tiny_models("F")]
-    gpt = StackedGPT(models)
+    gpt = StackedGPT(models, precision)
+    tol = dict(atol=1e-5, rtol=0) if precision == "fp32" else dict(atol=0.1, rtol=0.05)  # bf16: ~3 digits
     x = torch.randn(3, 4, 8, token_dim("F", D, A))
     ref = torch.stack([m(x[i]) for i, m in enumerate(models)])  # (M, N, T, D)
     out, _ = gpt.forward(x, 0)
-    assert torch.allclose(out, ref, atol=1e-5)
+    assert torch.allclose(out, ref, **tol)
     x[:, :, :5] = x[:, :1, :5]  # a shared 5-token prefix
     ref = torch.stack([m(x[i]) for i, m in enumerate(models)])
     _, kv = gpt.forward(x[:, :1, :5], 0)
-    prefix = [(k[:, :, 0], v[:, :, 0]) for k, v in kv]
+    prefix = gpt.make_prefix([t[:, 0] for t in kv])
     out, _ = gpt.forward(x[:, :, 5:], 5, prefix, None, last_only=True)
-    assert torch.allclose(out[:, :, 0], ref[:, :, -1], atol=1e-5)
+    assert torch.allclose(out[:, :, 0], ref[:, :, -1], **tol)
+    out, _ = gpt.forward(gpt.embed_tokens(x[:, :, 5:]), 5, prefix, None, last_only=True, embedded=True)
+    assert torch.allclose(out[:, :, 0], ref[:, :, -1], **tol)
     cache = gpt.new_cache(4, 3)
     for j in range(5, 8):  # growing window, one token at a time against the cache
         out, _ = gpt.forward(x[:, :, j:j + 1], j, prefix, cache)
-        assert torch.allclose(out[:, :, 0], ref[:, :, j], atol=1e-5)
+        assert torch.allclose(out[:, :, 0], ref[:, :, j], **tol)
     cache = gpt.new_cache(4, 3)  # two tokens then one: causal within the new tokens, cache after
     out, _ = gpt.forward(x[:, :, 5:7], 5, prefix, cache)
-    assert torch.allclose(out, ref[:, :, 5:7], atol=1e-5)
+    assert torch.allclose(out, ref[:, :, 5:7], **tol)
     out, _ = gpt.forward(x[:, :, 7:8], 7, prefix, cache)
-    assert torch.allclose(out[:, :, 0], ref[:, :, 7], atol=1e-5) and cache.n == 3
+    assert torch.allclose(out[:, :, 0], ref[:, :, 7], **tol) and cache.n == 3
+    _, kv = gpt.forward(x[:, :1, :7], 0)  # candidate 0's 7 tokens as the prefix: the last fills the context
+    out, _ = gpt.forward(x[:, :1, 7:8], 7, gpt.make_prefix([t[:, 0] for t in kv]), None)
+    assert torch.allclose(out[:, 0, 0], ref[:, 0, 7], **tol)
 
 
 @pytest.mark.parametrize("rung", ["F", "A-ZOH", "F-blind"])
@@ -186,6 +193,19 @@ def test_batched_rollout_equals_naive_per_candidate_loop(rung, mode, t):
     assert torch.allclose(returns, dyn.naive_rollout(r), atol=1e-4, rtol=1e-5)
     assert torch.equal(dyn(r), returns.min(dim=0).values)  # pessimistic aggregation
     assert torch.equal(returns, trajectory_return(ENV, states, actions))
+    # reused buffers (KV cache, normed inputs) leave nothing behind: fewer candidates, then the same again
+    assert torch.allclose(dyn.rollout(r[:, :2])[2], returns[:, :2], atol=1e-6)
+    assert torch.equal(dyn.rollout(r)[2], returns)
+
+
+@pytest.mark.parametrize("mode", ["sliding", "growing", "recompute"])
+def test_bf16_rollout_is_close_to_the_naive_fp32_loop(mode):
+    horizon, context = 5, 8
+    dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, context_mode=mode, precision="bf16")
+    dyn.begin(random_context(20, horizon, context, seed=20))  # a full window that slides
+    r = 0.3 * (2 * torch.rand(horizon, 6, A, generator=torch.Generator().manual_seed(20)) - 1)
+    returns, ref = dyn.rollout(r)[2], dyn.naive_rollout(r)
+    assert float((returns - ref).abs().max()) < 0.05 * float(ref.abs().mean()) + 0.05
 
 
 def test_sliding_and_growing_agree_while_the_window_has_room():
@@ -221,17 +241,20 @@ def test_state_estimate_uses_fresh_readings_and_ensemble_mean_elsewhere():
     assert torch.equal(dyn.state_estimate, torch.as_tensor(random_context(0, horizon, context).now_held))
 
 
-def test_bf16_is_close_to_fp32():
+@pytest.mark.parametrize("mode", ["sliding", "growing", "recompute"])
+def test_bf16_is_close_to_fp32(mode):
     horizon, context = 4, 8
     ctx = random_context(12, horizon, context)
-    r = torch.zeros(horizon, 4, A)
+    r = 0.3 * (2 * torch.rand(horizon, 4, A, generator=torch.Generator().manual_seed(1)) - 1)
     out = []
     for precision in ("fp32", "bf16"):
-        dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, precision=precision)
+        dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, context_mode=mode,
+                               precision=precision)
         dyn.begin(ctx)
         out.append(dyn.rollout(r)[0])
     scale = float(out[0].abs().mean())
     assert float((out[0] - out[1]).abs().mean()) < 0.05 * scale
+    assert float((out[0][1] - out[1][1]).abs().max()) < 0.1 * scale  # the first prediction: rounding only
 
 
 def test_torch_actor_matches_the_numpy_policy():

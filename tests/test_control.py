@@ -24,12 +24,7 @@ ENV, D, A = "HalfCheetah-v4", 17, 6  # never terminates: every episode runs max_
 TINY = ControlConfig(cem=CEMConfig(candidates=16, elites=4, iterations=2, horizon=4), max_steps=20, episodes=1)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_models(rung: str = "F") -> list:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +30,7 @@ FT = {"epochs": 2, "lr": 1e-3, "batch_size": 8, "rollout_batch": 4, "horizon": H
       "precision": "fp32", "device": "cpu"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def linear_dataset(n: int = 30, steps: int = 100, seed: int = 0) -> Dataset:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 
@@ -14,13 +12,7 @@ from jobs.train import TrainConfig, make_optimizer, train_step
 TINY = {"d_model": 32, "n_layer": 2, "n_head": 2}
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Tiny models gain nothing from threads, and a busy machine makes thread barriers slow."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny(in_dim: int = 7, out_dim: int = 3, context: int = 16, seed: int = 0, **kw) -> WorldModel:

@@ -17,14 +17,7 @@ from jobs.planning.dynamics import AsyncContext, EnsembleDynamics, SimulatorDyna
 from jobs.policy import ActorNet, Policy
 from jobs.sensing.rungs import token_dim
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread avoids oversubscription on a loaded machine (and fixes reductions)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ---------------------------------------------------------------------------------------------

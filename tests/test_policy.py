@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +20,7 @@ TINY = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 32}
 ARGS = dict(total_steps=400, seed=0, checkpoint_every=200, eval_every=200, eval_episodes=2, sac_kwargs=TINY)
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +29,7 @@ TINY = {"d_model": 16, "n_layer": 1, "n_head": 2}
 FAST = {"batch_size": 8, "context": 16, "precision": "fp32", "lr": 3e-3, "device": "cpu"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Tiny models gain nothing from threads, and a busy machine makes thread barriers slow."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def linear_dataset(n: int = 30, steps: int = 40, seed: int = 0, lengths: np.ndarray | None = None) -> Dataset:

@@ -46,10 +46,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from orchestrator.config import load_profile  # noqa: E402
-from orchestrator.grid import Job, job_key, plan  # noqa: E402
+from orchestrator.grid import plan  # noqa: E402
 from store import ledger  # noqa: E402
 from store.layout import Layout  # noqa: E402
 from store.results import committed_keys, write_result  # noqa: E402
+from workers.job import Job, job_key  # noqa: E402
 
 Row = tuple[str, str, str]   # (what, value, note)
 

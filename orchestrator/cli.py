@@ -119,7 +119,7 @@ def cmd_plan(args, cfg, jobs, layout) -> int:
         print()
         return 0
     for j in jobs:
-        deps = ",".join(f"{r}={k[:8]}" for r, k in j.deps.items())
+        deps = ",".join(f"{r}={d.key[:8]}" for r, d in j.deps.items())
         print(f"{j.key[:12]}  {states[j.key]:<8} {j.name}" + (f"  <- {deps}" if deps else ""))
     print()
     for (st, sg), n in sorted(counts.items()):

@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from orchestrator.config import config_hash
-from orchestrator.grid import Job
 from orchestrator.progress import Progress
 from store import ledger
 from store.layout import Layout
 from store.results import committed_keys
+from workers.job import Job
 
 
 @dataclass
@@ -113,10 +113,10 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
         while waiting or pending:
             for key in list(waiting):
                 j = waiting[key]
-                if any(d in summary.failed or d in blocked for d in j.deps.values()):
+                if any(d in summary.failed or d in blocked for d in j.dep_keys()):
                     blocked.add(key)
                     del waiting[key]
-                elif all(d in done for d in j.deps.values()):
+                elif all(d in done for d in j.dep_keys()):
                     ref = remote.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
                                          max_retries=cfg["ray"]["max_retries"], retry_exceptions=False,
                                          name=j.name).remote(j.to_json(), layout.location, tracking_uri,

@@ -1,53 +1,19 @@
-"""Jobs, content-addressed keys and the study DAGs (DESIGN §2).
+"""The study DAGs: each `plan_<study>(cfg)` expands the profile into `workers.job.Job`s.
 
-A job's key hashes its stage, its resolved spec and the keys of its inputs, so the same inputs
-give the same key (done once) and any upstream change re-keys everything downstream. Keys never
-contain timestamps or profile names.
+Keys never contain timestamps or profile names; a job shared by two studies is planned once.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from orchestrator.config import ConfigError, section
-
-CELL_FIELDS: tuple[str, ...] = ("env", "world", "schedule", "rung", "seed", "eval_seed", "arm")
-
-
-@dataclass(frozen=True)
-class Job:
-    key: str
-    study: str
-    stage: str
-    cell: dict            # subset of CELL_FIELDS
-    spec: dict            # the resolved spec the stage computes from (includes the cell)
-    deps: dict            # role -> key of an input job
-    resources: dict       # num_cpus, num_gpus
-
-    @property
-    def name(self) -> str:
-        parts = [self.stage] + [f"{k}={self.cell[k]}" for k in CELL_FIELDS if k in self.cell]
-        return " ".join(parts)
-
-    def to_json(self) -> dict:
-        return {"key": self.key, "study": self.study, "stage": self.stage, "name": self.name, "cell": self.cell,
-                "deps": self.deps, "resources": self.resources, "spec": self.spec}
-
-    @staticmethod
-    def from_json(d: dict) -> Job:
-        return Job(d["key"], d["study"], d["stage"], d["cell"], d["spec"], d["deps"], d["resources"])
+from workers.job import Dep, Job, job_key
 
 
-def job_key(stage: str, spec: dict, deps: dict) -> str:
-    blob = json.dumps({"stage": stage, "spec": spec, "deps": deps}, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(blob.encode()).hexdigest()[:20]
-
-
-def make_job(cfg: dict, study: str, stage: str, cell: dict, spec: dict, deps: dict | None = None) -> Job:
-    deps = dict(deps or {})
+def make_job(cfg: dict, study: str, stage: str, cell: dict, spec: dict, deps: dict[str, Job] | None = None) -> Job:
+    """`deps` maps role -> the input Job; the new job records each as Dep(stage, key)."""
+    deps = {role: Dep(d.stage, d.key) for role, d in (deps or {}).items()}
     spec = {**spec, "cell": cell}
     res = section(cfg, "resources", stage)
     return Job(job_key(stage, spec, deps), study, stage, cell, spec, deps, res)
@@ -66,10 +32,10 @@ def plan_act3(cfg: dict) -> list[Job]:
                 jobs.append(data)
                 for rung in cfg["rungs"]:
                     cell = {"world": world, "schedule": schedule, "rung": rung, "seed": seed}
-                    tr = make_job(cfg, "act3", "train", cell, train_spec, {"data": data.key})
+                    tr = make_job(cfg, "act3", "train", cell, train_spec, {"data": data})
                     pr = make_job(cfg, "act3", "probe", cell,
                                   {"probe": section(cfg, "act3", "probe"), "toy": section(cfg, "act3", "toy"),
-                                   "precision": cfg["precision"]}, {"model": tr.key})
+                                   "precision": cfg["precision"]}, {"model": tr})
                     jobs += [tr, pr]
     return jobs
 
@@ -88,15 +54,15 @@ def plan_act1(cfg: dict) -> list[Job]:
     for env in a1["envs"]:
         pol = make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": section(cfg, "act1", "policy")})
         col = make_job(cfg, "act1", "collect", {"env": env}, {"collect": section(cfg, "act1", "collect")},
-                       {"policy": pol.key})
+                       {"policy": pol})
         jobs += [pol, col]
         for schedule in a1["schedules"]:
             for seed in cfg["seeds"]:
                 for rung in cfg["rungs"]:
                     cell = {"env": env, "schedule": schedule, "rung": rung, "seed": seed}
-                    tr = make_job(cfg, "act1", "train", cell, train_spec, {"data": col.key})
+                    tr = make_job(cfg, "act1", "train", cell, train_spec, {"data": col})
                     ev = make_job(cfg, "act1", "evaluate", cell, {"eval": section(cfg, "eval"),
-                                  "precision": cfg["precision"]}, {"model": tr.key, "data": col.key})
+                                  "precision": cfg["precision"]}, {"model": tr, "data": col})
                     jobs += [tr, ev]
     return jobs
 
@@ -113,9 +79,9 @@ def plan_finetune(cfg: dict) -> list[Job]:
     for tr in (j for j in base if j.stage == "train"):
         for arm in cfg["finetune"]["arms"]:
             cell = {**tr.cell, "arm": arm}
-            ft = make_job(cfg, "finetune", "finetune", cell, ft_spec, {"model": tr.key, "data": tr.deps["data"]})
+            ft = make_job(cfg, "finetune", "finetune", cell, ft_spec, {"model": tr, "data": tr.deps["data"]})
             ev = make_job(cfg, "finetune", "evaluate", cell, {"eval": section(cfg, "eval"), "precision": cfg["precision"]},
-                          {"model": ft.key, "data": tr.deps["data"]})
+                          {"model": ft, "data": tr.deps["data"]})
             jobs += [ft, ev]
     return jobs
 
@@ -136,8 +102,8 @@ def plan_act2(cfg: dict) -> list[Job]:
     base = plan_act1({**cfg, "act1": {**cfg["act1"], "envs": a2["envs"], "schedules": a2["schedules"]}})
     base = [j for j in base if j.stage != "evaluate"]   # control needs the policy and checkpoints only
     jobs: list[Job] = list(base)
-    policy = {j.cell["env"]: j.key for j in base if j.stage == "train_policy"}
-    trains = {(j.cell["env"], j.cell["schedule"], j.cell["rung"], j.cell["seed"]): j.key
+    policy = {j.cell["env"]: j for j in base if j.stage == "train_policy"}
+    trains = {(j.cell["env"], j.cell["schedule"], j.cell["rung"], j.cell["seed"]): j
               for j in base if j.stage == "train"}
     for env in a2["envs"]:
         spec = control_spec(cfg, env)

@@ -6,7 +6,7 @@ import sys
 import time
 from collections import Counter, defaultdict
 
-from orchestrator.grid import Job
+from workers.job import Job
 
 
 def fmt_s(s: float) -> str:

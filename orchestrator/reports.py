@@ -10,9 +10,9 @@ from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
 from analysis.render import write_table
 from analysis.report import Section, table_section, write_report
-from orchestrator.grid import Job
 from store.layout import Layout
 from store.results import read_results
+from workers.job import Job
 
 ACT3_CAPTION = ("Act 3 paired-world probe: peak separation of the predicted velocity trajectories of worlds A "
                 "and B (rung means over seeds), the true target, and delta = F - F-blind paired by seed with its "

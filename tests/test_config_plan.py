@@ -7,7 +7,8 @@ import sys
 import pytest
 
 from orchestrator.config import ConfigError, load_profile
-from orchestrator.grid import job_key, plan
+from orchestrator.grid import plan
+from workers.job import job_key
 
 
 def test_paper_act3_plan_is_full_crossing():
@@ -21,10 +22,10 @@ def test_paper_act3_plan_is_full_crossing():
     keys = {j.key for j in jobs}
     assert len(keys) == 84
     data_keys = {j.key for j in by["toy_data"]}
-    assert all(j.deps["data"] in data_keys for j in by["train"])
+    assert all(j.deps["data"].key in data_keys for j in by["train"])
     train_keys = {j.key: j for j in by["train"]}
     for p in by["probe"]:
-        assert train_keys[p.deps["model"]].cell == p.cell
+        assert train_keys[p.deps["model"].key].cell == p.cell
 
 
 def test_keys_are_content_addresses():

@@ -37,9 +37,9 @@ def test_paper_act2_plan_72_control_9_reference_on_three_seed_checkpoints():
     policies = {j.key: j.cell["env"] for j in by[("act1", "train_policy")]}
     for j in control:
         assert sorted(j.deps) == ["model.0", "model.1", "model.2", "policy"]
-        assert policies[j.deps["policy"]] == j.cell["env"]
+        assert policies[j.deps["policy"].key] == j.cell["env"]
         for seed in (0, 1, 2):
-            t = trains[j.deps[f"model.{seed}"]]
+            t = trains[j.deps[f"model.{seed}"].key]
             assert t.cell == {"env": j.cell["env"], "schedule": j.cell["schedule"], "rung": j.cell["rung"],
                               "seed": seed}
         assert j.spec["control"]["cem"]["horizon"] == (25 if j.cell["env"] == "HalfCheetah-v4" else 12)
@@ -47,7 +47,7 @@ def test_paper_act2_plan_72_control_9_reference_on_three_seed_checkpoints():
     ref = by[("act2", "reference_control")]
     assert sorted((j.cell["env"], j.cell["eval_seed"]) for j in ref) == \
         sorted((e, s) for e in ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4") for s in range(3))
-    assert all(list(j.deps) == ["policy"] and policies[j.deps["policy"]] == j.cell["env"] for j in ref)
+    assert all(list(j.deps) == ["policy"] and policies[j.deps["policy"].key] == j.cell["env"] for j in ref)
     # the checkpoints are Act 1's own train jobs: planned once when both studies run
     act1_train = {j.key for j in plan(cfg, "act1") if j.stage == "train"}
     assert set(trains) <= act1_train

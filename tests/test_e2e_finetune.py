@@ -20,9 +20,9 @@ def test_paper_finetune_plan_each_on_its_own_base():
     assert len(ft) == 108
     assert {j.cell["schedule"] for j in ft} == {"periodic", "jitter50"}
     for j in ft:
-        base = trains[j.deps["model"]]
+        base = trains[j.deps["model"].key]
         assert {k: v for k, v in j.cell.items() if k != "arm"} == base.cell
-    bases = [j.deps["model"] for j in ft]
+    bases = [j.deps["model"].key for j in ft]
     assert len(set(bases)) == 54 and all(bases.count(b) == 2 for b in set(bases))   # both arms share a base
 
 

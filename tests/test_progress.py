@@ -2,8 +2,8 @@
 
 import io
 
-from orchestrator.grid import Job
 from orchestrator.progress import Progress
+from workers.job import Job
 
 
 def job(stage, i):

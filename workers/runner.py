@@ -14,11 +14,11 @@ import time
 import traceback
 from datetime import UTC, datetime
 
-from orchestrator.grid import Job
 from store import ledger
 from store.layout import Layout
 from store.results import is_committed, write_result
 from store.tracking import JobRun
+from workers.job import Job
 
 CURVE_FLUSH = 500  # buffered step metrics per MLflow batch
 
@@ -65,7 +65,7 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
                                           "pid": os.getpid(), "host": host})
     tags = {"asyncwm.key": job.key, "study": job.study, "stage": job.stage, "profile": provenance.get("profile", ""),
             **{k: str(v) for k, v in job.cell.items()}}
-    run = JobRun.start(tracking_uri, experiment_id, job.key, job.name, tags, {"spec": job.spec, "deps": job.deps})
+    run = JobRun.start(tracking_uri, experiment_id, job.key, job.name, tags, {"spec": job.spec, "deps": {r: d.key for r, d in job.deps.items()}})
     curves = CurveLogger(run)
     try:
         device = resolve_device(provenance.get("device", "cpu"))

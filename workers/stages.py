@@ -17,8 +17,8 @@ import torch
 from jobs.envs.latched import LatchedConfig, toy_dataset
 from jobs.probe import ProbeConfig, probe
 from jobs.sensing.dataset import Dataset, Norm
-from orchestrator.grid import Job
 from store.layout import Layout
+from workers.job import Job
 
 
 @dataclass
@@ -53,6 +53,12 @@ def predictor(model: torch.nn.Module, precision: str, device: str) -> Callable[[
     return predict
 
 
+def dep_dir(job: Job, layout: Layout, role: str):
+    """The artifact folder of the job's input `role` (its own stage and key)."""
+    dep = job.deps[role]
+    return layout.artifacts_dir(dep.stage, dep.key, create=False)
+
+
 def toy_config(spec: dict) -> LatchedConfig:
     t = spec["toy"]
     return LatchedConfig(m=t["m"], alpha=t["alpha"], dt=t["dt"], n_steps=t["steps"])
@@ -70,11 +76,11 @@ def stage_toy_data(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
 
 def load_training_data(job: Job, layout: Layout) -> Dataset:
     """Act 3: the toy dataset as generated. Act 1: the raw collection seen through the cell's schedule."""
-    if job.study == "act3":
-        return Dataset.load(layout.artifacts_dir("toy_data", job.deps["data"], create=False))
+    if job.deps["data"].stage == "toy_data":
+        return Dataset.load(dep_dir(job, layout, "data"))
     # act1 and finetune: the dependency "data" is the collect job
     from jobs.envs.mujoco import async_view
-    raw = Dataset.load(layout.artifacts_dir("collect", job.deps["data"], create=False))
+    raw = Dataset.load(dep_dir(job, layout, "data"))
     return async_view(raw, job.cell["schedule"], job.cell["seed"])
 
 
@@ -96,7 +102,7 @@ def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.collect import collect, dataset_stats
 
     c = job.spec["collect"]
-    ds = collect(job.cell["env"], layout.artifacts_dir("train_policy", job.deps["policy"], create=False),
+    ds = collect(job.cell["env"], dep_dir(job, layout, "policy"),
                  c["episodes"], c["max_steps"], c["seed"], deterministic=c["deterministic"],
                  terminate_when_unhealthy=c["terminate_when_unhealthy"])
     ds.save(layout.artifacts_dir(job.stage, job.key))
@@ -109,8 +115,7 @@ def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.sensing.dataset import split_episodes
     from jobs.train import load_checkpoint
 
-    model_stage = "finetune" if job.study == "finetune" else "train"
-    model, meta = load_checkpoint(layout.artifacts_dir(model_stage, job.deps["model"], create=False))
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
     if meta["rung"] != job.cell["rung"]:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     ds = load_training_data(job, layout)
@@ -148,7 +153,7 @@ def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
 def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.train import load_checkpoint
 
-    model, meta = load_checkpoint(layout.artifacts_dir("train", job.deps["model"], create=False))
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
     if meta["rung"] != job.cell["rung"]:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     norm = Norm.from_json(meta["norm"])
@@ -168,7 +173,7 @@ def stage_finetune(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     cfg = FinetuneConfig(arm=job.cell["arm"], epochs=f["epochs"], lr=f["lr"], weight_decay=t["weight_decay"],
                          grad_clip=t["grad_clip"], batch_size=t["batch_size"], rollout_batch=f["rollout_batch"],
                          steps_per_epoch=f["steps_per_epoch"] or None, precision=job.spec["precision"], device=ctx.device)
-    out = finetune(layout.artifacts_dir("train", job.deps["model"], create=False), load_training_data(job, layout), cfg,
+    out = finetune(dep_dir(job, layout, "model"), load_training_data(job, layout), cfg,
                    job.cell["seed"], layout.artifacts_dir(job.stage, job.key), log=ctx.log_metric,
                    should_stop=ctx.should_stop)
     metrics = {"best_epoch": out.best_epoch, "best_val_skill": out.best_val_skill, "base_val_skill": out.base_val_skill,
@@ -220,11 +225,11 @@ def stage_control(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     c = job.cell
     models = []
     for role in sorted(r for r in job.deps if r.startswith("model.")):
-        model, meta = load_checkpoint(layout.artifacts_dir("train", job.deps[role], create=False), ctx.device)
+        model, meta = load_checkpoint(dep_dir(job, layout, role), ctx.device)
         if meta["rung"] != c["rung"]:
             raise RuntimeError(f"checkpoint {role} rung {meta['rung']} != job rung {c['rung']}")
         models.append((model, meta))
-    policy = load_policy(layout.artifacts_dir("train_policy", job.deps["policy"], create=False))
+    policy = load_policy(dep_dir(job, layout, "policy"))
     cfg = control_config(job, ctx.device)
     return _episodes(job, layout, ctx, lambda e: control_episode(c["env"], c["rung"], models, policy, c["schedule"],
                                                                    c["eval_seed"], e, cfg))
@@ -236,7 +241,7 @@ def stage_reference_control(job: Job, layout: Layout, ctx: StageContext) -> Stag
     from jobs.policy import load_policy
 
     c = job.cell
-    policy = load_policy(layout.artifacts_dir("train_policy", job.deps["policy"], create=False))
+    policy = load_policy(dep_dir(job, layout, "policy"))
     threads = int(job.resources.get("num_cpus", 1) or 1)
     cfg = control_config(job, "cpu", sim_threads=threads if threads > 1 else 0)
     return _episodes(job, layout, ctx, lambda e: reference_episode(c["env"], policy, c["eval_seed"], e, cfg))

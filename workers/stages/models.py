@@ -1,0 +1,112 @@
+"""World-model stages: toy data, training, evaluation, the probe and fine-tuning."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from jobs.envs.latched import LatchedConfig, toy_dataset
+from jobs.probe import ProbeConfig, probe
+from jobs.sensing.dataset import Dataset, Norm
+from store.layout import Layout
+from workers.job import Job
+from workers.stages.common import StageContext, StageOutput, dep_dir, predictor
+
+
+def toy_config(spec: dict) -> LatchedConfig:
+    t = spec["toy"]
+    return LatchedConfig(m=t["m"], alpha=t["alpha"], dt=t["dt"], n_steps=t["steps"])
+
+
+def stage_toy_data(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    c = job.cell
+    ds = toy_dataset(c["world"], c["schedule"], c["seed"], job.spec["toy"]["episodes"], toy_config(job.spec))
+    ds.save(layout.artifacts_dir(job.stage, job.key))
+    gate_rate = float(ds.refresh[:, : ds.n_steps + 1, ds.meta["m"]].mean())
+    metrics = {"episodes": ds.n_episodes, "transitions": int(ds.lengths.sum()), "gate_refresh_rate": gate_rate,
+               "state_std_mean": float(ds.states.std(axis=(0, 1)).mean())}
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], metrics)
+
+
+def load_training_data(job: Job, layout: Layout) -> Dataset:
+    """Act 3: the toy dataset as generated. Act 1: the raw collection seen through the cell's schedule."""
+    if job.deps["data"].stage == "toy_data":
+        return Dataset.load(dep_dir(job, layout, "data"))
+    # act1 and finetune: the dependency "data" is the collect job
+    from jobs.envs.mujoco import async_view
+    raw = Dataset.load(dep_dir(job, layout, "data"))
+    return async_view(raw, job.cell["schedule"], job.cell["seed"])
+
+
+def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.evaluate import evaluate
+    from jobs.sensing.dataset import split_episodes
+    from jobs.train import load_checkpoint
+
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
+    if meta["rung"] != job.cell["rung"]:
+        raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
+    ds = load_training_data(job, layout)
+    test = split_episodes(ds.n_episodes, meta.get("train", {}).get("split_seed", 0))["test"]
+    e = job.spec["eval"]
+    rows = evaluate(predictor(model, job.spec["precision"], ctx.device), job.cell["rung"], Norm.from_json(meta["norm"]),
+                    ds, test, stride=e["stride"], horizon=e["horizon"], context=model.cfg.context)
+    head = {f"{r['metric']}.{r['protocol']}.{r['tier']}.k{r['horizon']}": r["value"] for r in rows
+            if r["horizon"] in (5, 15, 50) and r["metric"] in ("zoh_skill", "transition_mse")}
+    from jobs.evaluate import start_points
+    n_start = len(start_points(ds.lengths, test, e["stride"], e["horizon"], model.cfg.context)[0])
+    head["start_points"] = n_start    # test episodes shorter than context + horizon contribute none
+    return StageOutput(rows + [{"metric": "start_points", "value": float(n_start)}], head)
+
+
+def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.train import TrainConfig, train
+
+    ds = load_training_data(job, layout)
+    t = job.spec["train"]
+    cfg = TrainConfig(lr=t["lr"], weight_decay=t["weight_decay"], grad_clip=t["grad_clip"], batch_size=t["batch_size"],
+                      epochs=t["epochs"], context=job.spec["model"]["context"], precision=job.spec["precision"],
+                      device=ctx.device)
+    workdir = layout.artifacts_dir(job.stage, job.key)
+    resume_point = workdir / "epoch.json"
+    resumed_from = json.loads(resume_point.read_text())["epoch"] if resume_point.exists() else 0
+    out = train(ds, job.cell["rung"], job.spec["model"], cfg, job.cell["seed"], workdir,
+                log=ctx.log_metric, should_stop=ctx.should_stop)
+    metrics = {"resumed_from_epoch": resumed_from, "best_val_loss": out.best_val_loss, "best_epoch": out.best_epoch, "test_loss": out.test_loss,
+               "epochs_run": out.epochs_run, "optimizer_steps": out.steps, "train_wall_s": out.wall_s}
+    attempt_only = {"resumed_from_epoch", "train_wall_s"}   # MLflow only: results stay attempt-independent
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items() if k not in attempt_only], metrics)
+
+
+def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.train import load_checkpoint
+
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
+    if meta["rung"] != job.cell["rung"]:
+        raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
+    norm = Norm.from_json(meta["norm"])
+    p = job.spec["probe"]
+    rows = probe(predictor(model, job.spec["precision"], ctx.device), job.cell["rung"], norm, job.cell["world"],
+                 job.cell["schedule"], toy_config(job.spec), ProbeConfig(pairs=p["pairs"], probe_seed=p["probe_seed"]))
+    if not all(np.isfinite(r["value"]) for r in rows):
+        raise FloatingPointError("probe produced a non-finite separation (diverging rollout)")
+    metrics = {f"{r['metric']}.{r['protocol']}": r["value"] for r in rows}
+    return StageOutput(rows, metrics)
+
+
+def stage_finetune(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
+    from jobs.finetune import FinetuneConfig, finetune
+
+    f, t = job.spec["finetune"], job.spec["train"]
+    cfg = FinetuneConfig(arm=job.cell["arm"], epochs=f["epochs"], lr=f["lr"], weight_decay=t["weight_decay"],
+                         grad_clip=t["grad_clip"], batch_size=t["batch_size"], rollout_batch=f["rollout_batch"],
+                         steps_per_epoch=f["steps_per_epoch"] or None, precision=job.spec["precision"], device=ctx.device)
+    out = finetune(dep_dir(job, layout, "model"), load_training_data(job, layout), cfg,
+                   job.cell["seed"], layout.artifacts_dir(job.stage, job.key), log=ctx.log_metric,
+                   should_stop=ctx.should_stop)
+    metrics = {"best_epoch": out.best_epoch, "best_val_skill": out.best_val_skill, "base_val_skill": out.base_val_skill,
+               "epochs_run": out.epochs_run, "optimizer_steps": out.steps}
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], {**metrics, "ft_wall_s": out.wall_s})
+
+

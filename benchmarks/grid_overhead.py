@@ -239,8 +239,7 @@ def bench_ray(args: argparse.Namespace, work: Path) -> list[Row]:
                      f"ideal {ms(ideal)} on {c} slots; overhead {ms(over)} per task; " + frac(over, job_s)))
 
         # The real driver loop: run_grid -> ray.remote(execute) -> ray.wait, trivial stage.
-        cfg = load_profile("paper")
-        cfg["device"] = "cpu"
+        cfg = load_profile("paper", ["device=cpu"])
         jobs = noop_jobs(n, "driver")
         out = io.StringIO()
         warm_jobs = noop_jobs(c, "warm-driver")

@@ -1,7 +1,9 @@
-# paper: full fidelity (SPEC values), for a GPU cluster.
+# paper: full fidelity (the paper's settings), for a GPU cluster. The one full profile: every other
+# profile (local, smoke, or a FILE.yaml of yours) names `base: paper` (or another profile) and the fields it changes.
 name: paper
 precision: bf16        # bf16 | fp32 autocast for world-model training/inference (fp32 kept as reference)
 device: auto           # auto | cpu | cuda
+max_jobs: 20000        # a plan with more jobs is refused (raise it for a bigger grid)
 seeds: [0, 1, 2]       # training seed = schedule seed of a cell
 rungs: [A-ZOH, F-blind, F]
 model: {d_model: 128, n_layer: 4, n_head: 4, context: 32}
@@ -14,7 +16,7 @@ act1:
   collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 128, n_layer: 4, n_head: 4}
   train: {epochs: 15}
-act2:                  # closed-loop CEM control on Act 1's policies and checkpoints (SPEC §6)
+act2:                  # closed-loop CEM control on Act 1's policies and checkpoints
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter50]
   eval_seeds: {Ant-v4: 6, HalfCheetah-v4: 3, Walker2d-v4: 3}   # evaluation seeds 0..n-1 per env
@@ -32,7 +34,7 @@ finetune:
   epochs: 5
   lr: 1.0e-4
   rollout_batch: 32
-  steps_per_epoch: 0      # 0 = one teacher-forced epoch of windows, for both arms
+  steps_per_epoch: null   # null = one teacher-forced epoch of windows, for both arms
 act3:
   worlds: [reveal, causal]
   schedules: [periodic, jitter50]

@@ -14,6 +14,9 @@ PROBE_SCHEDULES: tuple[str, ...] = ("periodic", "jitter50")      # the schedules
 PROTOCOLS: tuple[str, ...] = ("cutoff", "sensor_faithful")        # rollout protocols
 TIERS: tuple[str, ...] = ("fast", "medium", "slow")
 ARMS: tuple[str, ...] = ("aligned", "teacher_forced")             # fine-tuning arms
+CONTEXT_MODES: tuple[str, ...] = ("sliding", "growing", "recompute")   # Act 2 planner context handling
+VELOCITY_MODES: tuple[str, ...] = ("mean", "next")                    # Act 2 forward-velocity reading
+PRECISIONS: tuple[str, ...] = ("bf16", "fp32")                         # world-model autocast precision
 STUDIES: tuple[str, ...] = ("act1", "act2", "act3", "finetune")
 STAGES: tuple[str, ...] = ("train_policy", "collect", "toy_data", "train", "evaluate", "probe", "finetune",
                            "control", "reference_control")

@@ -1,4 +1,4 @@
-"""`asyncwm` command line: plan | run | status | report | query (DESIGN §3)."""
+"""`asyncwm` command line: plan | run | status | report | query."""
 
 from __future__ import annotations
 
@@ -10,14 +10,17 @@ from collections import Counter
 from pathlib import Path
 
 from configs import PROFILES
-from orchestrator.config import ConfigError, load_profile
+from orchestrator.config import ConfigError, load_profile, profile_label
 from orchestrator.grid import STUDY_CHOICES, plan
+from orchestrator.states import job_states
 
 DEFAULT_PROFILE = "local"
 
 
 def _common(p: argparse.ArgumentParser, study: bool = True) -> None:
-    p.add_argument("--profile", default=DEFAULT_PROFILE, help=f"one of {', '.join(PROFILES)} (default {DEFAULT_PROFILE})")
+    p.add_argument("--profile", default=DEFAULT_PROFILE,
+                   help=f"one of {', '.join(PROFILES)}, or a FILE.yaml naming `base: <profile>` and the fields it "
+                        f"changes (default {DEFAULT_PROFILE})")
     if study:
         p.add_argument("--study", default="all", help=f"one of {', '.join(STUDY_CHOICES)} (default all)")
     p.add_argument("--root", default=None, help="store root (default ./asyncwm-runs/<profile>)")
@@ -52,7 +55,7 @@ def root_of(args) -> Path | str:
     from store.remote import is_remote_uri
     if args.root and is_remote_uri(args.root):
         return args.root
-    return Path(args.root or os.path.join("asyncwm-runs", args.profile)).resolve()
+    return Path(args.root or os.path.join("asyncwm-runs", profile_label(args.profile))).resolve()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,16 +98,6 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
-def job_states(jobs, layout) -> dict[str, str]:
-    from store import ledger
-    from store.results import committed_keys
-    done = committed_keys(layout)
-    failed = {f["key"] for f in ledger.failures(layout)}
-    running = {r["key"] for r in ledger.running(layout)}
-    return {j.key: "done" if j.key in done else "failed" if j.key in failed else "running" if j.key in running
-            else "pending" for j in jobs}
-
-
 def cmd_plan(args, cfg, jobs, layout) -> int:
     states = job_states(jobs, layout)
     counts = Counter((j.study, j.stage) for j in jobs)
@@ -112,7 +105,7 @@ def cmd_plan(args, cfg, jobs, layout) -> int:
         by_study: dict = {}
         for (st, sg), n in counts.items():
             by_study.setdefault(st, {})[sg] = n
-        json.dump({"profile": cfg["name"], "study": args.study, "root": layout.display, "counts": by_study,
+        json.dump({"profile": cfg.name, "study": args.study, "root": layout.display, "counts": by_study,
                    "states": dict(Counter(states.values())),
                    "jobs": [{**{k: v for k, v in j.to_json().items() if k != "spec"}, "state": states[j.key]}
                             for j in jobs]}, sys.stdout, indent=1)

@@ -1,39 +1,117 @@
-"""Profiles: load, override with --set, validate before any job starts.
+"""Profiles: load (a built-in name or a partial YAML file), override with --set, validate once.
 
-A profile is a YAML tree (configs/<name>.yaml). `--set a.b=value` may only change a field that
-exists; values are parsed as YAML. Validation names the offending field and the allowed values.
+A profile file holds `base: <profile>` and only the fields it changes; `configs/paper.yaml` is the
+full tree and the built-in `local` and `smoke` are deltas of it. `--set a.b=value` may change only a
+field that exists; values are YAML without anchors or aliases. The result is a frozen
+`jobs.config.Profile`; every error is a `ConfigError` naming the field and the allowed values.
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
+import re
+from pathlib import Path
 from typing import Any
 
 import yaml
+from pydantic import ValidationError
 
 from configs import CONFIG_DIR, PROFILES
-from jobs.envs.latched import WORLDS
-from jobs.envs.mujoco import ENVS
-from jobs.finetune import ARMS
-from jobs.probe import PROBE_SCHEDULES
-from jobs.sensing.rungs import RUNGS
-from jobs.sensing.schedules import SCHEDULES
+from jobs.config import Profile
+
+MAX_YAML_BYTES = 1_000_000
+MAX_YAML_DEPTH = 16
+MAX_BASES = 8
 
 
 class ConfigError(ValueError):
     """A bad profile, override or CLI value; raised before any job starts."""
 
 
-def load_profile(name: str, sets: list[str] | None = None) -> dict:
-    if name not in PROFILES:
-        raise ConfigError(f"unknown profile {name!r}; allowed: {', '.join(PROFILES)}")
-    cfg = yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())
+def is_profile_file(name: str) -> bool:
+    return name.endswith((".yaml", ".yml")) or "/" in name
+
+
+def profile_label(name: str) -> str:
+    """The name a profile argument goes by (the file stem for a profile file)."""
+    return Path(name).stem if is_profile_file(name) else name
+
+
+def load_profile(name: str, sets: list[str] | None = None) -> Profile:
+    """The validated profile `name` (built-in or FILE.yaml) with `sets` applied."""
+    tree = _resolve(name, depth=0)
     for item in sets or []:
-        apply_set(cfg, item)
-    validate(cfg)
-    return cfg
+        apply_set(tree, item)
+    return validate(tree)
+
+
+def load_tree(name: str, sets: list[str] | None = None) -> dict:
+    """The profile as a plain dict (for diffs against another profile)."""
+    return load_profile(name, sets).model_dump(mode="json")
+
+
+def _resolve(name: str, depth: int) -> dict:
+    if depth > MAX_BASES:
+        raise ConfigError(f"profile {name!r}: more than {MAX_BASES} levels of base:")
+    if is_profile_file(name):
+        path = Path(name)
+        if not path.is_file():
+            raise ConfigError(f"profile file {name!r} does not exist")
+        text, where = path.read_text(encoding="utf-8", errors="replace"), str(path)
+    elif name in PROFILES:
+        text, where = (CONFIG_DIR / f"{name}.yaml").read_text(), name
+    else:
+        raise ConfigError(f"unknown profile {name!r}; allowed: {', '.join(PROFILES)} or a FILE.yaml")
+    tree = parse_yaml(text, where)
+    if not isinstance(tree, dict):
+        raise ConfigError(f"profile {where}: must be a mapping of fields")
+    base = tree.pop("base", None)
+    if base is None:
+        if where != "paper" and "name" not in tree:
+            raise ConfigError(f"profile {where}: needs `base: {'|'.join(PROFILES)}` (or every field)")
+        return tree
+    if not isinstance(base, str) or (base not in PROFILES and not is_profile_file(base)):
+        raise ConfigError(f"profile {where}: base must be one of {', '.join(PROFILES)}, got {base!r}")
+    if is_profile_file(base) and is_profile_file(name):
+        base = str(Path(name).parent / base)
+    merged = _resolve(base, depth + 1)
+    _merge(merged, tree, "")
+    merged["name"] = tree.get("name", profile_label(name))
+    return merged
+
+
+def _merge(into: dict, delta: dict, where: str) -> None:
+    for k, v in delta.items():
+        if k not in into:
+            raise ConfigError(f"unknown field {where + str(k)!r}; allowed: {', '.join(sorted(map(str, into)))}")
+        if isinstance(v, dict) and isinstance(into[k], dict):
+            _merge(into[k], v, f"{where}{k}.")
+        else:
+            into[k] = v
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """YAML with no anchors or aliases, at most MAX_YAML_DEPTH levels deep; errors as ConfigError."""
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError(f"{where}: more than {MAX_YAML_BYTES} bytes of YAML")
+    try:
+        depth = 0
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise ConfigError(f"{where}: YAML anchors and aliases (&, *) are not allowed")
+            if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_YAML_DEPTH:
+                    raise ConfigError(f"{where}: nested more than {MAX_YAML_DEPTH} levels deep")
+            elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+        return yaml.safe_load(text)
+    except ConfigError:
+        raise
+    except (yaml.YAMLError, RecursionError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"{where}: not valid YAML ({first})") from None
 
 
 def apply_set(cfg: dict, item: str) -> None:
@@ -51,14 +129,14 @@ def apply_set(cfg: dict, item: str) -> None:
             old = node[part]
             if isinstance(old, dict):
                 raise ConfigError(f"--set {path!r} names a section; allowed fields: {', '.join(sorted(old))}")
-            node[part] = _parse_value(raw)
+            node[part] = _parse_value(raw, path)
         else:
             node = node[part]
 
 
-def _parse_value(raw: str) -> Any:
+def _parse_value(raw: str, path: str) -> Any:
     """YAML value, with YAML 1.1's gap filled: '1e30' and '3e-4' are numbers, not strings."""
-    v = yaml.safe_load(raw)
+    v = parse_yaml(raw, f"--set {path}")
     if isinstance(v, str):
         try:
             return float(v)
@@ -67,136 +145,63 @@ def _parse_value(raw: str) -> Any:
     return v
 
 
-def _positive(cfg: dict, path: str, kind: type = int, allow_zero: bool = False) -> None:
-    v: Any = cfg
-    for p in path.split("."):
-        v = v[p]
-    ok_type = isinstance(v, (int, float)) and not isinstance(v, bool) if kind is float else isinstance(v, int) and not isinstance(v, bool)
-    if not ok_type or (v < 0 if allow_zero else v <= 0):
-        need = "a non-negative" if allow_zero else "a positive"
-        raise ConfigError(f"{path} must be {need} {'number' if kind is float else 'integer'}, got {v!r}")
+def validate(tree: dict) -> Profile:
+    """The typed profile, or ConfigError naming the first bad field."""
+    try:
+        return Profile.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc.errors()[0])) from None
 
 
-def _choice(cfg: dict, path: str, allowed: tuple[str, ...], many: bool = False) -> None:
-    v: Any = cfg
-    for p in path.split("."):
-        v = v[p]
-    vals = v if many else [v]
-    if many and (not isinstance(v, list) or not v):
-        raise ConfigError(f"{path} must be a non-empty list; allowed values: {', '.join(allowed)}")
-    for x in vals:
-        if x not in allowed:
-            raise ConfigError(f"{path}: unknown value {x!r}; allowed: {', '.join(allowed)}")
-    if many and len(set(vals)) != len(vals):
-        raise ConfigError(f"{path} has duplicates: {vals}")
+_WHAT = {"int": "integer", "float": "number"}
 
 
-def validate(cfg: dict) -> None:
-    """Check every field of the profile tree (see configs/paper.yaml for the reference tree)."""
-    ref = yaml.safe_load((CONFIG_DIR / "paper.yaml").read_text())
-    _same_tree(ref, cfg, "")
-    _choice(cfg, "precision", ("bf16", "fp32"))
-    _choice(cfg, "device", ("auto", "cpu", "cuda"))
-    _choice(cfg, "rungs", RUNGS, many=True)
-    _choice(cfg, "act3.worlds", WORLDS, many=True)
-    _choice(cfg, "act1.envs", ENVS, many=True)
-    _choice(cfg, "act1.schedules", SCHEDULES, many=True)
-    _choice(cfg, "finetune.schedules", SCHEDULES, many=True)
-    _choice(cfg, "finetune.arms", ARMS, many=True)
-    _positive(cfg, "finetune.epochs")
-    _positive(cfg, "finetune.rollout_batch")
-    _positive(cfg, "finetune.lr", float)
-    _positive(cfg, "finetune.steps_per_epoch", allow_zero=True)
-    for flag in ("deterministic", "terminate_when_unhealthy"):
-        if not isinstance(cfg["act1"]["collect"][flag], bool):
-            raise ConfigError(f"act1.collect.{flag} must be true or false")
-    _choice(cfg, "act3.schedules", PROBE_SCHEDULES, many=True)
-    _validate_act2(cfg)
-    if not isinstance(cfg["seeds"], list) or not cfg["seeds"] or any(not isinstance(s, int) or s < 0 for s in cfg["seeds"]):
-        raise ConfigError(f"seeds must be a non-empty list of non-negative integers, got {cfg['seeds']!r}")
-    for p in ("model.d_model", "model.n_layer", "model.n_head", "model.context", "train.batch_size",
-              "train.epochs", "eval.horizon", "eval.stride", "act3.toy.episodes", "act3.toy.steps",
-              "act3.toy.m", "act3.probe.pairs", "act1.policy.steps", "act1.policy.checkpoint_every",
-              "act1.policy.eval_every", "act1.policy.eval_episodes", "act1.collect.episodes", "act1.collect.max_steps",
-              "act1.model.d_model", "act1.model.n_layer", "act1.model.n_head", "act1.train.epochs"):
-        _positive(cfg, p)
-    for p in ("train.lr", "train.grad_clip", "act3.toy.dt"):
-        _positive(cfg, p, float)
-    for p in ("train.weight_decay",):
-        _positive(cfg, p, float, allow_zero=True)
-    _positive(cfg, "act3.probe.probe_seed", allow_zero=True)
-    _positive(cfg, "act1.policy.seed", allow_zero=True)
-    _positive(cfg, "act1.collect.seed", allow_zero=True)
-    if cfg["act1"]["model"]["d_model"] % cfg["act1"]["model"]["n_head"]:
-        raise ConfigError("act1.model.d_model must be divisible by act1.model.n_head")
-    if cfg["act1"]["collect"]["episodes"] < 10:
-        raise ConfigError(f"act1.collect.episodes must be >= 10 (80/10/10 split), got {cfg['act1']['collect']['episodes']}")
-    need = cfg["model"]["context"] + cfg["eval"]["horizon"]
-    if cfg["act1"]["collect"]["max_steps"] < need:
-        raise ConfigError(f"act1.collect.max_steps must be >= context + eval.horizon = {need}")
-    _positive(cfg, "ray.num_cpus", allow_zero=True)
-    _positive(cfg, "ray.max_retries", allow_zero=True)
-    if cfg["model"]["d_model"] % cfg["model"]["n_head"]:
-        raise ConfigError("model.d_model must be divisible by model.n_head")
-    if cfg["act3"]["toy"]["steps"] < 87:
-        raise ConfigError(f"act3.toy.steps must be >= 87 (the probe uses steps 5..86), got {cfg['act3']['toy']['steps']}")
-    if cfg["act3"]["toy"]["episodes"] < 10:
-        raise ConfigError(f"act3.toy.episodes must be >= 10 (80/10/10 split), got {cfg['act3']['toy']['episodes']}")
-    if cfg["model"]["context"] != 32:
-        raise ConfigError("model.context must be 32 (rollouts and the probe use 32 context steps)")
-    for stage, res in cfg["resources"].items():
-        _positive(cfg, f"resources.{stage}.num_cpus", float, allow_zero=True)
-        _positive(cfg, f"resources.{stage}.num_gpus", float, allow_zero=True)
-        if res["num_cpus"] == 0 and res["num_gpus"] == 0:
-            raise ConfigError(f"resources.{stage} requests nothing; give num_cpus or num_gpus > 0")
+def _describe(err: dict) -> str:
+    loc = ".".join(str(p) for p in err["loc"] if not isinstance(p, int) and p != "[key]")
+    kind, ctx, value = err["type"], err.get("ctx", {}), err.get("input")
+    what = "integer" if isinstance(value, int) or "int" in kind else "number"
+    shown = _short(value)
+    if kind == "literal_error":
+        allowed = ", ".join(re.findall(r"'([^']*)'", str(ctx.get("expected", "")))) or str(ctx.get("expected"))
+        return f"{loc}: unknown value {shown}; allowed: {allowed}"
+    if kind == "extra_forbidden":
+        return f"unknown field {loc!r}"
+    if kind == "missing":
+        return f"missing field {loc!r}"
+    if kind in ("greater_than", "greater_than_equal"):
+        bound = ctx.get("gt", ctx.get("ge"))
+        if bound == 0:
+            need = "a positive" if kind == "greater_than" else "a non-negative"
+            return f"{loc} must be {need} {what}, got {shown}"
+        return f"{loc} must be {'>' if kind == 'greater_than' else '>='} {bound}, got {shown}"
+    if kind in ("less_than_equal", "less_than"):
+        return f"{loc} must be <= {ctx.get('le', ctx.get('lt'))}, got {shown}"
+    if kind == "finite_number":
+        return f"{loc} must be a finite number, got {shown}"
+    if kind in ("int_type", "int_parsing", "int_from_float"):
+        return f"{loc} must be an integer, got {shown}"
+    if kind in ("float_type", "float_parsing"):
+        return f"{loc} must be a number, got {shown}"
+    if kind == "string_type":
+        return f"{loc} must be a string, got {shown}"
+    if kind == "bool_type":
+        return f"{loc} must be true or false, got {shown}"
+    if kind in ("too_short", "too_long"):
+        return f"{loc} must be a list of 1 to {ctx.get('max_length', '?')} values, got {shown}"
+    if kind in ("list_type", "dict_type", "model_type", "model_attributes_type"):
+        return f"{loc} must be a {'list' if kind == 'list_type' else 'section'}, got {shown}"
+    if kind == "string_pattern_mismatch":
+        return f"{loc} must match {ctx.get('pattern')}, got {shown}"
+    if kind == "value_error":
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        return msg if not loc or msg.startswith(loc) else f"{loc}: {msg}"
+    return f"{loc}: {err['msg']} (got {shown})"
 
 
-def _validate_act2(cfg: dict) -> None:
-    from jobs.envs.rewards import VELOCITY_MODES
-    from jobs.planning.dynamics import CONTEXT_MODES
-
-    _choice(cfg, "act2.envs", ENVS, many=True)
-    _choice(cfg, "act2.schedules", SCHEDULES, many=True)
-    _choice(cfg, "act2.context_mode", CONTEXT_MODES)
-    _choice(cfg, "act2.velocity", VELOCITY_MODES)
-    for p in ("act2.reference_seeds", "act2.episodes", "act2.max_steps", "act2.cem.candidates", "act2.cem.elites",
-              "act2.cem.iterations"):
-        _positive(cfg, p)
-    _positive(cfg, "act2.cem.beta", float)
-    for env in ENVS:
-        _positive(cfg, f"act2.eval_seeds.{env}")
-        _positive(cfg, f"act2.horizon.{env}")
-    a2 = cfg["act2"]
-    if a2["cem"]["elites"] > a2["cem"]["candidates"]:
-        raise ConfigError(f"act2.cem.elites ({a2['cem']['elites']}) must be <= act2.cem.candidates "
-                          f"({a2['cem']['candidates']})")
-    if not isinstance(a2["terminate_when_unhealthy"], bool):
-        raise ConfigError("act2.terminate_when_unhealthy must be true or false")
-    if a2["context_mode"] == "growing":
-        for env in ENVS:
-            if a2["horizon"][env] > cfg["model"]["context"]:
-                raise ConfigError(f"act2.horizon.{env} must be <= model.context with context_mode growing")
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
-def _same_tree(ref: dict, cfg: dict, where: str) -> None:
-    for k in cfg:
-        if k not in ref:
-            raise ConfigError(f"unknown field {where + k!r}; allowed: {', '.join(sorted(ref))}")
-    for k, v in ref.items():
-        if k not in cfg:
-            raise ConfigError(f"missing field {where + k!r}")
-        if isinstance(v, dict):
-            if not isinstance(cfg[k], dict):
-                raise ConfigError(f"{where + k} must be a section with fields {', '.join(sorted(v))}")
-            _same_tree(v, cfg[k], f"{where}{k}.")
-
-
-def config_hash(cfg: dict) -> str:
-    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def section(cfg: dict, *path: str) -> dict:
-    node = cfg
-    for p in path:
-        node = node[p]
-    return copy.deepcopy(node)
+def config_hash(cfg: Profile) -> str:
+    return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]

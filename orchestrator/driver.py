@@ -12,10 +12,10 @@ import socket
 import subprocess
 import sys
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.progress import Progress
 from store import ledger
@@ -53,7 +53,7 @@ def code_version() -> str:
     return "asyncwm-" + version("asyncwm")
 
 
-def start_ray(cfg: dict, address: str | None) -> bool:
+def start_ray(cfg: Profile, address: str | None) -> bool:
     """Connect to a cluster or start a local one bound to 127.0.0.1. Returns True if we started it."""
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # loopback-only local cluster
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
@@ -64,13 +64,13 @@ def start_ray(cfg: dict, address: str | None) -> bool:
     if address:
         ray.init(address=address, logging_level="WARNING", log_to_driver=True)
         return True
-    n = cfg["ray"]["num_cpus"] or os.cpu_count() or 1
+    n = cfg.ray.num_cpus or os.cpu_count() or 1
     # address="local": always a fresh local cluster, never one some other process started here
     ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=True)
     return True
 
 
-def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
+def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
              retry_failed: bool = False, out=sys.stderr) -> RunSummary:
     t_start = time.perf_counter()
     by_key = {j.key: j for j in jobs}
@@ -96,8 +96,8 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
     artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
     exp_ids = init_tracking(tracking_uri, artifact_root, studies)
     reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
-    provenance = {"profile": cfg["name"], "config_hash": config_hash(cfg), "code_version": code_version(),
-                  "device": cfg["device"], "driver_host": socket.gethostname()}
+    provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
+                  "device": cfg.device, "driver_host": socket.gethostname()}
     started_ray = start_ray(cfg, address)
     import ray
 
@@ -118,7 +118,7 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
                     del waiting[key]
                 elif all(d in done for d in j.dep_keys()):
                     ref = remote.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
-                                         max_retries=cfg["ray"]["max_retries"], retry_exceptions=False,
+                                         max_retries=cfg.ray.max_retries, retry_exceptions=False,
                                          name=j.name).remote(j.to_json(), layout.location, tracking_uri,
                                                              exp_ids[j.study], provenance)
                     pending[ref] = j
@@ -150,7 +150,3 @@ def run_grid(cfg: dict, jobs: list[Job], layout: Layout, address: str | None = N
     summary.wall_s = time.perf_counter() - t_start
     progress.close(summary)
     return summary
-
-
-def stage_counts(jobs: list[Job]) -> Counter:
-    return Counter((j.study, j.stage) for j in jobs)

@@ -7,127 +7,127 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from orchestrator.config import ConfigError, section
+from jobs.config import Profile
+from jobs.names import STUDIES as STUDY_NAMES
+from orchestrator.config import ConfigError
 from workers.job import Dep, Job, job_key
 
 
-def make_job(cfg: dict, study: str, stage: str, cell: dict, spec: dict, deps: dict[str, Job] | None = None) -> Job:
+def make_job(cfg: Profile, study: str, stage: str, cell: dict, spec: dict, deps: dict[str, Job] | None = None) -> Job:
     """`deps` maps role -> the input Job; the new job records each as Dep(stage, key)."""
     deps = {role: Dep(d.stage, d.key) for role, d in (deps or {}).items()}
     spec = {**spec, "cell": cell}
-    res = section(cfg, "resources", stage)
+    res = getattr(cfg.resources, stage).model_dump()
     return Job(job_key(stage, spec, deps), study, stage, cell, spec, deps, res)
 
 
-def plan_act3(cfg: dict) -> list[Job]:
+def plan_act3(cfg: Profile) -> list[Job]:
     """12 toy_data (world x schedule x seed), 36 train and 36 probe jobs at the paper's grid."""
-    a3 = cfg["act3"]
+    a3 = cfg.act3
     jobs: list[Job] = []
-    train_spec = {"model": section(cfg, "model"), "train": section(cfg, "train"), "precision": cfg["precision"]}
-    for world in a3["worlds"]:
-        for schedule in a3["schedules"]:
-            for seed in cfg["seeds"]:
+    train_spec = {"model": cfg.model.model_dump(), "train": cfg.train.model_dump(), "precision": cfg.precision}
+    for world in a3.worlds:
+        for schedule in a3.schedules:
+            for seed in cfg.seeds:
                 data = make_job(cfg, "act3", "toy_data", {"world": world, "schedule": schedule, "seed": seed},
-                                {"toy": section(cfg, "act3", "toy")})
+                                {"toy": cfg.act3.toy.model_dump()})
                 jobs.append(data)
-                for rung in cfg["rungs"]:
+                for rung in cfg.rungs:
                     cell = {"world": world, "schedule": schedule, "rung": rung, "seed": seed}
                     tr = make_job(cfg, "act3", "train", cell, train_spec, {"data": data})
                     pr = make_job(cfg, "act3", "probe", cell,
-                                  {"probe": section(cfg, "act3", "probe"), "toy": section(cfg, "act3", "toy"),
-                                   "precision": cfg["precision"]}, {"model": tr})
+                                  {"probe": cfg.act3.probe.model_dump(), "toy": cfg.act3.toy.model_dump(),
+                                   "precision": cfg.precision}, {"model": tr})
                     jobs += [tr, pr]
     return jobs
 
 
-def act1_train_spec(cfg: dict) -> dict:
+def act1_train_spec(cfg: Profile) -> dict:
     """The world-model spec of Act 1: the profile's model/optimizer with Act 1's overrides."""
-    return {"model": {**section(cfg, "model"), **section(cfg, "act1", "model")},
-            "train": {**section(cfg, "train"), **section(cfg, "act1", "train")}, "precision": cfg["precision"]}
+    return {"model": {**cfg.model.model_dump(), **cfg.act1.model.model_dump()},
+            "train": {**cfg.train.model_dump(), **cfg.act1.train.model_dump()}, "precision": cfg.precision}
 
 
-def plan_act1(cfg: dict) -> list[Job]:
+def plan_act1(cfg: Profile) -> list[Job]:
     """Per env: train_policy -> collect; per (rung, schedule, seed): train -> evaluate (81 + 81)."""
-    a1 = cfg["act1"]
+    a1 = cfg.act1
     jobs: list[Job] = []
     train_spec = act1_train_spec(cfg)
-    for env in a1["envs"]:
-        pol = make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": section(cfg, "act1", "policy")})
-        col = make_job(cfg, "act1", "collect", {"env": env}, {"collect": section(cfg, "act1", "collect")},
+    for env in a1.envs:
+        pol = make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": cfg.act1.policy.model_dump()})
+        col = make_job(cfg, "act1", "collect", {"env": env}, {"collect": cfg.act1.collect.model_dump()},
                        {"policy": pol})
         jobs += [pol, col]
-        for schedule in a1["schedules"]:
-            for seed in cfg["seeds"]:
-                for rung in cfg["rungs"]:
+        for schedule in a1.schedules:
+            for seed in cfg.seeds:
+                for rung in cfg.rungs:
                     cell = {"env": env, "schedule": schedule, "rung": rung, "seed": seed}
                     tr = make_job(cfg, "act1", "train", cell, train_spec, {"data": col})
-                    ev = make_job(cfg, "act1", "evaluate", cell, {"eval": section(cfg, "eval"),
-                                  "precision": cfg["precision"]}, {"model": tr, "data": col})
+                    ev = make_job(cfg, "act1", "evaluate", cell, {"eval": cfg.eval.model_dump(),
+                                  "precision": cfg.precision}, {"model": tr, "data": col})
                     jobs += [tr, ev]
     return jobs
 
 
-def plan_finetune(cfg: dict) -> list[Job]:
+def plan_finetune(cfg: Profile) -> list[Job]:
     """Per Act 1 (rung, env, schedule in finetune.schedules, seed) x arm: finetune -> evaluate,
     each finetune on its own base `train` job (the Act 1 job itself: same key, trained once)."""
-    base = plan_act1({**cfg, "act1": {**cfg["act1"], "schedules": cfg["finetune"]["schedules"]}})
-    ft_spec = {"finetune": section(cfg, "finetune"), "train": act1_train_spec(cfg)["train"],
-               "precision": cfg["precision"]}
-    ft_spec["finetune"].pop("schedules")
-    ft_spec["finetune"].pop("arms")
+    base = plan_act1(cfg.model_copy(update={"act1": cfg.act1.model_copy(update={"schedules": cfg.finetune.schedules})}))
+    ft_spec = {"finetune": cfg.finetune.model_dump(exclude={"schedules", "arms"}),
+               "train": act1_train_spec(cfg)["train"], "precision": cfg.precision}
     jobs: list[Job] = list(base)
     for tr in (j for j in base if j.stage == "train"):
-        for arm in cfg["finetune"]["arms"]:
+        for arm in cfg.finetune.arms:
             cell = {**tr.cell, "arm": arm}
             ft = make_job(cfg, "finetune", "finetune", cell, ft_spec, {"model": tr, "data": tr.deps["data"]})
-            ev = make_job(cfg, "finetune", "evaluate", cell, {"eval": section(cfg, "eval"), "precision": cfg["precision"]},
+            ev = make_job(cfg, "finetune", "evaluate", cell, {"eval": cfg.eval.model_dump(), "precision": cfg.precision},
                           {"model": ft, "data": tr.deps["data"]})
             jobs += [ft, ev]
     return jobs
 
 
-def control_spec(cfg: dict, env: str) -> dict:
+def control_spec(cfg: Profile, env: str) -> dict:
     """What a control or reference job of `env` computes with (the env's horizon resolved)."""
-    a2 = section(cfg, "act2")
-    return {"cem": {**a2["cem"], "horizon": a2["horizon"][env]}, "episodes": a2["episodes"],
-            "max_steps": a2["max_steps"], "velocity": a2["velocity"],
-            "terminate_when_unhealthy": a2["terminate_when_unhealthy"]}
+    a2 = cfg.act2
+    return {"cem": {**a2.cem.model_dump(), "horizon": a2.horizon[env]}, "episodes": a2.episodes,
+            "max_steps": a2.max_steps, "velocity": a2.velocity, "terminate_when_unhealthy": a2.terminate_when_unhealthy}
 
 
-def plan_act2(cfg: dict) -> list[Job]:
+def plan_act2(cfg: Profile) -> list[Job]:
     """Per (env, schedule, rung) x evaluation seed: one control job on the cell's three seed
     checkpoints (Act 1's `train` jobs, trained once) and the env's policy; per env x reference
     seed: one reference_control job on the simulator. Paper: 72 control + 9 reference."""
-    a2 = cfg["act2"]
-    base = plan_act1({**cfg, "act1": {**cfg["act1"], "envs": a2["envs"], "schedules": a2["schedules"]}})
+    a2 = cfg.act2
+    base = plan_act1(cfg.model_copy(update={"act1": cfg.act1.model_copy(update={"envs": a2.envs, "schedules": a2.schedules})}))
     base = [j for j in base if j.stage != "evaluate"]   # control needs the policy and checkpoints only
     jobs: list[Job] = list(base)
     policy = {j.cell["env"]: j for j in base if j.stage == "train_policy"}
     trains = {(j.cell["env"], j.cell["schedule"], j.cell["rung"], j.cell["seed"]): j
               for j in base if j.stage == "train"}
-    for env in a2["envs"]:
+    for env in a2.envs:
         spec = control_spec(cfg, env)
-        for schedule in a2["schedules"]:
-            for rung in cfg["rungs"]:
-                models = {f"model.{seed}": trains[(env, schedule, rung, seed)] for seed in cfg["seeds"]}
-                for eval_seed in range(a2["eval_seeds"][env]):
+        for schedule in a2.schedules:
+            for rung in cfg.rungs:
+                models = {f"model.{seed}": trains[(env, schedule, rung, seed)] for seed in cfg.seeds}
+                for eval_seed in range(a2.eval_seeds[env]):
                     cell = {"env": env, "schedule": schedule, "rung": rung, "eval_seed": eval_seed}
                     jobs.append(make_job(cfg, "act2", "control", cell,
-                                         {"control": {**spec, "context_mode": a2["context_mode"]},
-                                          "precision": cfg["precision"]},
+                                         {"control": {**spec, "context_mode": a2.context_mode},
+                                          "precision": cfg.precision},
                                          {"policy": policy[env], **models}))
-        for eval_seed in range(a2["reference_seeds"]):
+        for eval_seed in range(a2.reference_seeds):
             jobs.append(make_job(cfg, "act2", "reference_control", {"env": env, "eval_seed": eval_seed},
                                  {"control": spec}, {"policy": policy[env]}))
     return jobs
 
 
-STUDIES: dict[str, Callable[[dict], list[Job]]] = {"act1": plan_act1, "act2": plan_act2, "act3": plan_act3,
-                                                   "finetune": plan_finetune}
+STUDIES: dict[str, Callable[[Profile], list[Job]]] = {"act1": plan_act1, "act2": plan_act2, "act3": plan_act3,
+                                                      "finetune": plan_finetune}
+assert tuple(sorted(STUDIES)) == tuple(sorted(STUDY_NAMES))
 STUDY_CHOICES: tuple[str, ...] = (*STUDIES, "all")
 
 
-def plan(cfg: dict, study: str) -> list[Job]:
+def plan(cfg: Profile, study: str) -> list[Job]:
     """Every job of the study (or of all studies), dependencies before dependents, keys unique."""
     if study not in STUDY_CHOICES:
         raise ConfigError(f"unknown study {study!r}; allowed: {', '.join(STUDY_CHOICES)}")
@@ -136,4 +136,7 @@ def plan(cfg: dict, study: str) -> list[Job]:
     for s in names:
         for j in STUDIES[s](cfg):
             seen.setdefault(j.key, j)    # a job shared by two studies is planned once
+            if len(seen) > cfg.max_jobs:
+                raise ConfigError(f"the plan has more than max_jobs={cfg.max_jobs} jobs; raise max_jobs "
+                                  "(--set max_jobs=N) to run a grid this large")
     return list(seen.values())

@@ -7,6 +7,7 @@ import sys
 from collections import Counter
 
 from orchestrator.progress import fmt_s
+from orchestrator.states import job_states
 from store import ledger
 from store.results import read_results
 
@@ -29,7 +30,6 @@ def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
 
 
 def cmd_status(args, cfg, jobs, layout) -> int:
-    from orchestrator.cli import job_states
     states = job_states(jobs, layout)
     names = {j.key: j.name for j in jobs}
     cov: dict = {}
@@ -39,14 +39,14 @@ def cmd_status(args, cfg, jobs, layout) -> int:
     fails = [f for f in ledger.failures(layout) if f["key"] in names]
     runs = [r for r in ledger.running(layout) if r["key"] in names]
     if args.json:
-        json.dump({"profile": cfg["name"], "root": layout.display,
+        json.dump({"profile": cfg.name, "root": layout.display,
                    "coverage": [{"study": st, "stage": sg, **c, "total": sum(c.values()),
                                  **{f"{k}": v for k, v in durations.get((st, sg), {}).items()}}
                                 for (st, sg), c in sorted(cov.items())],
                    "running": runs, "failures": fails}, sys.stdout, indent=1, default=str)
         print()
         return 0
-    print(f"profile {cfg['name']}  root {layout.display}")
+    print(f"profile {cfg.name}  root {layout.display}")
     print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'pend':>5} {'total':>6}  "
           f"{'mean':>8} {'max':>8} {'sum':>8}")
     for (st, sg), c in sorted(cov.items()):

@@ -1,10 +1,12 @@
 """Profiles, --set validation and the Act 3 grid."""
 
 import json
+import re
 import subprocess
 import sys
 
 import pytest
+import yaml
 
 from orchestrator.config import ConfigError, load_profile
 from orchestrator.grid import plan
@@ -75,3 +77,79 @@ def test_cli_plan_json(tmp_path):
     d = json.loads(p.stdout)
     assert d["counts"] == {"act3": {"toy_data": 12, "train": 36, "probe": 36}}
     assert all(j["state"] == "pending" for j in d["jobs"])
+
+
+@pytest.mark.parametrize("sets,needle", [
+    (["train.lr=nan"], "train.lr must be a finite number"),
+    (["train.lr=.inf"], "train.lr must be a finite number"),
+    (["train.grad_clip=inf"], "train.grad_clip must be a finite number"),
+    (["seeds=[&a 0, *a]"], "anchors and aliases"),
+    (["act2.eval_seeds.Ant-v4=1000000000"], "act2.eval_seeds.Ant-v4 must be <= 1000"),
+    (["act1.policy.steps=10000000000"], "act1.policy.steps must be <="),
+    (["act2.cem.candidates=100000000"], "act2.cem.candidates must be <="),
+    (["seeds=" + "[" * 2000 + "]" * 2000], "nested more than"),
+    (["resources.train.num_cpus=1e-9"], "num_cpus must be 0 or >="),
+    (["ray.num_cpus=1e-9"], "ray.num_cpus must be an integer"),
+    (["act3.toy.alpha=abc"], "act3.toy.alpha must be a number"),
+    (["act3.toy.alpha=[1]"], "act3.toy.alpha must be a number"),
+    (["name=[1]"], "name must be a string"),
+    (["train.epochs=true"], "train.epochs must be an integer"),
+    (["train.epochs=2.5"], "train.epochs must be an integer"),
+    (["seeds=[0, 0]"], "duplicates"),
+    (["seeds=[{a: 1}]"], "seeds must be an integer"),
+    (["act1.collect.deterministic=3"], "act1.collect.deterministic must be true or false"),
+    (["train.lr=[unclosed"], "not valid YAML"),
+    (["max_jobs=10"], "more than max_jobs=10 jobs"),
+])
+def test_hostile_values_are_refused_naming_the_field(sets, needle):
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        plan(load_profile("smoke", sets), "all")
+
+
+def test_profile_file_is_a_delta_on_its_base(tmp_path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("base: smoke\ntrain: {epochs: 3}\nact3:\n  probe: {pairs: 5}\n")
+    mine, smoke = load_profile(str(f)).model_dump(), load_profile("smoke").model_dump()
+    assert mine["name"] == "mine" and mine["train"]["epochs"] == 3 and mine["act3"]["probe"]["pairs"] == 5
+    changed = {k for k in smoke if mine[k] != smoke[k]}
+    assert changed == {"name", "train", "act3"}
+    assert {k: v for k, v in mine["train"].items() if k != "epochs"} == \
+        {k: v for k, v in smoke["train"].items() if k != "epochs"}
+    g = tmp_path / "g.yaml"                               # a file may build on another file
+    g.write_text("base: mine.yaml\nseeds: [0]\n")
+    assert load_profile(str(g)).model_dump()["train"]["epochs"] == 3
+    assert load_profile(str(g), ["train.epochs=4"]).train.epochs == 4   # --set applies last
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("base: smoke\nact3:\n  toy: {episods: 50}\n", "unknown field 'act3.toy.episods'; allowed: alpha, dt, episodes"),
+    ("base: smoke\ntrian: {epochs: 3}\n", "unknown field 'trian'"),
+    ("base: tiny\n", "base must be one of local, paper, smoke"),
+    ("train: {epochs: 3}\n", "needs `base:"),
+    ("base: smoke\ntrain: {epochs: 0}\n", "train.epochs must be a positive integer"),
+    ("base: smoke\nx: &a [1]\ny: *a\n", "anchors and aliases"),
+    ("- just\n- a list\n", "must be a mapping"),
+])
+def test_bad_profile_file_fails_naming_the_field(tmp_path, text, needle):
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_profile(str(f))
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "plan", "--profile", str(f), "--root",
+                        str(tmp_path / "r")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and needle.split("'")[0] in p.stderr and "Traceback" not in p.stderr
+
+
+def test_builtin_profiles_are_deltas_of_paper():
+    from configs import CONFIG_DIR
+    for name in ("local", "smoke"):
+        assert yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())["base"] == "paper"
+    local = load_profile("local")
+    assert local.model.d_model == 128 and local.act1.model.d_model == 64 and local.finetune.steps_per_epoch == 8
+    assert load_profile("paper").finetune.steps_per_epoch is None   # no sentinel: null = a full epoch
+
+
+def test_profile_is_frozen():
+    cfg = load_profile("smoke")
+    with pytest.raises(Exception):    # noqa: B017  (pydantic's frozen-instance error)
+        cfg.train.epochs = 5

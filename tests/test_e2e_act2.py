@@ -76,7 +76,7 @@ def test_smoke_act2_to_control_table_and_episode_resume(tmp_path):
     layout = Layout(root)
     df = read_results(layout, study="act2", stage="control")
     ret = df[df.metric == "return"]
-    assert (ret.groupby("key").size() == cfg["act2"]["episodes"]).all()
+    assert (ret.groupby("key").size() == cfg.act2.episodes).all()
     ant = ret[(ret.env == "Ant-v4") & (ret.schedule == "periodic")]
     per_seed = ant.groupby(["rung", "eval_seed"])["value"].mean()
     row = t[(t.env == "Ant-v4") & (t.schedule == "periodic")].iloc[0]
@@ -100,7 +100,7 @@ def test_smoke_act2_to_control_table_and_episode_resume(tmp_path):
     job = next(j for j in jobs if j.stage == "control" and j.cell["env"] == "Walker2d-v4")
     log = layout.artifacts_dir("control", job.key) / "episodes.json"
     episodes = json.loads(log.read_text())
-    assert [e["episode"] for e in episodes] == list(range(cfg["act2"]["episodes"]))
+    assert [e["episode"] for e in episodes] == list(range(cfg.act2.episodes))
     log.write_text(json.dumps(episodes[:1]))
     curves = []
     out = STAGES["control"](job, layout, StageContext(log_metric=lambda *a: curves.append(a)))

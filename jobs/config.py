@@ -1,0 +1,254 @@
+"""The profile as one typed tree: frozen pydantic models, validated once when a profile loads.
+
+`Profile` mirrors `configs/paper.yaml` field for field (the one place paper values live; the
+models hold types and bounds, no defaults). Every number is finite and bounded, every name is one
+of `jobs.names`; stages receive these section objects. Imports no torch or MuJoCo.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+from jobs.names import ARMS, CONTEXT_MODES, ENVS, PRECISIONS, PROBE_SCHEDULES, RUNGS, SCHEDULES, VELOCITY_MODES, WORLDS
+
+# Upper bounds: far above the paper's budgets, low enough that a typo cannot exhaust the machine.
+MAX_SEEDS = 100
+MAX_COUNT = 1_000_000          # episodes, probe pairs
+MAX_STEPS = 100_000_000        # SAC steps
+MAX_EPISODE_STEPS = 100_000
+MAX_EVAL_SEEDS = 1_000
+MAX_CANDIDATES = 65_536
+MAX_WIDTH = 8_192              # d_model, batch sizes
+MAX_DEPTH = 256                # layers, heads, iterations, epochs per 100
+MAX_CPUS = 1_024.0
+MAX_GPUS = 64.0
+MIN_SHARE = 0.01               # a fractional resource below this floods the scheduler
+
+PosInt = Annotated[int, Field(gt=0, le=MAX_COUNT)]
+NonNegInt = Annotated[int, Field(ge=0, le=2**31 - 1)]
+PosFloat = Annotated[float, Field(gt=0.0, le=1e6)]
+NonNegFloat = Annotated[float, Field(ge=0.0, le=1e6)]
+Width = Annotated[int, Field(gt=0, le=MAX_WIDTH)]
+Depth = Annotated[int, Field(gt=0, le=MAX_DEPTH)]
+Epochs = Annotated[int, Field(gt=0, le=10_000)]
+EpisodeSteps = Annotated[int, Field(gt=0, le=MAX_EPISODE_STEPS)]
+
+Rung = Literal[RUNGS]  # type: ignore[valid-type]
+Env = Literal[ENVS]  # type: ignore[valid-type]
+World = Literal[WORLDS]  # type: ignore[valid-type]
+Schedule = Literal[SCHEDULES]  # type: ignore[valid-type]
+ProbeSchedule = Literal[PROBE_SCHEDULES]  # type: ignore[valid-type]
+Arm = Literal[ARMS]  # type: ignore[valid-type]
+
+
+def choices(item, max_len: int = 16):
+    """A non-empty list of distinct names."""
+    return Annotated[list[item], Field(min_length=1, max_length=max_len)]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _distinct(self):
+        for name, value in self:
+            if isinstance(value, list) and len(set(map(str, value))) != len(value):
+                raise ValueError(f"{name} has duplicates: {value}")
+        return self
+
+
+class ModelSpec(Section):
+    d_model: Width
+    n_layer: Depth
+    n_head: Depth
+    context: Literal[32]       # rollouts and the probe use 32 context steps
+
+    @model_validator(mode="after")
+    def _heads(self):
+        if self.d_model % self.n_head:
+            raise ValueError("d_model must be divisible by n_head")
+        return self
+
+
+class ModelOverride(Section):
+    d_model: Width
+    n_layer: Depth
+    n_head: Depth
+
+    @model_validator(mode="after")
+    def _heads(self):
+        if self.d_model % self.n_head:
+            raise ValueError("d_model must be divisible by n_head")
+        return self
+
+
+class TrainSpec(Section):
+    lr: PosFloat
+    weight_decay: NonNegFloat
+    grad_clip: PosFloat
+    batch_size: Width
+    epochs: Epochs
+
+
+class EpochsOverride(Section):
+    epochs: Epochs
+
+
+class EvalSpec(Section):
+    horizon: Annotated[int, Field(gt=0, le=1_000)]
+    stride: Annotated[int, Field(gt=0, le=MAX_EPISODE_STEPS)]
+
+
+class PolicySpec(Section):
+    steps: Annotated[int, Field(gt=0, le=MAX_STEPS)]
+    checkpoint_every: Annotated[int, Field(gt=0, le=MAX_STEPS)]
+    eval_every: Annotated[int, Field(gt=0, le=MAX_STEPS)]
+    eval_episodes: Annotated[int, Field(gt=0, le=1_000)]
+    seed: NonNegInt
+
+
+class CollectSpec(Section):
+    episodes: Annotated[int, Field(ge=10, le=MAX_COUNT)]      # 80/10/10 split
+    max_steps: EpisodeSteps
+    deterministic: bool
+    seed: NonNegInt
+    terminate_when_unhealthy: bool
+
+
+class Act1Spec(Section):
+    envs: choices(Env)
+    schedules: choices(Schedule)
+    policy: PolicySpec
+    collect: CollectSpec
+    model: ModelOverride
+    train: EpochsOverride
+
+
+class CEMSpec(Section):
+    candidates: Annotated[int, Field(gt=0, le=MAX_CANDIDATES)]
+    elites: Annotated[int, Field(gt=0, le=MAX_CANDIDATES)]
+    iterations: Depth
+    beta: PosFloat
+
+    @model_validator(mode="after")
+    def _elites(self):
+        if self.elites > self.candidates:
+            raise ValueError(f"act2.cem.elites ({self.elites}) must be <= act2.cem.candidates ({self.candidates})")
+        return self
+
+
+PerEnvSeeds = dict[Env, Annotated[int, Field(gt=0, le=MAX_EVAL_SEEDS)]]
+PerEnvHorizon = dict[Env, Annotated[int, Field(gt=0, le=1_000)]]
+
+
+class Act2Spec(Section):
+    envs: choices(Env)
+    schedules: choices(Schedule)
+    eval_seeds: PerEnvSeeds
+    reference_seeds: Annotated[int, Field(gt=0, le=MAX_EVAL_SEEDS)]
+    episodes: Annotated[int, Field(gt=0, le=1_000)]
+    max_steps: EpisodeSteps
+    cem: CEMSpec
+    horizon: PerEnvHorizon
+    context_mode: Literal[CONTEXT_MODES]  # type: ignore[valid-type]
+    velocity: Literal[VELOCITY_MODES]  # type: ignore[valid-type]
+    terminate_when_unhealthy: bool
+
+    @model_validator(mode="after")
+    def _every_env(self):
+        for field in ("eval_seeds", "horizon"):
+            missing = [e for e in ENVS if e not in getattr(self, field)]
+            if missing:
+                raise ValueError(f"act2.{field} needs every env; missing: {', '.join(missing)}")
+        return self
+
+
+class FinetuneSpec(Section):
+    schedules: choices(Schedule)
+    arms: choices(Arm)
+    epochs: Epochs
+    lr: PosFloat
+    rollout_batch: Width
+    steps_per_epoch: Annotated[int, Field(gt=0, le=MAX_COUNT)] | None   # null: one teacher-forced epoch of windows
+
+
+class ToySpec(Section):
+    episodes: Annotated[int, Field(ge=10, le=MAX_COUNT)]      # 80/10/10 split
+    steps: Annotated[int, Field(ge=87, le=MAX_EPISODE_STEPS)]  # the probe uses steps 5..86
+    m: Annotated[int, Field(gt=0, le=64)]
+    alpha: Annotated[float, Field(gt=0.0, le=1.0)]             # velocity decay
+    dt: PosFloat
+
+
+class ProbeSpec(Section):
+    pairs: PosInt
+    probe_seed: NonNegInt
+
+
+class Act3Spec(Section):
+    worlds: choices(World)
+    schedules: choices(ProbeSchedule)
+    toy: ToySpec
+    probe: ProbeSpec
+
+
+class Resources(Section):
+    num_cpus: Annotated[float, Field(ge=0.0, le=MAX_CPUS)]
+    num_gpus: Annotated[float, Field(ge=0.0, le=MAX_GPUS)]
+
+    @model_validator(mode="after")
+    def _something(self):
+        if self.num_cpus == 0 and self.num_gpus == 0:
+            raise ValueError("requests nothing; give num_cpus or num_gpus > 0")
+        for name, v in (("num_cpus", self.num_cpus), ("num_gpus", self.num_gpus)):
+            if 0 < v < MIN_SHARE:
+                raise ValueError(f"{name} must be 0 or >= {MIN_SHARE}, got {v}")
+        return self
+
+
+class StageResources(Section):
+    toy_data: Resources
+    train: Resources
+    probe: Resources
+    train_policy: Resources
+    collect: Resources
+    finetune: Resources
+    evaluate: Resources
+    control: Resources
+    reference_control: Resources
+
+
+class RaySpec(Section):
+    num_cpus: Annotated[int, Field(ge=0, le=int(MAX_CPUS))]     # 0: every core of a local cluster
+    max_retries: Annotated[int, Field(ge=0, le=100)]
+
+
+class Profile(Section):
+    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+    precision: Literal[PRECISIONS]  # type: ignore[valid-type]
+    device: Literal["auto", "cpu", "cuda"]
+    max_jobs: Annotated[int, Field(gt=0, le=10_000_000)]
+    seeds: Annotated[list[NonNegInt], Field(min_length=1, max_length=MAX_SEEDS)]
+    rungs: choices(Rung)
+    model: ModelSpec
+    train: TrainSpec
+    eval: EvalSpec
+    act1: Act1Spec
+    act2: Act2Spec
+    finetune: FinetuneSpec
+    act3: Act3Spec
+    resources: StageResources
+    ray: RaySpec
+
+    @model_validator(mode="after")
+    def _cross(self):
+        need = self.model.context + self.eval.horizon
+        if self.act1.collect.max_steps < need:
+            raise ValueError(f"act1.collect.max_steps must be >= context + eval.horizon = {need}")
+        if self.act2.context_mode == "growing":
+            for env in ENVS:
+                if self.act2.horizon[env] > self.model.context:
+                    raise ValueError(f"act2.horizon.{env} must be <= model.context with context_mode growing")
+        return self

@@ -1,4 +1,4 @@
-"""`asyncwm query`: the MLflow runs of a sweep as a table, CSV or JSON (DESIGN §3).
+"""`asyncwm query`: the MLflow runs of a sweep as a table, CSV or JSON.
 
 Built on :func:`store.tracking.search` (``mlflow.search_runs``). Cell fields and the stage are
 run tags, so ``--filter rung=F`` becomes the filter string ``tags.`rung` = 'F'``. Every value is
@@ -22,22 +22,18 @@ from typing import Any, TextIO
 import pandas as pd
 
 from configs import PROFILES
+from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 
 DEFAULT_PROFILE = "local"
 #: Studies a query may name (``all``, the default, means every ``asyncwm-*`` experiment).
-QUERY_STUDIES: tuple[str, ...] = ("act1", "act2", "act3", "finetune")
-#: Job stages (DESIGN §2).
-JOB_STAGES: tuple[str, ...] = (
-    "train_policy", "collect", "toy_data", "train", "evaluate", "probe", "control", "reference_control", "finetune",
-)  # fmt: skip
-#: Cell fields, in output order (the same as orchestrator.grid.CELL_FIELDS).
-CELL_FIELDS: tuple[str, ...] = ("env", "world", "schedule", "rung", "seed", "eval_seed", "arm")
+QUERY_STUDIES: tuple[str, ...] = STUDIES
+JOB_STAGES: tuple[str, ...] = STAGES
 FILTER_FIELDS: tuple[str, ...] = (*CELL_FIELDS, "stage")
 #: Prefixed filter names are passed through to MLflow as they are.
 FILTER_PREFIXES: tuple[str, ...] = ("params.", "metrics.", "tags.")
 STATUSES: tuple[str, ...] = ("FINISHED", "FAILED", "KILLED", "RUNNING", "any")
 FORMATS: tuple[str, ...] = ("table", "csv", "json")
-INT_FIELDS = frozenset({"seed", "eval_seed"})
+INT_FIELDS = INT_CELL_FIELDS
 BASE_COLUMNS: tuple[str, ...] = ("run_name", "key", "study", "stage", *CELL_FIELDS, "status")
 
 
@@ -46,19 +42,8 @@ class QueryError(ValueError):
 
 
 def cell_values() -> dict[str, tuple[str, ...]]:
-    """Allowed values of the enumerated cell fields and of ``stage`` (DESIGN §3 names)."""
-    from jobs.envs.latched import WORLDS
-    from jobs.sensing.rungs import RUNGS
-    from jobs.sensing.schedules import SCHEDULES
-
-    return {
-        "env": ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4"),
-        "world": tuple(WORLDS),
-        "schedule": tuple(SCHEDULES),
-        "rung": tuple(RUNGS),
-        "arm": ("aligned", "teacher_forced"),
-        "stage": JOB_STAGES,
-    }
+    """Allowed values of the enumerated cell fields and of ``stage``."""
+    return {**CELL_VALUES, "stage": JOB_STAGES}
 
 
 def add_query_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -131,9 +116,20 @@ def _choice(kind: str, value: str, allowed: Sequence[str]) -> str:
 
 
 def tracking_uri_of(args: argparse.Namespace) -> str:
-    """``--tracking-uri``, else ``sqlite:///<root>/mlflow.db`` with the CLI's default root."""
-    if args.tracking_uri:
-        return args.tracking_uri
+    """``--tracking-uri``, else ``sqlite:///<root>/mlflow.db`` with the CLI's default root.
+
+    A URI carrying credentials (either option) is a QueryError whose message holds no URI.
+    """
+    from store.redact import CredentialError, check_uri, is_uri
+
+    try:
+        if args.tracking_uri:
+            return check_uri(args.tracking_uri, "--tracking-uri")
+        if args.root and is_uri(args.root) and not args.root.startswith("file://"):
+            check_uri(args.root, "--root")
+            raise QueryError("a filesystem URI --root has no local MLflow database: pass --tracking-uri")
+    except CredentialError as exc:
+        raise QueryError(str(exc)) from None
     from store.layout import Layout
 
     return Layout(Path(args.root or os.path.join("asyncwm-runs", args.profile))).mlflow_uri
@@ -253,7 +249,8 @@ def cmd_query(args: argparse.Namespace) -> int:
         df = query_runs(tracking_uri, None if args.study == "all" else args.study, filters, args.metrics,
                         None if status == "any" else status)
     except (MlflowException, OSError, ValueError) as exc:
-        print(f"asyncwm query: error: cannot query {tracking_uri}: {exc}", file=sys.stderr)
+        from store.redact import display_uri, redact
+        print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
         return 2
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)

@@ -1,33 +1,8 @@
-"""SAC policy training with periodic, resumable checkpoints (SPEC §5), and a pickle-free actor.
+"""SAC behaviour policy: resumable stable-baselines3 training and a pickle-free exported actor.
 
-`train_policy` trains stable-baselines3 SAC in chunks of `checkpoint_every` env steps. After each
-chunk it writes a resume point that holds no pickle (DESIGN: safetensors + JSON only):
-
-    ckpt/step-<n>/model.safetensors          policy.state_dict() (actor, critic, critic_target) as
-                                             `policy.*`, `log_ent_coef`, and the tensors of the
-                                             actor / critic / entropy-coefficient Adam states
-    ckpt/step-<n>/replay_buffer.safetensors  the filled rows of the buffer's arrays (observations,
-                                             next_observations, actions, rewards, dones, timeouts)
-    ckpt/step-<n>/state.json                 counters (num_timesteps, _n_updates, _episode_num,
-                                             _current_progress_remaining), buffer pos/full, the
-                                             optimizers' state-dict structure (tensors by name)
-                                             and the settings `_new_model` was built from
-    ckpt/progress.json                       timesteps, eval curve, wall time and the state folder
-
-Both safetensors files carry their step in their metadata. The folder is written as
-`step-<n>.tmp/` (files fsynced), renamed to `step-<n>/`, and only then committed by atomically
-rewriting `progress.json` (temp name, fsync, `os.replace`) to name it; older folders are removed
-after. A crash anywhere leaves `progress.json` naming one complete folder; a checkpoint whose
-files disagree on the step (or that was written with other settings, or in the former SB3
-`model.zip` + `replay_buffer.pkl` format) is ignored and training starts over. To resume,
-`_load_checkpoint` builds a fresh `_new_model(...)` (same env, seed, SAC arguments) and loads all
-of the above into it. Every chunk starts from a freshly reset training env and from RNGs
-re-seeded from `(seed, chunk start)`, so no RNG state is saved and a run that is killed and
-resumed at a chunk boundary produces exactly the same networks, optimizer states and replay
-buffer as an uninterrupted one (cost: the training episode in progress is cut at each chunk
-boundary; its last stored transition keeps its true next state, so no false bootstrap target
-enters the buffer).
-
+`train_policy` trains SAC in chunks of `checkpoint_every` env steps, saving a resume point
+(`jobs.sac_checkpoint`) after each; every chunk starts from a reset env and RNGs re-seeded from
+(seed, chunk start), so a run stopped and resumed at a chunk boundary equals an uninterrupted one.
 The final actor is exported as `policy.safetensors` + `policy.json`; `load_policy` rebuilds it
 with plain torch modules from those files alone.
 """
@@ -37,9 +12,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
-import re
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,7 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from jobs import sac_checkpoint
+from jobs.atomic import atomic_write_bytes, atomic_write_json
 from jobs.envs.mujoco import check_env, make_env
+from jobs.seeds import POLICY_EVAL, POLICY_TRAIN, seed_int
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -71,24 +46,7 @@ class PolicyOutcome:
     wall_s: float                            # training wall time, summed over resumed runs
     curve: list[tuple[int, float]] = field(default_factory=list)  # (step, mean eval return)
     complete: bool = True                    # False when `should_stop` ended the run early
-
-
-def _derive(seed: int, *keys: int) -> int:
-    """A 32-bit seed derived from (seed, keys...), for the libraries that want an int."""
-    return int(np.random.SeedSequence([int(seed), *map(int, keys)]).generate_state(1)[0])
-
-
-def _commit(tmp: Path, final: Path) -> None:
-    """fsync `tmp` and rename it over `final` (atomic on POSIX)."""
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    _commit(tmp, path)
+    resumed_from_step: int = 0               # the resume point's step this call started from (0: none)
 
 
 def evaluate_return(act: Callable[[np.ndarray], np.ndarray], env: gym.Env, episodes: int, seed: int) -> float:
@@ -99,7 +57,7 @@ def evaluate_return(act: Callable[[np.ndarray], np.ndarray], env: gym.Env, episo
     """
     total = 0.0
     for i in range(episodes):
-        obs, _ = env.reset(seed=_derive(seed, 2, i))
+        obs, _ = env.reset(seed=seed_int(seed, POLICY_EVAL, i))
         done = False
         while not done:
             action = act(np.asarray(obs, np.float32)[None])[0]
@@ -126,15 +84,6 @@ def _new_model(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | No
     return SAC("MlpPolicy", make_env(env_name, seed), seed=int(seed), device="cpu", verbose=0, **kwargs)
 
 
-CKPT_STATE = "state.json"                     # counters, settings, optimizer structure, buffer pos/full
-CKPT_MODEL = "model.safetensors"             # policy (actor, critic, critic_target) + optimizer tensors
-CKPT_BUFFER = "replay_buffer.safetensors"    # the filled rows of the replay buffer's arrays
-BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
-_STATE_DIR = re.compile(r"step-[0-9]+")
-COUNTERS = ("num_timesteps", "_n_updates", "_episode_num", "_current_progress_remaining")  # SAC attributes
-LEGACY = ("model.zip", "replay_buffer.pkl")  # the former, pickled resume files: deleted, never read
-
-
 def _settings(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | None) -> dict:
     """What `_new_model` is built from, as JSON: a checkpoint only resumes the same settings."""
     kwargs = {**_default_sac_kwargs(total_steps), **(sac_kwargs or {})}
@@ -142,172 +91,11 @@ def _settings(env_name: str, seed: int, total_steps: int, sac_kwargs: dict | Non
     return json.loads(json.dumps(settings, sort_keys=True, default=repr))
 
 
-def _encode(obj, name: str, tensors: dict[str, torch.Tensor]):
-    """`obj` (an optimizer state dict: dicts, lists, tuples, tensors, scalars) as tagged JSON.
-
-    Each tensor goes into `tensors` under a dotted name and is replaced by {"tensor": name};
-    dicts keep their key types (the int parameter ids of an optimizer state) as [key, value] pairs.
-    """
-    if isinstance(obj, torch.Tensor):
-        tensors[name] = obj.detach().cpu().clone().contiguous()
-        return {"tensor": name}
-    if isinstance(obj, dict):
-        return {"dict": [[k, _encode(v, f"{name}.{k}", tensors)] for k, v in obj.items()]}
-    if isinstance(obj, (list, tuple)):
-        items = [_encode(v, f"{name}.{i}", tensors) for i, v in enumerate(obj)]
-        return {"tuple" if isinstance(obj, tuple) else "list": items}
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    raise TypeError(f"cannot checkpoint {type(obj).__name__} at {name}")
-
-
-def _decode(obj, tensors: dict[str, torch.Tensor]):
-    """Inverse of `_encode`; only JSON values and the named safetensors tensors come back."""
-    if not isinstance(obj, dict):
-        return obj
-    (tag, value), = obj.items()
-    if tag == "tensor":
-        return tensors[value]
-    if tag == "dict":
-        return {k: _decode(v, tensors) for k, v in value}
-    if tag in ("list", "tuple"):
-        items = [_decode(v, tensors) for v in value]
-        return tuple(items) if tag == "tuple" else items
-    raise ValueError(f"unknown checkpoint tag {tag!r}")
-
-
-def _optimizers(model: SAC) -> dict[str, torch.optim.Optimizer]:
-    opts = {"actor_optimizer": model.actor.optimizer, "critic_optimizer": model.critic.optimizer}
-    if model.ent_coef_optimizer is not None:
-        opts["ent_coef_optimizer"] = model.ent_coef_optimizer
-    return opts
-
-
-def _buffer_arrays(model: SAC) -> dict[str, np.ndarray]:
-    from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
-
-    buf = model.replay_buffer
-    if type(buf) not in (ReplayBuffer, NStepReplayBuffer):
-        raise ValueError(f"cannot checkpoint a {type(buf).__name__} (only SB3's ReplayBuffer)")
-    return {k: getattr(buf, k) for k in BUFFER_ARRAYS if getattr(buf, k, None) is not None}
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _load_checkpoint(ckpt: Path, env_name: str, seed: int, total_steps: int,
-                     sac_kwargs: dict | None) -> tuple[SAC, dict] | None:
-    """(model, progress) from a consistent checkpoint, or None when there is none (or it is torn).
-
-    Reads JSON and safetensors only: a file that is not what its name says raises (safetensors
-    refuses anything but its own header), nothing is ever unpickled. The model is a fresh
-    `_new_model(...)` with the saved networks, optimizers, entropy coefficient, counters and
-    replay buffer loaded into it.
-    """
-    from safetensors import safe_open
-
-    try:
-        progress = json.loads((ckpt / "progress.json").read_text())
-    except FileNotFoundError:
-        return None
-    name = progress.get("state")
-    if not isinstance(name, str) or not _STATE_DIR.fullmatch(name):
-        return None  # no pointer to a state folder (e.g. a checkpoint of the former SB3-zip format)
-    folder = ckpt / name
-    if not all((folder / f).is_file() for f in (CKPT_STATE, CKPT_MODEL, CKPT_BUFFER)):
-        return None
-    state = json.loads((folder / CKPT_STATE).read_text())
-    if state.get("settings") != _settings(env_name, seed, total_steps, sac_kwargs):
-        return None  # written by a run with other settings: not a resume point of this one
-    step = int(progress["timesteps"])
-    loaded: dict[str, dict] = {}
-    for fname, framework in ((CKPT_MODEL, "pt"), (CKPT_BUFFER, "np")):
-        with safe_open(str(folder / fname), framework=framework) as f:
-            if (f.metadata() or {}).get("num_timesteps") != str(step):
-                return None  # every file names its step: files of two steps never mix
-            loaded[fname] = {k: f.get_tensor(k) for k in f.keys()}
-    if state["num_timesteps"] != step:
-        return None
-
-    model = _new_model(env_name, seed, total_steps, sac_kwargs)
-    tensors = loaded[CKPT_MODEL]
-    policy = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
-    model.policy.load_state_dict(policy, strict=True)
-    opts = _optimizers(model)
-    if set(state["optimizers"]) != set(opts):
-        raise ValueError(f"checkpoint optimizers {sorted(state['optimizers'])} != model's {sorted(opts)}")
-    for key, opt in opts.items():
-        opt.load_state_dict(_decode(state["optimizers"][key], tensors))
-    if model.log_ent_coef is not None:
-        with torch.no_grad():
-            model.log_ent_coef.copy_(tensors["log_ent_coef"])  # in place: the optimizer holds this tensor
-    for key in COUNTERS:  # only these names: the file does not choose what it sets
-        value = state["counters"][key]
-        setattr(model, key, float(value) if key == "_current_progress_remaining" else int(value))
-
-    buf, arrays, saved = model.replay_buffer, _buffer_arrays(model), loaded[CKPT_BUFFER]
-    if set(saved) != set(arrays):
-        raise ValueError(f"checkpoint buffer arrays {sorted(saved)} != model's {sorted(arrays)}")
-    stored = buf.buffer_size if state["buffer"]["full"] else int(state["buffer"]["pos"])
-    for key, target in arrays.items():
-        a = saved[key]
-        if a.dtype != target.dtype or a.shape != (stored, *target.shape[1:]):
-            raise ValueError(f"checkpoint buffer {key}: {a.dtype}{a.shape} does not fit {target.dtype}{target.shape}")
-        target[:stored] = a
-    buf.pos, buf.full = int(state["buffer"]["pos"]), bool(state["buffer"]["full"])
-    if model.num_timesteps != step or stored != min(model.num_timesteps, buf.buffer_size):
-        return None
-    return model, progress
-
-
-
-def _save_checkpoint(model: SAC, ckpt: Path, progress: dict, settings: dict) -> None:
-    """Write the resume point of `model` at its step, then commit it by rewriting progress.json.
-
-    All state files go into `ckpt/step-<n>.tmp/` (each fsynced), which is renamed to `ckpt/step-<n>/`;
-    only then does `progress.json` (atomic, naming the folder) switch to it, and the older folders
-    are removed. A crash at any point leaves progress.json naming one complete folder.
-    """
-    from safetensors.numpy import save_file as save_arrays
-    from safetensors.torch import save_file
-
-    step = int(model.num_timesteps)
-    name = f"step-{step}"
-    tmp, final = ckpt / f"{name}.tmp", ckpt / name
-    for stale in (tmp, final):
-        if stale.exists():
-            shutil.rmtree(stale)
-    tmp.mkdir(parents=True)
-    tensors = {f"policy.{k}": v.detach().cpu().clone().contiguous() for k, v in model.policy.state_dict().items()}
-    if model.log_ent_coef is not None:
-        tensors["log_ent_coef"] = model.log_ent_coef.detach().cpu().clone()
-    optimizers = {key: _encode(opt.state_dict(), key, tensors) for key, opt in _optimizers(model).items()}
-    buf = model.replay_buffer
-    stored = buf.buffer_size if buf.full else buf.pos
-    arrays = {k: np.ascontiguousarray(v[:stored]) for k, v in _buffer_arrays(model).items()}
-    meta = {"num_timesteps": str(step)}
-    save_file(tensors, str(tmp / CKPT_MODEL), metadata=meta)
-    save_arrays(arrays, str(tmp / CKPT_BUFFER), metadata=meta)
-    state = {"num_timesteps": step, "settings": settings, "counters": {k: getattr(model, k) for k in COUNTERS},
-             "buffer": {"pos": int(buf.pos), "full": bool(buf.full)}, "optimizers": optimizers}
-    (tmp / CKPT_STATE).write_text(json.dumps(state))
-    for f in (CKPT_MODEL, CKPT_BUFFER, CKPT_STATE):
-        with open(tmp / f, "rb+") as fh:
-            os.fsync(fh.fileno())
-    _fsync_dir(tmp)
-    os.replace(tmp, final)
-    _fsync_dir(ckpt)
-    _write_json(ckpt / "progress.json", {**progress, "state": name})
-    for old in ckpt.iterdir():  # superseded state folders and the former format's pickled files
-        if old.is_dir() and old.name != name and _STATE_DIR.fullmatch(old.name.removesuffix(".tmp")):
-            shutil.rmtree(old)
-        elif old.is_file() and old.name in LEGACY:
-            old.unlink()
+def load_resume_point(ckpt: Path, env_name: str, seed: int, total_steps: int,
+                      sac_kwargs: dict | None) -> tuple[SAC, dict] | None:
+    """(model, progress) from the resume point in `ckpt` of a run with these settings, or None."""
+    return sac_checkpoint.load(ckpt, _settings(env_name, seed, total_steps, sac_kwargs),
+                               lambda: _new_model(env_name, seed, total_steps, sac_kwargs))
 
 
 def _episode_logger(log: Log):
@@ -335,6 +123,7 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     `policy.json`. `should_stop(step)` is asked after every checkpoint; True ends the run early
     (a stand-in for a killed worker: the next call resumes). `sac_kwargs` override SB3 SAC
     arguments (constant learning rates only: chunked `learn` calls restart SB3's progress clock).
+    A resume point of other settings, or a torn one, is ignored: training starts over.
     """
     check_env(env_name)
     for name, value in (("total_steps", total_steps), ("checkpoint_every", checkpoint_every),
@@ -345,16 +134,17 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     workdir = Path(workdir)
     ckpt = workdir / "ckpt"
     settings = _settings(env_name, seed, total_steps, sac_kwargs)
-    loaded = _load_checkpoint(ckpt, env_name, seed, total_steps, sac_kwargs)
+    loaded = load_resume_point(ckpt, env_name, seed, total_steps, sac_kwargs)
     if loaded is None:
         model, progress = _new_model(env_name, seed, total_steps, sac_kwargs), {"timesteps": 0, "curve": [], "wall_s": 0.0}
     else:
         model, progress = loaded
     done, curve, wall = int(progress["timesteps"]), [tuple(p) for p in progress["curve"]], float(progress["wall_s"])
+    resumed_from = done
     if done >= total_steps and (workdir / "policy.json").exists():  # already done: idempotent re-run
-        return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve)
+        return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve, resumed_from_step=resumed_from)
 
-    eval_env = make_env(env_name, _derive(seed, 2))
+    eval_env = make_env(env_name, seed_int(seed, POLICY_EVAL))
     act = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
     callback = _episode_logger(log)
     fresh_chunk = True  # a chunk starts here: reset the env and re-seed from (seed, step)
@@ -363,7 +153,7 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     while done < total_steps:
         t0 = time.perf_counter()
         if fresh_chunk:
-            model.set_random_seed(_derive(seed, 1, done))
+            model.set_random_seed(seed_int(seed, POLICY_TRAIN, done))
             model._last_obs = None  # forces the env reset (seeded above) at the start of `learn`
         next_ckpt = (done // checkpoint_every + 1) * checkpoint_every
         next_eval = (done // eval_every + 1) * eval_every
@@ -377,12 +167,13 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
         wall += time.perf_counter() - t0
         fresh_chunk = done >= next_ckpt or done >= total_steps
         if fresh_chunk:
-            _save_checkpoint(model, ckpt, {"timesteps": done, "curve": curve, "wall_s": wall}, settings)
+            sac_checkpoint.save(model, ckpt, {"timesteps": done, "curve": curve, "wall_s": wall}, settings)
             if done < total_steps and should_stop is not None and should_stop(done):
-                return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve, complete=False)
+                return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve, complete=False,
+                                     resumed_from_step=resumed_from)
     final = curve[-1][1] if curve else math.nan
     export_policy(model, workdir, env_name, {"timesteps": done, "seed": int(seed), "final_eval_return": final})
-    return PolicyOutcome(final, done, wall, curve)
+    return PolicyOutcome(final, done, wall, curve, resumed_from_step=resumed_from)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -438,7 +229,7 @@ class Policy:
 
 def export_policy(model: SAC, workdir: Path, env_name: str, extra: dict | None = None) -> None:
     """Write the actor of an SB3 SAC `model` as `policy.safetensors` + `policy.json` (atomically)."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save as tensors_to_bytes
 
     actor = model.actor
     if actor.use_sde:
@@ -457,10 +248,8 @@ def export_policy(model: SAC, workdir: Path, env_name: str, extra: dict | None =
         raise ValueError(f"unsupported activation {meta['activation']}; allowed: {', '.join(ACTIVATIONS)}")
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    tmp = workdir / "policy.safetensors.tmp"
-    save_file(state, str(tmp))
-    _commit(tmp, workdir / "policy.safetensors")
-    _write_json(workdir / "policy.json", meta)
+    atomic_write_bytes(workdir / "policy.safetensors", tensors_to_bytes(state))
+    atomic_write_json(workdir / "policy.json", meta, indent=1)
 
 
 def load_policy(workdir: Path) -> Policy:

@@ -12,8 +12,8 @@ import torch
 from safetensors.numpy import load_file as load_arrays
 from safetensors.torch import load_file
 
-import jobs.policy as jp
-from jobs.policy import PolicyOutcome, load_policy, train_policy
+import jobs.sac_checkpoint as sac_checkpoint
+from jobs.policy import PolicyOutcome, load_policy, load_resume_point, train_policy
 
 ENV = "Walker2d-v4"  # an untrained walker falls within tens of steps: short episodes, fast evals
 TINY = {"policy_kwargs": {"net_arch": [32, 32]}, "batch_size": 32}
@@ -144,17 +144,17 @@ def test_crash_before_the_commit_resumes_from_the_previous_checkpoint(uninterrup
     """Killed after writing step-400/ but before progress.json names it: the step-200 point is intact."""
     ref_dir, ref, _ = uninterrupted
     workdir = copy_of(stopped, tmp_path)
-    write_json = jp._write_json
+    write_json = sac_checkpoint.atomic_write_json
 
-    def crash(path: Path, obj: dict) -> None:
+    def crash(path: Path, obj: dict, indent: int | None = None) -> None:
         if path.name == "progress.json" and obj["timesteps"] == 400:
             raise KeyboardInterrupt("killed")
-        write_json(path, obj)
+        write_json(path, obj, indent=indent)
 
-    monkeypatch.setattr(jp, "_write_json", crash)
+    monkeypatch.setattr(sac_checkpoint, "atomic_write_json", crash)
     with pytest.raises(KeyboardInterrupt):
         train_policy(ENV, workdir=workdir, **ARGS)
-    monkeypatch.setattr(jp, "_write_json", write_json)
+    monkeypatch.setattr(sac_checkpoint, "atomic_write_json", write_json)
     assert (workdir / "ckpt" / "step-400" / "state.json").exists()
     assert json.loads((workdir / "ckpt" / "progress.json").read_text())["state"] == "step-200"
     logs: list = []
@@ -203,9 +203,9 @@ TEARS = [tear_buffer_from_another_step, tear_model_from_another_step, tear_state
 def test_torn_checkpoint_is_not_loaded(uninterrupted, stopped, tmp_path, tear):
     workdir = copy_of(stopped, tmp_path)
     ckpt = workdir / "ckpt"
-    assert jp._load_checkpoint(ckpt, ENV, 0, 400, TINY) is not None
+    assert load_resume_point(ckpt, ENV, 0, 400, TINY) is not None
     tear(ckpt, uninterrupted[0])
-    assert jp._load_checkpoint(ckpt, ENV, 0, 400, TINY) is None
+    assert load_resume_point(ckpt, ENV, 0, 400, TINY) is None
 
 
 def test_torn_checkpoint_starts_over(uninterrupted, stopped, tmp_path):
@@ -220,7 +220,7 @@ def test_torn_checkpoint_starts_over(uninterrupted, stopped, tmp_path):
 
 def test_rebuilt_actor_matches_sb3_predict(uninterrupted):
     workdir, _, _ = uninterrupted
-    model, progress = jp._load_checkpoint(workdir / "ckpt", ENV, 0, 400, TINY)  # our own resume point
+    model, progress = load_resume_point(workdir / "ckpt", ENV, 0, 400, TINY)  # our own resume point
     assert progress["timesteps"] == model.num_timesteps == 400
     policy = load_policy(workdir)
     obs = np.random.default_rng(0).standard_normal((64, 17)).astype(np.float32)

@@ -5,7 +5,7 @@ look and beside it, in the shapes an attacker would pick: raw pickle bytes and a
 named `best.safetensors`, `best.pt`, `best.pkl`, ... Every loader either refuses the planted file
 with an exception or ignores the file beside the real one; the marker is never created. A positive
 control shows that the payload is live (plain `pickle.loads` does create its marker). The SAC job's
-own resume point (jobs.policy: `ckpt/progress.json` + `ckpt/step-<n>/` JSON and safetensors) is
+own resume point (jobs.sac_checkpoint: `ckpt/progress.json` + `ckpt/step-<n>/` JSON and safetensors) is
 checked the same way, file by file, beside the pickled `model.zip` / `replay_buffer.pkl` that SB3's
 own format would use.
 
@@ -35,7 +35,7 @@ from safetensors import SafetensorError
 from jobs.models.checkpoint import load_checkpoint as models_load_checkpoint
 from jobs.models.checkpoint import load_tensors, model_tensors, save_tensors
 from jobs.models.gpt import WorldModel, WorldModelConfig
-from jobs.policy import ActorNet, _load_checkpoint, load_policy, train_policy
+from jobs.policy import ActorNet, load_policy, load_resume_point, train_policy
 from jobs.sensing.dataset import Dataset
 from jobs.train import load_checkpoint
 
@@ -197,7 +197,7 @@ def test_pickles_beside_valid_artifacts_are_never_opened(tmp_path, marker):
     assert policy(np.zeros((1, 3), np.float32)).shape == (1, 2)
 
 
-# -- the SAC job's resume point (jobs.policy): JSON + safetensors, nothing else is read ---------
+# -- the SAC job's resume point (jobs.sac_checkpoint): JSON + safetensors, nothing else is read -
 SAC_ENV, SAC_STEPS = "Walker2d-v4", 60
 SAC_KW = {"policy_kwargs": {"net_arch": [8]}, "batch_size": 8, "learning_starts": 10}
 SAC_FILES = ["progress.json", "step-30/state.json", "step-30/model.safetensors", "step-30/replay_buffer.safetensors"]
@@ -213,7 +213,7 @@ def sac_ckpt(tmp_path_factory) -> Path:
 
 
 def load_sac(ckpt: Path):
-    return _load_checkpoint(ckpt, SAC_ENV, 0, SAC_STEPS, SAC_KW)
+    return load_resume_point(ckpt, SAC_ENV, 0, SAC_STEPS, SAC_KW)
 
 
 def test_sac_resume_point_is_json_and_safetensors_only(sac_ckpt):
@@ -252,7 +252,7 @@ def test_sac_resume_loader_never_opens_pickles_beside_it_or_of_the_former_format
     model, _ = load_sac(ckpt)                                  # beside the real files: ignored
     assert model.num_timesteps == 30
     # a checkpoint of the former format (SB3's cloudpickled zip + pickled buffer, progress.json naming
-    # no state folder) is not a resume point: training starts over, and the pickles are deleted unread
+    # no state folder) is not a resume point: training starts over, and the pickles stay unread
     old = tmp_path / "old"
     (old / "ckpt").mkdir(parents=True)
     (old / "ckpt" / "progress.json").write_text(json.dumps({"timesteps": 30, "curve": [], "wall_s": 1.0}))
@@ -260,7 +260,7 @@ def test_sac_resume_loader_never_opens_pickles_beside_it_or_of_the_former_format
         (old / "ckpt" / name).write_bytes(plants[name](marker))
     assert load_sac(old / "ckpt") is None
     out = train_policy(SAC_ENV, SAC_STEPS, 0, old, 30, 30, 1, sac_kwargs=SAC_KW, should_stop=lambda step: True)
-    assert out.curve[0][0] == 30 and sorted(p.name for p in (old / "ckpt").iterdir()) == ["progress.json", "step-30"]
+    assert out.curve[0][0] == 30 and json.loads((old / "ckpt" / "progress.json").read_text())["state"] == "step-30"
 
 
 # -- static scan of the service's code ---------------------------------------------------------

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 from store.layout import Layout
 from workers.job import Job
 from workers.stages.common import StageContext, StageOutput, dep_dir
@@ -13,14 +11,11 @@ def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutp
     from jobs.policy import train_policy
 
     p = job.spec["policy"]
-    workdir = layout.artifacts_dir(job.stage, job.key)
-    resume_point = workdir / "ckpt" / "progress.json"
-    resumed_from = json.loads(resume_point.read_text())["timesteps"] if resume_point.exists() else 0
-    out = train_policy(job.cell["env"], p["steps"], p["seed"], workdir,
+    out = train_policy(job.cell["env"], p["steps"], p["seed"], layout.artifacts_dir(job.stage, job.key),
                        p["checkpoint_every"], p["eval_every"], p["eval_episodes"], log=ctx.log_metric)
     metrics = {"final_eval_return": out.final_eval_return, "timesteps": out.timesteps}
     rows = [{"metric": k, "value": float(v)} for k, v in metrics.items()]
-    return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s, "resumed_from_step": resumed_from})
+    return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s, "resumed_from_step": out.resumed_from_step})
 
 
 def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
@@ -33,5 +28,3 @@ def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     ds.save(layout.artifacts_dir(job.stage, job.key))
     stats = dataset_stats(ds)
     return StageOutput([{"metric": k, "value": float(v)} for k, v in stats.items()], stats)
-
-

@@ -43,34 +43,46 @@ ENV MUJOCO_GL=egl \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
-# Non-root user. /runs (results, artifacts, checkpoints shared by every node), /mlflow (the
-# tracking DB) and /mlflow-artifacts exist and belong to the user, so named volumes mounted
-# there start out writable by it (Docker copies the mount point's ownership into a new volume).
+# Non-root runtime user. /app (code and venv) belongs to root, so the runtime user cannot change
+# the code it runs. /runs (results, artifacts, checkpoints shared by every node), /mlflow (the
+# tracking DB) and /mlflow-artifacts exist and belong to the user, so named volumes mounted there
+# start out writable by it (Docker copies the mount point's ownership into a new volume).
 ARG APP_UID=1000
 ARG APP_GID=1000
 RUN groupadd --gid "${APP_GID}" app \
  && useradd --uid "${APP_UID}" --gid "${APP_GID}" --create-home --shell /bin/bash app \
  && mkdir -p /app /runs /mlflow /mlflow-artifacts \
- && chown app:app /app /runs /mlflow /mlflow-artifacts
+ && chown app:app /runs /mlflow /mlflow-artifacts \
+ && chmod 0700 /runs /mlflow /mlflow-artifacts
 
-USER app
 WORKDIR /app
-COPY --chown=app:app . /app
+# The context is an allow-list (docker/Dockerfile.dockerignore): code, configs and setup.sh only.
+COPY . /app
 
-# The install is the README's: ./setup.sh (one source of truth), with a CUDA torch build.
+# The install is the README's: ./setup.sh (one source of truth), with a CUDA torch build, as
+# root into /app/.venv, without the test extras (EXTRAS= empty). mlflow[auth] adds the basic-auth
+# server app (Flask-WTF) for the MLflow service of compose.yaml.
 # torch==2.13.0 from PyPI's default index is the CUDA build on Linux x86_64 (the development
 # machine's pip is configured for the CPU build; this image uses plain PyPI). To pin another
-# CUDA variant pass e.g. --build-arg TORCH_SPEC=torch==2.13.0+cu128 together with
-# --build-arg PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cu128 (set for this RUN only,
-# i.e. for all of setup.sh; a TORCH_INDEX_URL read by setup.sh's torch line alone would be tighter).
+# CUDA variant pass e.g. --build-arg TORCH_SPEC=torch==2.13.0+cu128 together with the extra index
+# as a build secret (a private index URL may hold a token; a build ARG would stay in the image
+# history, a secret mount never enters a layer):
+#   PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cu128 docker buildx build \
+#     --secret id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL -f docker/Dockerfile -t asyncwm .
+# (PIP_INDEX_URL likewise replaces PyPI.)
 # `rm -rf .venv`: a build context copied without the ignore file must not reuse a host venv.
 ARG TORCH_SPEC=torch==2.13.0
-ARG PIP_EXTRA_INDEX_URL=
-RUN --mount=type=cache,target=/home/app/.cache/pip,uid=${APP_UID},gid=${APP_GID} \
+RUN --mount=type=cache,target=/root/.cache/pip \
+    --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
+    --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
     rm -rf .venv asyncwm-runs \
- && TORCH_SPEC="${TORCH_SPEC}" PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL}" PYTHON=python3 ./setup.sh
+ && TORCH_SPEC="${TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
+ && .venv/bin/python -m pip install -q "mlflow[auth]==$(.venv/bin/python -c 'import mlflow; print(mlflow.__version__)')" \
+ && ! .venv/bin/python -c "import pytest" 2>/dev/null
 
-ENV PATH=/app/.venv/bin:${PATH}
+ENV PATH=/app/.venv/bin:${PATH} \
+    PYTHONDONTWRITEBYTECODE=1
+USER app
 
 # `docker run asyncwm plan --profile paper`; compose overrides the entrypoint for ray / mlflow.
 ENTRYPOINT ["asyncwm"]

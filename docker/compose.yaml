@@ -1,7 +1,30 @@
 # asyncwm on one Docker host: a Ray head, N GPU Ray workers, an MLflow tracking server, and a
-# driver you start on demand. Every published port is bound to 127.0.0.1 (DESIGN §4: services
+# driver you start on demand. Every published port is bound to 127.0.0.1 (services
 # listen on 127.0.0.1 unless the user asks otherwise); inside the compose network the services
-# listen on 0.0.0.0 so that they can reach each other by service name.
+# listen on 0.0.0.0 so that they can reach each other by service name. The GCS port 6379 is not
+# published at all (only the workers in the compose network use it).
+#
+# Authentication (both fail closed: nothing starts without its secrets). Create once, next to
+# this file, two files that never enter the image (the build context is an allow-list):
+#   mkdir -p docker/secrets && python3 -c "import secrets; print(secrets.token_hex(32))" > docker/secrets/ray_token
+#   printf 'MLFLOW_TRACKING_USERNAME=admin\nMLFLOW_TRACKING_PASSWORD=%s\nMLFLOW_FLASK_SERVER_SECRET_KEY=%s\n' \
+#     "$(python3 -c 'import secrets; print(secrets.token_hex(16))')" \
+#     "$(python3 -c 'import secrets; print(secrets.token_hex(16))')" > docker/.env && chmod 600 docker/.env docker/secrets/ray_token
+# * Ray: token auth (RAY_AUTH_MODE=token) on every node and the driver; the token is the Docker
+#   secret `ray_token` (RAY_AUTH_TOKEN_PATH). From the host: RAY_AUTH_MODE=token
+#   RAY_AUTH_TOKEN_PATH=docker/secrets/ray_token asyncwm run --address ray://127.0.0.1:10001 ...;
+#   the dashboard asks for the token.
+# * MLflow: the basic-auth app (--app-name basic-auth, docker/mlflow-auth.ini); the admin user and
+#   every client take their credentials from MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD
+#   (docker/.env, read by compose for ${...}); never put them into a URI (asyncwm refuses that).
+# Token auth and basic auth do not encrypt: across hosts use TLS or an SSH tunnel
+# (ssh -L 8265:127.0.0.1:8265 -L 10001:127.0.0.1:10001 -L 5000:127.0.0.1:5000 head-host).
+# Swarm (docker stack deploy) ignores the 127.0.0.1 prefix of a published port and listens on
+# every interface of every node: under Swarm remove the `ports` and reach the services through an
+# SSH tunnel or an authenticating TLS proxy.
+#
+# Hardening: no-new-privileges, every capability dropped, a read-only root file system (tmpfs
+# for /tmp, Ray's session folder, and $HOME); writable state lives on the named volumes only.
 #
 #   docker compose -f docker/compose.yaml up -d --build              # head, 1 worker, mlflow
 #   docker compose -f docker/compose.yaml up -d --scale ray-worker=3 # more workers
@@ -16,8 +39,9 @@
 # `count: N` gets the host's first N GPUs, and Ray would count those GPUs once per replica. On
 # one host keep one GPU worker with all GPUs (RAY_WORKER_GPUS=all, the default): Ray packs the
 # profile's fractional GPU tasks (paper: train 0.25 GPU, probe 0.1 GPU) onto them. Scale
-# ray-worker across hosts (Swarm: one replica per GPU host), and add CPU capacity with the
-# GPU-less `ray-worker-cpu` (profile "cpu"), which is also the worker of a host without GPUs:
+# ray-worker across hosts (Swarm: one replica per GPU host; see the warning above), and add CPU
+# capacity with the GPU-less `ray-worker-cpu` (profile "cpu"), which is also the worker of a host
+# without GPUs:
 #   docker compose -f docker/compose.yaml --profile cpu up -d --scale ray-worker=0 --scale ray-worker-cpu=2
 #
 # Shared store: the `runs` volume is mounted at /runs on the head, every worker, the driver
@@ -36,7 +60,16 @@ x-asyncwm: &asyncwm
     MUJOCO_GL: egl
     RAY_DEDUP_LOGS: "0"
     RAY_USAGE_STATS_ENABLED: "0"
+    RAY_AUTH_MODE: token
+    RAY_AUTH_TOKEN_PATH: /run/secrets/ray_token
+    MLFLOW_TRACKING_USERNAME: ${MLFLOW_TRACKING_USERNAME:-}
+    MLFLOW_TRACKING_PASSWORD: ${MLFLOW_TRACKING_PASSWORD:-}
+  secrets: [ray_token]
   networks: [asyncwm]
+  security_opt: ["no-new-privileges:true"]
+  cap_drop: [ALL]
+  read_only: true
+  tmpfs: [/tmp, /home/app]
 
 services:
   ray-head:
@@ -56,8 +89,7 @@ services:
       - --dashboard-port=8265
       - --ray-client-server-port=10001
       - --disable-usage-stats
-    ports:
-      - "127.0.0.1:6379:6379"     # GCS
+    ports:                        # no 6379: the GCS is reached inside the compose network only
       - "127.0.0.1:8265:8265"     # dashboard / job submission API
       - "127.0.0.1:10001:10001"   # Ray client: asyncwm run --address ray://127.0.0.1:10001
     shm_size: 2gb                 # Ray's object store lives in /dev/shm (Docker's default is 64 MB)
@@ -120,13 +152,23 @@ services:
     <<: *asyncwm
     hostname: mlflow
     # Backend: sqlite on the `mlflow-db` volume, written by this one server process only
-    # (workers talk HTTP), so the sqlite pitfalls of many writers (DESIGN §4) do not arise and no
+    # (workers talk HTTP), so the sqlite pitfalls of many writers do not arise and no
     # database driver outside pyproject.toml is needed. --workers 1 keeps it a single writer.
     # --allowed-hosts: MLflow rejects Host headers other than localhost/private IPs by default;
     # the workers send "mlflow:5000".
+    # --app-name basic-auth: every request needs a user (docker/mlflow-auth.ini); the admin is
+    # created on the first start from the same variables the clients use.
+    environment:
+      <<: *asyncwm-env
+      MLFLOW_AUTH_CONFIG_PATH: /app/docker/mlflow-auth.ini
+      MLFLOW_AUTH_ADMIN_USERNAME: ${MLFLOW_TRACKING_USERNAME:-}
+      MLFLOW_AUTH_ADMIN_PASSWORD: ${MLFLOW_TRACKING_PASSWORD:-}
+      MLFLOW_FLASK_SERVER_SECRET_KEY: ${MLFLOW_FLASK_SERVER_SECRET_KEY:-}
+    secrets: []
     entrypoint: ["mlflow"]
     command:
       - server
+      - --app-name=basic-auth
       - --host=0.0.0.0
       - --port=5000
       - --workers=1
@@ -141,6 +183,7 @@ services:
       - mlflow-artifacts:/mlflow-artifacts
       - runs:/runs:ro           # artifacts that runs logged to file:///runs/... stay viewable
     healthcheck:
+      # /health needs no credentials
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://localhost:5000/health', timeout=5)"]
       interval: 10s
       timeout: 10s
@@ -172,6 +215,10 @@ services:
 
 networks:
   asyncwm: {}
+
+secrets:
+  ray_token:
+    file: ./secrets/ray_token     # docker/secrets/ray_token: see the top of this file; never in the image
 
 volumes:
   runs: {}

@@ -1,5 +1,7 @@
 """Small MLflow helpers shared by :mod:`store.tracking`: names, limits, quoting, retries.
 
+Every param and tag value is scrubbed of credentials (:func:`store.redact.redact`) before it is logged.
+
 Importing this module sets MLflow's environment defaults (before ``mlflow`` is imported) and
 silences the INFO chatter of database creation and migration.
 """
@@ -23,6 +25,8 @@ from mlflow import MlflowClient  # noqa: E402
 from mlflow.entities import ViewType  # noqa: E402
 from mlflow.exceptions import MlflowException  # noqa: E402
 from mlflow.utils.validation import MAX_ENTITY_KEY_LENGTH, MAX_PARAM_VAL_LENGTH, MAX_TAG_VAL_LENGTH  # noqa: E402
+
+from store.redact import redact  # noqa: E402
 
 EXPERIMENT_PREFIX = "asyncwm-"
 KEY_TAG = "asyncwm.key"
@@ -98,12 +102,13 @@ def flatten(params: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
         if isinstance(value, Mapping) and value:
             out.update(flatten(value, f"{full}."))
         else:
-            out[clean_name(full)] = truncate(str(value), MAX_PARAM_VAL_LENGTH)
+            out[clean_name(full)] = truncate(redact(str(value)), MAX_PARAM_VAL_LENGTH)
     return out
 
 
 def clean_tags(tags: Mapping[str, Any]) -> dict[str, str]:
-    return {clean_name(k): truncate(str(v), MAX_TAG_VAL_LENGTH) for k, v in tags.items() if v is not None}
+    """Valid tag names; values scrubbed of credentials and truncated; None values dropped."""
+    return {clean_name(k): truncate(redact(str(v)), MAX_TAG_VAL_LENGTH) for k, v in tags.items() if v is not None}
 
 
 def quote(value: Any) -> str:

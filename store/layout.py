@@ -1,11 +1,35 @@
-"""Paths under a profile's ``<root>`` folder (see DESIGN.md section 3, "Store")."""
+"""Paths under a profile's ``<root>`` folder, and the file modes of what is created there.
+
+Opening a store (constructing a :class:`Layout`) sets this process's umask to
+:func:`store_umask`: owner-only by default (files 0600, folders 0700, ``mlflow.db`` included);
+``ASYNCWM_UMASK`` (octal, e.g. ``0027`` for a group-readable store) overrides it for shared use.
+"""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from store.redact import check_uri, display_uri
 from store.remote import COMPLETE, RemoteRoot, is_remote_uri
+
+UMASK_ENV = "ASYNCWM_UMASK"
+DEFAULT_UMASK = 0o077   # owner-only: files 0600, folders 0700
+
+
+def store_umask() -> int:
+    """The umask for everything a store holds: ``$ASYNCWM_UMASK`` (octal), default 0077."""
+    text = os.environ.get(UMASK_ENV, "").strip()
+    if not text:
+        return DEFAULT_UMASK
+    try:
+        value = int(text, 8)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 0o777:
+        raise ValueError(f"{UMASK_ENV}={text[:20]!r}: expected an octal umask such as 0077 (owner-only) or 0027")
+    return value
 
 
 @dataclass(frozen=True)
@@ -31,6 +55,9 @@ class Layout:
     remote: RemoteRoot | None = None
 
     def __post_init__(self) -> None:
+        os.umask(store_umask())   # the store's files and folders (and the node cache) get its modes
+        if self.tracking_uri_override:
+            check_uri(self.tracking_uri_override, "tracking URI")
         if self.remote is None and is_remote_uri(self.root):
             object.__setattr__(self, "remote", RemoteRoot(str(self.root)))
         if self.remote is not None:
@@ -50,8 +77,8 @@ class Layout:
 
     @property
     def display(self) -> str:
-        """`location` for people: a URI without its query (which may carry credentials)."""
-        return self.location.split("?", 1)[0]
+        """`location` for people: a URI without user info and query."""
+        return display_uri(self.location)
 
     def rel(self, path: Path) -> str:
         """`path` (under ``root``) relative to the root, '/'-separated (a remote store's key)."""

@@ -4,7 +4,8 @@
 study, cell name); ``ledger/failed/<key>.json`` says its last attempt failed, with the reason
 and traceback. Both are advisory: the committed result file is the only truth of "done"
 (a SIGKILLed worker never clears its running record, so :func:`running` reports whether the
-pid is still alive when it ran on this host). Every file is written atomically.
+pid is still alive when it ran on this host). Every file is written atomically, and every
+string in a record is scrubbed of credentials first (:func:`store.redact.redact`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any
 
 from store.atomic import atomic_write_text
 from store.layout import Layout
+from store.redact import redact_record
 from store.results import check_name
 
 MAX_TRACEBACK_CHARS = 20_000
@@ -37,7 +39,7 @@ def _failed_dir(layout: Layout) -> Path:
 
 
 def _write(layout: Layout, path: Path, record: dict[str, Any]) -> Path:
-    text = json.dumps(record, indent=2, sort_keys=True, default=str) + "\n"
+    text = json.dumps(redact_record(record), indent=2, sort_keys=True, default=str) + "\n"
     if layout.remote is not None:   # one object PUT: atomic
         layout.remote.write_bytes(layout.rel(path), text.encode())
         return path

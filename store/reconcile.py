@@ -1,4 +1,4 @@
-"""Driver-side repair of MLflow runs left behind by dead attempts (DESIGN §4).
+"""Driver-side repair of MLflow runs left behind by dead attempts.
 
 A killed worker leaves its run RUNNING. Before a sweep resumes, every RUNNING run is resolved
 against the committed results (the single truth of "done"): a run whose key is committed (killed

@@ -15,9 +15,12 @@ With a URI root every node reads and writes the same store without a shared moun
   job resumes from them when Ray retries it on the same node, and starts over on another node.
 - the report is written to the cache and uploaded to ``<uri>/report/``.
 
-Credentials and endpoints come from the URI's query (``endpoint_override``, ``scheme``,
-``region``, …) or the filesystem's usual environment (``AWS_ACCESS_KEY_ID`` …), as pyarrow
-documents for ``FileSystem.from_uri``.
+Endpoints and options come from the URI's query (``endpoint_override``, ``scheme``, ``region``, …)
+as pyarrow documents for ``FileSystem.from_uri``; credentials only from the filesystem's usual
+environment (``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY``, ``AWS_SESSION_TOKEN``) or an
+instance role: a URI with user info or a credential query key is refused (:mod:`store.redact`),
+and no error message repeats the URI. A downloaded object key must be a relative path without
+empty, ``.`` or ``..`` parts that stays under the destination, checked before anything is created.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import tempfile
 from pathlib import Path
 
 import pyarrow.fs as pafs
+
+from store.redact import MASK, check_uri, display_uri, redact
 
 COMPLETE = ".asyncwm-complete"   # marker: this cached folder is a full copy of the remote one
 
@@ -44,15 +49,32 @@ def _skip(name: str) -> bool:
     return name.startswith(".")
 
 
+def _scrub(message: str, uri: str) -> str:
+    """pyarrow's error text (its "Cannot parse URI '…'" repeats the URI) without the URI or its query."""
+    query = uri.partition("?")[2]
+    message = message.replace(uri, display_uri(uri))
+    return redact(message.replace(query, MASK) if query else message)
+
+
+def check_key(key: str, local: Path) -> None:
+    """ValueError unless object key `key` is a relative path (no empty, '.' or '..' part) under `local`."""
+    parts = key.split("/")
+    if key.startswith("/") or any(part in ("", ".", "..") for part in parts) or "\0" in key:
+        raise ValueError(f"refusing object key {key[:200]!r}: not a plain relative path")
+    root = Path(local).resolve()
+    if not (root / key).resolve().is_relative_to(root):
+        raise ValueError(f"refusing object key {key[:200]!r}: it resolves outside the destination")
+
+
 class RemoteRoot:
     """The filesystem and base path of a URI root, plus this node's cache folder."""
 
     def __init__(self, uri: str, cache_base: str | os.PathLike | None = None) -> None:
-        self.uri = uri
+        self.uri = check_uri(uri, "store root")
         try:
             self.fs, self.base = pafs.FileSystem.from_uri(uri)
         except (ValueError, OSError) as exc:  # pyarrow's ArrowInvalid is a ValueError
-            raise ValueError(f"cannot open store root {uri!r}: {exc}") from exc
+            raise ValueError(f"cannot open store root {display_uri(uri)}: {_scrub(str(exc), uri)}") from None
         self.base = self.base.rstrip("/")
         base = Path(cache_base or os.environ.get("ASYNCWM_CACHE") or Path.home() / ".cache" / "asyncwm")
         self.cache = (base / hashlib.sha256(uri.encode()).hexdigest()[:16]).expanduser().resolve()
@@ -106,10 +128,13 @@ class RemoteRoot:
 
     def pull_dir(self, rel: str, local: Path) -> bool:
         """Download `rel` into `local` atomically (temp folder + rename); False when `rel` is empty."""
-        files = [f for f in self.list_files(rel, recursive=True) if not any(_skip(x) for x in f.split("/"))]
+        local = Path(local)
+        files = self.list_files(rel, recursive=True)
+        for f in files:     # every key is checked before anything is created
+            check_key(f, local)
+        files = [f for f in files if not any(_skip(x) for x in f.split("/"))]
         if not files:
             return False
-        local = Path(local)
         local.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{local.name}.pull-", dir=local.parent))
         try:

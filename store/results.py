@@ -5,16 +5,21 @@ Layout (hive-partitioned, long format, one row per value)::
     <root>/results/study=<study>/stage=<stage>/<key>.parquet
 
 A job commits by writing its file atomically (:mod:`store.atomic`); a job with zero rows still
-writes a zero-row file, so "committed" is exactly "the file exists". Parquet cannot be
-appended to, hence one file per job. Readers use :mod:`pyarrow.dataset` with the explicit
-:data:`RESULT_SCHEMA` and ignore names starting with ``.`` or ``_`` (temp files).
+writes a zero-row file, so "committed" is exactly "the file exists" (:mod:`store.integrity`
+checks that it is also intact). The file's schema metadata :data:`ARTIFACTS_KEY` records the
+sha256 and size of the job's artifact files, so the record commits in the same rename. Parquet
+cannot be appended to, hence one file per job. Readers use :mod:`pyarrow.dataset` with the
+explicit :data:`RESULT_SCHEMA`, ignore names starting with ``.`` or ``_`` (temp files), and skip
+an unreadable file with a :class:`DamagedResultWarning` instead of failing as a whole.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import time
+import warnings
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
@@ -30,6 +35,13 @@ from store.atomic import atomic_write
 from store.layout import Layout
 
 _REQUIRED = ("key", "study", "stage", "metric", "value")
+#: Schema metadata key of a result file: JSON ``{relative path: [sha256, size]}`` of its job's artifacts.
+ARTIFACTS_KEY = b"asyncwm.artifacts"
+
+
+class DamagedResultWarning(UserWarning):
+    """A committed result file could not be read and was left out of a read."""
+
 _TS = pa.timestamp("us", tz="UTC")
 
 #: Cell fields: which grid cell a row belongs to (unused ones are null).
@@ -149,6 +161,7 @@ def write_result(
     key: str,
     rows: list[Mapping[str, Any]],
     provenance: Mapping[str, Any] | None = None,
+    artifacts: Mapping[str, list] | None = None,
 ) -> Path:
     """Commit one job: write ``results/study=<study>/stage=<stage>/<key>.parquet`` atomically.
 
@@ -156,12 +169,15 @@ def write_result(
     and ``stage`` are filled in); ``provenance`` (a subset of :data:`PROVENANCE_COLUMNS`) is
     added to every row. Unknown columns, null required columns (``metric``, ``value``) and
     bad names raise ``ValueError`` before anything is written. Zero rows still write a
-    (zero-row) file. Re-writing a key replaces the file atomically. Returns the path.
+    (zero-row) file. Re-writing a key replaces the file atomically. ``artifacts`` (from
+    :func:`store.integrity.checksum_folder`) is stored under :data:`ARTIFACTS_KEY`. Returns the path.
     """
     check_name("study", study)
     check_name("stage", stage)
     check_name("key", key)
     table = build_table(study, stage, key, rows, provenance or {})
+    if artifacts is not None:
+        table = table.replace_schema_metadata({ARTIFACTS_KEY: json.dumps(dict(artifacts), sort_keys=True)})
     path = layout.result_path(study, stage, key)
     if layout.remote is not None:  # an object PUT is atomic: the file appears whole or not at all
         sink = pa.BufferOutputStream()
@@ -316,13 +332,42 @@ def read_table(
                 partitioning=_PARTITIONING if study is None else None,
                 ignore_prefixes=[".", "_"],
             )
-            return dataset.to_table(columns=columns, filter=expr)
         except (FileNotFoundError, OSError) as exc:
-            # Listing raced a replace or delete; anything else (corrupt file) is a real error.
+            # Listing raced a replace or delete: retry.
             if attempt == 4 or not _looks_like_vanished(exc):
                 raise
             time.sleep(0.01 * 2**attempt)
+            continue
+        try:
+            return dataset.to_table(columns=columns, filter=expr)
+        except (OSError, pa.ArrowException):
+            # A listed file vanished (a concurrent replace or delete): retry; else one is damaged: skip it.
+            if attempt == 4 or not _any_vanished(dataset.files, fs):
+                return _read_readable(dataset.files, fs, columns, expr, empty)
+            time.sleep(0.01 * 2**attempt)
     return empty  # pragma: no cover
+
+
+def _read_readable(files: list[str], fs, columns: list[str] | None, expr: ds.Expression | None,
+                   empty: pa.Table) -> pa.Table:
+    """Read file by file (every column is stored in each file), warning about and skipping the unreadable."""
+    tables = []
+    for path in files:
+        try:
+            one = ds.dataset(path, filesystem=fs, format="parquet", schema=RESULT_SCHEMA)
+            tables.append(one.to_table(columns=columns, filter=expr))
+        except FileNotFoundError:
+            continue   # replaced or removed since the listing
+        except (OSError, pa.ArrowException) as exc:
+            warnings.warn(f"skipping damaged result file {path}: {str(exc).splitlines()[0][:200]}",
+                          DamagedResultWarning, stacklevel=3)
+    return pa.concat_tables(tables) if tables else empty
+
+
+def _any_vanished(files: list[str], fs) -> bool:
+    if fs is None:
+        return not all(os.path.exists(f) for f in files)
+    return any(info.type == pafs.FileType.NotFound for info in fs.get_file_info(files))
 
 
 def _looks_like_vanished(exc: BaseException) -> bool:

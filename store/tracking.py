@@ -11,6 +11,8 @@ worker processes cannot interfere. A killed attempt leaves its run RUNNING; the 
 successful :meth:`JobRun.finish` leaves exactly one FINISHED run per key.
 
 The committed result file (:mod:`store.results`) stays the truth of "done"; MLflow mirrors it.
+A tracking URI carrying credentials is refused (:func:`store.redact.check_uri`): a server's
+credentials come from ``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD``.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
     retry,
     sqlite_path,
 )
+from store.redact import check_uri, display_uri
 
 
 def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: Iterable[str]) -> dict[str, str]:
@@ -61,8 +64,10 @@ def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: 
     are reused (deleted ones restored). Returns ``study -> experiment_id``.
     """
     quiet_mlflow_logging()
+    check_uri(tracking_uri, "tracking URI")
     if tracking_uri.startswith("file:") or "://" not in tracking_uri and ":" not in tracking_uri:
-        raise ValueError(f"tracking URI {tracking_uri!r}: the file store is deprecated in MLflow 3; use sqlite:///")
+        raise ValueError(f"tracking URI {display_uri(tracking_uri)}: the file store is deprecated in MLflow 3; "
+                         "use sqlite:///")
     root_uri = as_uri(artifact_root) if artifact_root is not None else None
     with _init_lock(tracking_uri):  # two drivers must not migrate (or create experiments) at once
         if not tracking_uri.startswith(("http://", "https://", "databricks")):
@@ -137,6 +142,7 @@ class JobRun:
         dropped); ``asyncwm.key`` and ``asyncwm.attempt`` are added. ``params`` may be nested
         (flattened to dotted names). A sqlite DB must already exist (see :func:`init_tracking`).
         """
+        check_uri(tracking_uri, "tracking URI")
         if is_sqlite(tracking_uri):
             db = sqlite_path(tracking_uri)
             if db is not None and not db.is_file():
@@ -198,6 +204,10 @@ class JobRun:
     def log_artifact_dir(self, path: str | Path, artifact_path: str | None = None) -> None:
         """Copy a local folder into the run's artifacts (optional: checkpoints live in the store)."""
         retry(lambda: self.client.log_artifacts(self.run_id, str(path), artifact_path))
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        """Copy one local file (e.g. the job's ``job.log``) into the run's artifacts."""
+        retry(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path))
 
     # -- end -----------------------------------------------------------------------------
     def finish(self, status: str = "FINISHED", error: str | None = None) -> None:
@@ -280,7 +290,7 @@ def search(
     ``tags.`` prefix (``mlflow.*`` dropped), ``metrics.<m>`` for ``metrics`` (all when None)
     and ``params.*`` when ``params``. Not thread-safe: it swaps the global tracking URI.
     """
-    client = MlflowClient(tracking_uri=tracking_uri)
+    client = MlflowClient(tracking_uri=check_uri(tracking_uri, "tracking URI"))
     if study is not None:
         names = [experiment_name(study)]
     else:

@@ -1,8 +1,12 @@
-"""docker/: the compose file keeps services on 127.0.0.1, scales workers, shares the store; the
-image installs through setup.sh. No Docker engine needed (`docker-compose config` only parses)."""
+"""docker/: the compose file keeps services on 127.0.0.1, scales workers, shares the store, turns
+authentication on and hardens every container; the image installs through setup.sh without test
+extras, from an allow-listed context, with build secrets as secret mounts. No Docker engine needed
+(`docker-compose config` only parses)."""
 
 from __future__ import annotations
 
+import fnmatch
+import os
 import re
 import shutil
 import subprocess
@@ -15,6 +19,9 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker" / "compose.yaml"
 DOCKERFILE = REPO / "docker" / "Dockerfile"
+DOCKERIGNORE = REPO / "docker" / "Dockerfile.dockerignore"
+AUTH_INI = REPO / "docker" / "mlflow-auth.ini"
+RAY_SERVICES = ("ray-head", "ray-worker", "ray-worker-cpu", "driver")
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +58,7 @@ def test_every_published_port_is_loopback(compose: dict[str, Any]) -> None:
     for name, port in published:
         assert re.fullmatch(r"127\.0\.0\.1:\d+:\d+(/tcp|/udp)?", port), f"{name} publishes {port!r} beyond 127.0.0.1"
     ports = {p.split(":")[1] for _, p in published}
-    assert {"8265", "6379", "5000"} <= ports
+    assert {"8265", "5000"} <= ports and "6379" not in ports, "the GCS port stays inside the compose network"
 
 
 def test_worker_is_scalable_with_gpu_reservation(compose: dict[str, Any]) -> None:
@@ -107,3 +114,110 @@ def test_docker_compose_config_validates() -> None:
     p = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True,
                        timeout=120, cwd=REPO)
     assert p.returncode == 0, p.stderr
+
+
+def _env(service: dict[str, Any]) -> dict[str, str]:
+    env = service.get("environment", {})
+    return dict(e.split("=", 1) for e in env) if isinstance(env, list) else {k: str(v) for k, v in env.items()}
+
+
+def test_ray_token_auth_everywhere(compose: dict[str, Any]) -> None:
+    for name in RAY_SERVICES:
+        service = compose["services"][name]
+        env = _env(service)
+        assert env.get("RAY_AUTH_MODE") == "token", name
+        assert env.get("RAY_AUTH_TOKEN_PATH") == "/run/secrets/ray_token" and "RAY_AUTH_TOKEN" not in env, name
+        assert "ray_token" in service["secrets"], name
+    source = compose["secrets"]["ray_token"]["file"]
+    assert not _in_image(str((COMPOSE.parent / source).resolve().relative_to(REPO))), "the token stays out of the image"
+
+
+def test_mlflow_behind_basic_auth_with_credentials_from_the_environment(compose: dict[str, Any]) -> None:
+    mlflow = compose["services"]["mlflow"]
+    assert "--app-name=basic-auth" in mlflow["command"]
+    env = _env(mlflow)
+    for var in ("MLFLOW_AUTH_ADMIN_USERNAME", "MLFLOW_AUTH_ADMIN_PASSWORD", "MLFLOW_FLASK_SERVER_SECRET_KEY"):
+        assert re.fullmatch(r"\$\{[A-Z_]+:-\}", env[var]), f"{var} comes from the environment, not a literal"
+    assert env["MLFLOW_AUTH_CONFIG_PATH"] == "/app/docker/mlflow-auth.ini" and _in_image("docker/mlflow-auth.ini")
+    ini = AUTH_INI.read_text()
+    assert not re.search(r"^\s*admin_password\s*=", ini, re.M) and "sqlite:////mlflow/" in ini
+    for name in ("ray-worker", "driver"):       # clients authenticate with the same variables
+        assert _env(compose["services"][name])["MLFLOW_TRACKING_PASSWORD"] == "${MLFLOW_TRACKING_PASSWORD:-}"
+
+
+def test_no_literal_secret_in_compose(compose: dict[str, Any]) -> None:
+    for name, service in compose["services"].items():
+        for var, value in _env(service).items():
+            if re.search(r"PASSWORD|SECRET|TOKEN$", var):
+                assert value.startswith("${"), f"{name}: {var} is a literal"
+
+
+def test_every_service_is_hardened(compose: dict[str, Any]) -> None:
+    for name, service in compose["services"].items():
+        assert "no-new-privileges:true" in service["security_opt"], name
+        assert service["cap_drop"] == ["ALL"] and not service.get("cap_add") and not service.get("privileged"), name
+        assert service["read_only"] is True and "/tmp" in service["tmpfs"], name
+
+
+def _ignore_patterns() -> list[str]:
+    lines = [line.strip() for line in DOCKERIGNORE.read_text().splitlines()]
+    return [line for line in lines if line and not line.startswith("#")]
+
+
+def _in_image(path: str) -> bool:
+    """Docker's rule: the last pattern matching the path (or a folder above it) decides."""
+    parts = path.split("/")
+    candidates = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    included = True
+    for pattern in _ignore_patterns():
+        negate, pattern = pattern.startswith("!"), pattern.lstrip("!").rstrip("/")
+        if pattern.startswith("**/"):
+            hit = any(fnmatch.fnmatchcase(part, pattern[3:]) for part in parts)
+        else:
+            hit = any(fnmatch.fnmatchcase(c, pattern) for c in candidates)
+        if hit:
+            included = negate
+    return included
+
+
+def test_dockerignore_is_an_allow_list() -> None:
+    assert _ignore_patterns()[0] == "*"
+    for path in ("store/layout.py", "jobs/train.py", "configs/smoke.yaml", "setup.sh", "pyproject.toml", "README.md",
+                 "docker/mlflow-auth.ini"):
+        assert _in_image(path), path
+    for path in (".env", "docker/.env", "docker/secrets/ray_token", "mlflow.db", "asyncwm-runs/smoke/mlflow.db",
+                 "runs/results/x.parquet", ".venv/bin/python", ".git/config", "tests/test_store_results.py",
+                 "store/.env.local", "store/__pycache__/layout.cpython-311.pyc", "id_rsa", "credentials.json"):
+        assert not _in_image(path), path
+
+
+def test_dockerfile_keeps_secrets_out_and_code_root_owned() -> None:
+    text = DOCKERFILE.read_text()
+    joined = text.replace("\\\n", " ")
+    instructions = [line for line in joined.splitlines() if line and not line.startswith("#")]
+    assert not [line for line in instructions if re.match(r"(ARG|ENV)\b.*(INDEX|TOKEN|PASSWORD|SECRET)", line)]
+    for var in ("PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL"):
+        assert re.search(rf"--mount=type=secret,id={var},env={var}", joined), var
+    assert not re.search(r"chown\S*\s[^\n]*?/app\b(?!-)", joined) and "--chown" not in joined, "/app belongs to root"
+    install = next(i for i, line in enumerate(instructions) if "./setup.sh" in line)
+    user = next(i for i, line in enumerate(instructions) if line.startswith("USER "))
+    assert user > install, "the install runs as root; the runtime user comes after it"
+    assert re.search(r"\bEXTRAS= ", instructions[install]), "the image installs without the test extras"
+
+
+def test_setup_sh_extras_switch(tmp_path: Path) -> None:
+    """setup.sh installs .[test] by default (README, CI) and . with EXTRAS= (the image)."""
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    fake = venv / "bin" / "python"
+    fake.write_text(f'#!/bin/sh\necho "$*" >> {tmp_path}/log\n')
+    fake.chmod(0o755)
+    installs = {}
+    for label, extra in (("default", None), ("image", "")):
+        (tmp_path / "log").unlink(missing_ok=True)
+        env = {k: v for k, v in os.environ.items() if k != "EXTRAS"} | {"VENV": str(venv)}
+        if extra is not None:
+            env["EXTRAS"] = extra
+        subprocess.run(["bash", str(REPO / "setup.sh")], check=True, env=env, timeout=60)
+        installs[label] = [line for line in (tmp_path / "log").read_text().splitlines() if " -e " in line]
+    assert installs == {"default": ["-m pip install -q -e .[test]"], "image": ["-m pip install -q -e ."]}

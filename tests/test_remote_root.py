@@ -14,7 +14,7 @@ import pytest
 
 from store import ledger
 from store.layout import Layout
-from store.remote import COMPLETE
+from store.remote import COMPLETE, RemoteRoot, check_key
 from store.results import committed_keys, is_committed, read_results, write_result
 
 CREDS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
@@ -133,3 +133,26 @@ def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
         table = pd.read_csv(io.BytesIO(f.read()))
     assert len(table) == 8 and (table["n"] == 1).all()
     assert not list(Path(tmp_path).rglob("*.parquet"))                  # results live in S3 only, never cached
+
+
+@pytest.mark.parametrize("key", ["a//b.bin", "/etc/passwd", "../escape.bin", "a/../../escape.bin", "./a.bin",
+                                 "a/./b.bin", "a/", "", "a/..", "x\0y"])
+def test_pull_refuses_unsafe_object_keys_before_any_mkdir(tmp_path, monkeypatch, key):
+    """A crafted key (empty part, '.', '..', absolute) is refused before anything is created."""
+    remote = RemoteRoot("s3://bucket/runs?endpoint_override=127.0.0.1:9&scheme=http&region=us-east-1",
+                        cache_base=tmp_path / "cache")
+    monkeypatch.setattr(remote, "list_files", lambda rel, recursive=False: ["ok.bin", key])
+    monkeypatch.setattr(remote, "read_bytes", lambda rel: pytest.fail(f"downloaded {rel!r}"))
+    local = tmp_path / "dest" / "artifacts" / "train" / "k1"
+    with pytest.raises(ValueError, match="refusing object key"):
+        remote.pull_dir("artifacts/train/k1", local)
+    assert not (tmp_path / "dest").exists() and not (tmp_path / "etc").exists()
+    assert check_key("sub/w.bin", local) is None and check_key(".best.json.tmp-1", local) is None
+
+
+def test_pull_refuses_a_key_through_a_symlink_out_of_the_destination(tmp_path):
+    local = tmp_path / "dest"
+    local.mkdir()
+    (local / "link").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(ValueError, match="outside the destination"):
+        check_key("link/w.bin", local)

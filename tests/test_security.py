@@ -1,4 +1,4 @@
-"""Nothing the store holds is unpickled (DESIGN §4: checkpoints load only as safetensors).
+"""Nothing the store holds is unpickled (checkpoints load only as safetensors).
 
 A malicious pickle (its `__reduce__` opens a marker file for writing) is planted where the loaders
 look and beside it, in the shapes an attacker would pick: raw pickle bytes and a `torch.save` zip,
@@ -83,7 +83,7 @@ def test_payload_is_live(tmp_path):
             assert zipfile.is_zipfile(io.BytesIO(blob))
             torch.load(io.BytesIO(blob), weights_only=False)
         assert m.exists(), name
-    # torch.load(weights_only=True), DESIGN §4's other allowed loader, refuses it
+    # torch.load(weights_only=True), the other allowed loader, refuses it
     m = tmp_path / "control-weights-only"
     with pytest.raises(pickle.UnpicklingError):
         torch.load(io.BytesIO(torch_zip(m)), weights_only=True)
@@ -131,9 +131,9 @@ def test_checkpoint_loaders_refuse_a_pickle_named_safetensors(tmp_path, marker, 
     with pytest.raises(SafetensorError):
         load_tensors(workdir / "best.safetensors")
     (workdir / "epoch.safetensors").write_bytes(FORMATS[fmt](marker))   # the resume point of a training
-    from jobs.train import _resume
+    from jobs.fit import resume
     with pytest.raises(SafetensorError):
-        _resume(workdir, {}, torch.nn.Linear(1, 1), torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=0.1))
+        resume(workdir, {}, torch.nn.Linear(1, 1), torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=0.1))
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

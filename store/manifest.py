@@ -1,0 +1,99 @@
+"""``<root>/manifest.json``: what every ``asyncwm run`` on a root was asked to do.
+
+``{"runs": [entry, ...]}``, oldest first; an entry holds ``id``, ``profile`` (a name or a file
+path), ``sets`` (the ``--set`` list), ``study``, ``config`` (the resolved profile as JSON),
+``code_version``, ``host``, ``pid``, ``started_at``, and once the run ends ``ended_at`` and
+``outcome`` (finished, failed, cancelled, crashed). An entry without ``ended_at`` belongs to a
+driver that is running or died. Only the driver holding the root's lock writes it; every
+write replaces the whole file atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import uuid
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from store.atomic import atomic_write_text
+from store.layout import Layout
+
+MANIFEST_NAME = "manifest.json"
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def manifest_path(root: Path) -> Path:
+    return Path(root) / MANIFEST_NAME
+
+
+def _read_text(layout: Layout) -> str | None:
+    try:
+        if layout.remote is not None:
+            return layout.remote.read_bytes(MANIFEST_NAME).decode("utf-8")
+        return manifest_path(layout.root).read_text(encoding="utf-8")
+    except (FileNotFoundError, OSError):
+        return None
+
+
+def read_runs(layout: Layout) -> list[dict[str, Any]]:
+    """The recorded runs, oldest first ([] when there is no manifest or it is unreadable)."""
+    text = _read_text(layout)
+    if not text:
+        return []
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return []
+    runs = data.get("runs") if isinstance(data, dict) else None
+    return [r for r in runs if isinstance(r, dict)] if isinstance(runs, list) else []
+
+
+def _write(layout: Layout, runs: list[dict[str, Any]]) -> None:
+    text = json.dumps({"runs": runs}, indent=1, sort_keys=True, default=str) + "\n"
+    if layout.remote is not None:
+        layout.remote.write_bytes(MANIFEST_NAME, text.encode())
+    else:
+        atomic_write_text(manifest_path(layout.root), text)
+
+
+def start_run(layout: Layout, profile: str, sets: list[str], study: str, config: dict[str, Any],
+              code_version: str) -> str:
+    """Append an entry for a run starting now; returns its id."""
+    run_id = uuid.uuid4().hex[:12]
+    entry = {"id": run_id, "profile": profile, "sets": list(sets), "study": study, "config": config,
+             "code_version": code_version, "host": socket.gethostname(), "pid": os.getpid(), "started_at": _now()}
+    _write(layout, [*read_runs(layout), entry])
+    return run_id
+
+
+def end_run(layout: Layout, run_id: str, outcome: str, counts: dict[str, int] | None = None) -> None:
+    """Record how run ``run_id`` ended (``counts``: e.g. planned/done/failed/blocked)."""
+    runs = read_runs(layout)
+    for entry in runs:
+        if entry.get("id") == run_id:
+            entry.update(ended_at=_now(), outcome=outcome, **({"counts": counts} if counts else {}))
+    _write(layout, runs)
+
+
+def latest_root(base: Path) -> Path | None:
+    """The root under ``base`` (e.g. ``./asyncwm-runs``) whose manifest records the latest run start."""
+    best: tuple[str, Path] | None = None
+    try:
+        children = sorted(p for p in Path(base).iterdir() if p.is_dir())
+    except OSError:
+        return None
+    for child in children:
+        try:
+            runs = json.loads(manifest_path(child).read_text(encoding="utf-8")).get("runs") or []
+        except (OSError, ValueError, AttributeError):
+            continue
+        started = max((str(r.get("started_at", "")) for r in runs if isinstance(r, dict)), default="")
+        if started and (best is None or started >= best[0]):
+            best = (started, child)
+    return best[1] if best else None

@@ -1,4 +1,4 @@
-"""Act 1 tables and figures: slow-tier ZOH skill, Δ(ttr) per cell, pooled, by horizon (SPEC §5, §9)."""
+"""Act 1 tables and figures: slow-tier ZOH skill at k=50 per cell and pooled, Δ(ttr) by horizon, two figures."""
 
 from __future__ import annotations
 
@@ -7,15 +7,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.tables import RUNGS, rung_contrast_table
+from analysis.tables import CONTRAST, END_SCHEDULES, POOLED, rung_contrast_table
+from jobs.names import PROTOCOLS, RUNGS, SCHEDULES
 
 HEADLINE = {"metric": "zoh_skill", "tier": "slow", "horizon": 50}
 HORIZONS = (5, 15, 50)
-HORIZON_SCHEDULES = ("periodic", "jitter50")
-PROTOCOLS = ("cutoff", "sensor_faithful")
+HORIZON_SCHEDULES = END_SCHEDULES
 
 
-def _select(df: pd.DataFrame, metric: str = "zoh_skill", tier: str = "slow", horizons=(50,)) -> pd.DataFrame:
+def _select(df: pd.DataFrame, metric: str = HEADLINE["metric"], tier: str = HEADLINE["tier"],
+            horizons=(HEADLINE["horizon"],)) -> pd.DataFrame:
     d = df[(df["stage"] == "evaluate") & (df["metric"] == metric) & (df["tier"] == tier)]
     return d[d["horizon"].astype(int).isin(list(horizons))]
 
@@ -37,7 +38,7 @@ def prediction_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> tup
     """
     d = _select(df)
     exp = _expected(cells, {"protocol": PROTOCOLS})
-    table, missing = rung_contrast_table(d, ["protocol", "env", "schedule"], "seed", RUNGS, ("F", "F-blind"), exp,
+    table, missing = rung_contrast_table(d, ["protocol", "env", "schedule"], "seed", RUNGS, CONTRAST, exp,
                                          pool_over=["env", "schedule"])
     return table, missing
 
@@ -53,7 +54,7 @@ def horizon_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> tuple[
         c = cells[cells["schedule"].isin(HORIZON_SCHEDULES)].copy()
         c["pair"] = c["env"].astype(str) + "/" + c["seed"].astype(str)
         exp = _expected(c, {"protocol": PROTOCOLS, "horizon": HORIZONS})
-    return rung_contrast_table(d, ["protocol", "schedule", "horizon"], "pair", RUNGS, ("F", "F-blind"), exp)
+    return rung_contrast_table(d, ["protocol", "schedule", "horizon"], "pair", RUNGS, CONTRAST, exp)
 
 
 @contextmanager
@@ -78,8 +79,8 @@ def _protocol_panels(path: Path, ylabel: str):
 
 def dose_response_figure(table: pd.DataFrame, path: Path) -> Path:
     """Δ(ttr) ± half-width against schedule (periodic → jitter10 → jitter50), per env and protocol."""
-    t = table[table["env"] != "pooled"]
-    order = ["periodic", "jitter10", "jitter50"]
+    t = table[table["env"] != POOLED]
+    order = list(SCHEDULES)
     with _protocol_panels(path, "Δ(ttr) slow-tier ZOH skill, k=50") as panels:
         for ax, prot in panels:
             for env, g in t[t["protocol"] == prot].groupby("env"):

@@ -1,13 +1,6 @@
-"""Act 2 control table (SPEC §6, §9): closed-loop returns per rung and the simulator reference.
-
-Per (env, schedule): rung means of the per-evaluation-seed mean episode return (the mean over
-the seeds of each rung), delta = F − F-blind paired by evaluation seed with its 95% t
-half-width, n = complete pairs, and `reference` = the simulator planner's mean return for the
-env (mean over its evaluation seeds of their episode means; schedule-free, so repeated on both
-schedule rows). Pooled rows (env = pooled, one per schedule) pair every (env, evaluation seed)
-of a schedule; returns of different envs have different scales, so the pooled delta is
-dominated by the envs with large returns (stated in the caption).
-"""
+"""Act 2 control table: per (env, schedule) rung means of each evaluation seed's mean episode return,
+delta = F − F-blind paired by evaluation seed (95% t half-width, n pairs) and `reference`, the simulator
+planner's mean return for the env. Pooled rows (env = pooled) pair every (env, evaluation seed) of a schedule."""
 
 from __future__ import annotations
 
@@ -15,7 +8,8 @@ import math
 
 import pandas as pd
 
-from analysis.tables import POOLED, RUNGS, rung_contrast_table
+from analysis.tables import CONTRAST, POOLED, rung_contrast_table
+from jobs.names import RUNGS
 
 COLUMNS = ["env", "schedule", *RUNGS, "delta", "half_width", "n", "reference"]
 
@@ -38,7 +32,7 @@ def control_table(control: pd.DataFrame, reference: pd.DataFrame, cells: pd.Data
     """
     per_seed = seed_means(control, "control", ["env", "schedule", "rung"])
     exp = cells[["env", "schedule", "rung", "eval_seed"]] if cells is not None and not cells.empty else None
-    table, missing = rung_contrast_table(per_seed, ["env", "schedule"], "eval_seed", RUNGS, ("F", "F-blind"), exp,
+    table, missing = rung_contrast_table(per_seed, ["env", "schedule"], "eval_seed", RUNGS, CONTRAST, exp,
                                          pool_over=["env"])
     missing.insert(0, "stage", "control")
     ref = seed_means(reference, "reference_control", ["env"])

@@ -1,9 +1,5 @@
-"""Act 3 paired-world probe table (SPEC §7, §9).
-
-Input rows (stage ``probe``): metric ``peak_separation`` — one per (protocol, world, schedule,
-rung, seed) — and ``target_separation`` — a property of the world, identical for every rung of a
-(protocol, world, schedule, seed) (each rung's probe job reports it).
-"""
+"""Act 3 paired-world probe table from probe rows: ``peak_separation`` per (protocol, world, schedule, rung,
+seed) and ``target_separation``, a property of the world that every rung's probe job of a seed reports."""
 
 from __future__ import annotations
 
@@ -13,10 +9,10 @@ from collections.abc import Hashable
 import numpy as np
 import pandas as pd
 
-from analysis.tables import RUNGS, norm_value, row_keys, rung_contrast_table, sort_key
+from analysis.tables import CONTRAST, norm_value, row_keys, rung_contrast_table, sort_key
+from jobs.names import PROTOCOLS, RUNGS
 
 GROUP = ["protocol", "world", "schedule"]
-PROTOCOLS = ("cutoff", "sensor_faithful")
 COLUMNS = [*GROUP, *RUNGS, "target", "delta", "half_width", "n"]
 
 
@@ -83,7 +79,7 @@ def act3_probe_table(df_probe: pd.DataFrame, expected_cells: pd.DataFrame | None
     peak = df[df["metric"] == "peak_separation"]
     tgt = df[df["metric"] == "target_separation"]
     exp = _expected(expected_cells)
-    table, missing = rung_contrast_table(peak, GROUP, "seed", RUNGS, ("F", "F-blind"), exp)
+    table, missing = rung_contrast_table(peak, GROUP, "seed", RUNGS, CONTRAST, exp)
 
     targets = _targets(tgt)
     gkeys = row_keys(table, GROUP)

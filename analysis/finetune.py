@@ -1,12 +1,8 @@
-"""Fine-tuning appendix table (SPEC §8): the gate and Δ(ttr), positive always meaning "helped".
+"""Fine-tuning appendix table, per metric (slow tier, k=50), protocol and env; positive always means "helped".
 
-Per metric (slow-tier `zoh_skill` and `transition_mse` at k=50), protocol and env:
-- gate = aligned − teacher_forced, paired by (rung, schedule, seed); flagged when its interval
-  contains zero (the arms are then indistinguishable and no ttr conclusion follows);
-- Δ(ttr) = F − F-blind within the aligned arm at jitter50 and at periodic, paired by seed.
-For the error metric both differences are taken the other way round (teacher − aligned,
-F-blind − F). Pooled rows (env = pooled) give the gate and Δ(ttr) over every env and both
-schedules after fine-tuning (aligned arm) and before it (the base Act 1 checkpoints).
+gate = aligned − teacher_forced paired by (rung, schedule, seed), flagged when its interval contains 0;
+Δ(ttr) = F − F-blind within the aligned arm (jitter50, periodic) and before fine-tuning (base Act 1 checkpoints),
+paired by seed. The error metric's differences are taken the other way round. Pooled rows: env = pooled.
 """
 
 from __future__ import annotations
@@ -16,10 +12,10 @@ import math
 import pandas as pd
 
 from analysis.stats import paired_t_interval
+from analysis.tables import CONTRAST, END_SCHEDULES, POOLED
+from jobs.names import ENVS, PROTOCOLS
 
 METRICS = (("zoh_skill", +1.0), ("transition_mse", -1.0))   # sign that makes "positive = helped"
-PROTOCOLS = ("cutoff", "sensor_faithful")
-ENVS = ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4")
 COLUMNS = ["metric", "protocol", "env", "gate", "gate_half_width", "gate_n", "gate_flag",
            "dttr_jitter50", "dttr_jitter50_half_width", "dttr_jitter50_n",
            "dttr_periodic", "dttr_periodic_half_width", "dttr_periodic_n",
@@ -65,14 +61,14 @@ def finetune_table(ft: pd.DataFrame, base: pd.DataFrame, expected: pd.DataFrame 
                         missing.append({"metric": metric, "protocol": protocol, **dict(zip(
                             ["env", "schedule", "rung", "seed", "arm"], r, strict=True))})
             envs = [e for e in ENVS if e in set(f["env"]) | set(b["env"])]
-            for env in [*envs, "pooled"]:
-                fe = f if env == "pooled" else f[f["env"] == env]
-                be = b if env == "pooled" else b[b["env"] == env]
+            for env in [*envs, POOLED]:
+                fe = f if env == POOLED else f[f["env"] == env]
+                be = b if env == POOLED else b[b["env"] == env]
                 al = fe[fe["arm"] == "aligned"]
                 gate = _paired(fe, "arm", "aligned", "teacher_forced", ["env", "rung", "schedule", "seed"], sign)
-                j50 = _paired(al[al["schedule"] == "jitter50"], "rung", "F", "F-blind", ["env", "seed"], sign)
-                per = _paired(al[al["schedule"] == "periodic"], "rung", "F", "F-blind", ["env", "seed"], sign)
-                before = _paired(be[be["schedule"].isin(["periodic", "jitter50"])], "rung", "F", "F-blind",
+                j50 = _paired(al[al["schedule"] == "jitter50"], "rung", *CONTRAST, ["env", "seed"], sign)
+                per = _paired(al[al["schedule"] == "periodic"], "rung", *CONTRAST, ["env", "seed"], sign)
+                before = _paired(be[be["schedule"].isin(list(END_SCHEDULES))], "rung", *CONTRAST,
                                  ["env", "schedule", "seed"], sign)
                 flag = "" if gate[2] < 2 else ("gate CI contains 0" if abs(gate[0]) <= gate[1] else "")
                 rows.append({"metric": metric, "protocol": protocol, "env": env,

@@ -1,21 +1,21 @@
-"""Write tables as CSV, GitHub Markdown and LaTeX (booktabs), atomically.
+"""Tables as CSV (full precision), GitHub Markdown and LaTeX (booktabs), written atomically; Markdown escaping.
 
-Formatting of the Markdown and LaTeX text (the CSV keeps full precision):
-* floats → 4 significant digits (fixed notation for 1e-4 <= |x| < 1e6, else ``1.234e-05``);
-* integers → plain; NaN/None → "—" in Markdown, "---" in LaTeX.
+Markdown/LaTeX cells: floats to 4 significant digits (fixed for 1e-4 <= |x| < 1e6, else ``1.234e-05``),
+integers plain, NaN/None "—" (Markdown) or "---" (LaTeX). :func:`md_text` makes any text literal in Markdown.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import secrets
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+
+from store.atomic import atomic_write_text
 
 MD_NA = "—"
 TEX_NA = "---"
@@ -27,21 +27,21 @@ _TEX_ESCAPES = {
 }
 
 
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` via a dot-prefixed temp file in the same folder + os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-    try:
-        with open(tmp, "x", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+#: Markdown (CommonMark/GFM) characters that could start markup inside a line: code, emphasis, links and
+#: images, raw HTML, entities, strikethrough, table cells, backslash escapes.
+_MD_SPECIALS = re.compile(r"([\\`*_\[\]<>!&~|#])")
+
+
+def md_text(text: object) -> str:
+    """``text`` as literal Markdown on one line: specials backslash-escaped, line breaks and controls → space."""
+    flat = re.sub(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]+", " ", str(text))
+    return _MD_SPECIALS.sub(r"\\\1", flat)
+
+
+def md_code(text: object) -> str:
+    """``text`` as a Markdown code span when it is a plain identifier-like string, else :func:`md_text`."""
+    plain = str(text)
+    return f"`{plain}`" if re.fullmatch(r"[A-Za-z0-9_.\-/:=,+ ]+", plain) else md_text(plain)
 
 
 def _is_na(v: Any) -> bool:

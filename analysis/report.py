@@ -1,8 +1,8 @@
-"""Assemble ``report.md`` and a self-contained ``report.html`` from sections.
+"""``report.md`` and a self-contained ``report.html`` from sections.
 
-The HTML is produced by a tiny Markdown subset converter (headings, pipe tables, ``- `` lists,
-``**bold**`` lines, images, paragraphs); figures are embedded as base64 data URIs so the file
-stands alone. No dependency beyond the standard library.
+The HTML comes from a small converter of the Markdown the report uses (headings, pipe tables, ``- `` lists,
+``**bold**``, backslash escapes, image lines, paragraphs). Figures are embedded as data URIs, and only
+files inside the report folder are ever read. User-provided text (profile values) is escaped.
 """
 
 from __future__ import annotations
@@ -11,16 +11,20 @@ import base64
 import html
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
-from analysis.render import atomic_write_text, missing_section, to_markdown
+from analysis.render import md_code, md_text, missing_section, to_markdown
+from store.atomic import atomic_write_text
 
 _MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
 _IMG_RE = re.compile(r"^!\[(?P<alt>[^\]]*)\]\((?P<src>[^)]+)\)$")
+_ESCAPED = re.compile(r"\\([!-/:-@\[-`{-~])")    # a backslash escape of an ASCII punctuation character
+_HELD = re.compile(r"\x00(\d+)\x00")
 _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
         "table{border-collapse:collapse;margin:1em 0}th,td{border:1px solid #bbb;"
         "padding:.25em .6em}th{background:#eee}td.num{text-align:right}img{max-width:100%}")
@@ -43,6 +47,26 @@ def table_section(title: str, table: pd.DataFrame, missing: pd.DataFrame | None 
     if missing is not None:
         parts.append(missing_section(missing))
     return Section(title=title, body="\n\n".join(parts), figures=tuple(figures))
+
+
+def _leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            yield from _leaves(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def budget_section(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> Section:
+    """Every field of the ``profile`` tree that differs from the ``paper`` tree, side by side (escaped)."""
+    ref = dict(_leaves(paper))
+    diff = [(k, v, ref.get(k)) for k, v in _leaves(profile) if k != "name" and ref.get(k) != v]
+    if not diff:
+        return Section("Budgets", "This report uses the paper profile's budgets.")
+    rows = "\n".join(f"| {md_code(k)} | {md_text(v)} | {md_text(p)} |" for k, v, p in diff)
+    return Section("Budgets", f"Profile {md_code(profile.get('name'))} differs from the paper profile in these "
+                   "fields (budgets shrunk to fit this machine, or execution settings):\n\n"
+                   f"| field | this profile | paper |\n|---|---|---|\n{rows}")
 
 
 def _rel(path: Path, base: Path) -> str:
@@ -68,8 +92,10 @@ def _split_row(line: str) -> list[str]:
 
 
 def _inline(text: str) -> str:
-    esc = html.escape(text)
-    return re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", esc)
+    """Inline Markdown as HTML: backslash-escaped characters literal, ``**bold**`` bold, the rest escaped."""
+    held = _ESCAPED.sub(lambda m: f"\x00{ord(m[1])}\x00", text.replace("\x00", ""))
+    bold = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", html.escape(held))
+    return _HELD.sub(lambda m: html.escape(chr(int(m[1]))), bold)
 
 
 def _table_html(lines: list[str]) -> str:
@@ -89,7 +115,10 @@ def _table_html(lines: list[str]) -> str:
 
 
 def _img_html(alt: str, src: str, report_dir: Path) -> str:
-    path = Path(src) if Path(src).is_absolute() else report_dir / src
+    """An embedded figure; a path that resolves outside ``report_dir`` (links included) is never read."""
+    path = (report_dir / src).resolve()
+    if not path.is_relative_to(report_dir.resolve()):
+        return f"<p>{html.escape(f'[figure {alt} not embedded: outside the report folder]')}</p>"
     mime = _MIME.get(path.suffix.lower())
     if mime and path.is_file():
         data = base64.b64encode(path.read_bytes()).decode("ascii")

@@ -1,4 +1,4 @@
-"""Paired t-intervals (SPEC §9): mean ± t_{(1+c)/2, n-1} · sd / √n over paired differences."""
+"""Paired t-intervals: mean ± t_{(1+c)/2, n-1} · sd / √n over paired differences."""
 
 from __future__ import annotations
 

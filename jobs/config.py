@@ -195,8 +195,8 @@ class Act3Spec(Section):
 
 
 class Resources(Section):
-    num_cpus: Annotated[float, Field(ge=0.0, le=MAX_CPUS)]
-    num_gpus: Annotated[float, Field(ge=0.0, le=MAX_GPUS)]
+    num_cpus: Annotated[int | float, Field(ge=0, le=MAX_CPUS)]     # ints stay ints (as written in the profile)
+    num_gpus: Annotated[int | float, Field(ge=0, le=MAX_GPUS)]
 
     @model_validator(mode="after")
     def _something(self):

@@ -1,4 +1,4 @@
-"""The Act 2 control table, on hand-made rows (SPEC §6, §9)."""
+"""The Act 2 control table, on hand-made rows."""
 
 import math
 

@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.render import format_value, missing_section, tex_escape, to_markdown, write_table
-from analysis.report import Section, table_section, write_report
+from analysis.render import format_value, md_text, missing_section, tex_escape, to_markdown, write_table
+from analysis.report import Section, budget_section, table_section, write_report
 
 
 def _table() -> pd.DataFrame:
@@ -122,3 +122,57 @@ def test_write_report(tmp_path: Path) -> None:
     assert "<p>Plain text &amp; more.</p>" in page
     assert sorted(p.name for p in (tmp_path / "report").iterdir()) == [
         "figures", "report.html", "report.md"]
+
+
+HOSTILE = "![x](/etc/passwd) <img src=\"/etc/passwd\"> `rm -rf` a|b **bold**\n![y](../secret.png)"
+
+
+def _png(path: Path, marker: bytes) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + marker)
+    return path
+
+
+def test_md_text_makes_markup_literal() -> None:
+    assert md_text("![x](/p) <b> `c` a|b\nc") == r"\!\[x\](/p) \<b\> \`c\` a\|b c"
+    assert "\n" not in md_text("a\r\nb\u2028c")
+
+
+def test_budget_values_are_literal_text(tmp_path: Path) -> None:
+    import base64
+
+    secret = _png(tmp_path / "secret.png", b"TOP-SECRET")
+    report_dir = tmp_path / "report"
+    profile = {"name": "smoke", "act1": {"note": HOSTILE, "envs": ["Ant-v4"]}, "seeds": [0]}
+    paper = {"name": "paper", "act1": {"note": "plain", "envs": ["Ant-v4"]}, "seeds": [0, 1, 2]}
+    section = budget_section(profile, paper)
+    paths = write_report(report_dir, [section])
+    md = paths["md"].read_text(encoding="utf-8")
+    budget_lines = [line for line in md.splitlines() if line.startswith("| `act1.note`")]
+    assert budget_lines == [r'| `act1.note` | \!\[x\](/etc/passwd) \<img src="/etc/passwd"\> \`rm -rf\` a\|b '
+                            r"\*\*bold\*\* \!\[y\](../secret.png) | plain |"]
+    assert r"| `seeds` | \[0\] | \[0, 1, 2\] |" in md
+    assert not any(line.startswith("![") for line in md.splitlines())
+    page = paths["html"].read_text(encoding="utf-8")
+    assert "<img" not in page and "<strong>" not in page
+    assert ("<td>![x](/etc/passwd) &lt;img src=&quot;/etc/passwd&quot;&gt; `rm -rf` a|b **bold** "
+            "![y](../secret.png)</td>") in page
+    assert base64.b64encode(secret.read_bytes()).decode()[:16] not in page
+
+
+def test_html_embeds_only_files_inside_the_report_folder(tmp_path: Path) -> None:
+    import base64
+
+    report_dir = tmp_path / "report"
+    inside = _png(report_dir / "figures" / "ok.png", b"INSIDE")
+    outside = _png(tmp_path / "outside.png", b"OUTSIDE")
+    link = report_dir / "figures" / "link.png"
+    link.symlink_to(outside)
+    sneaky = report_dir / "figures" / ".." / ".." / "outside.png"
+    sections = [Section("Figures", "text", figures=[inside, outside, link, sneaky]),
+                Section("Body", f"![abs]({outside})\n\n![rel](../outside.png)")]
+    page = write_report(report_dir, sections)["html"].read_text(encoding="utf-8")
+    assert page.count("data:image/png;base64,") == 1
+    assert base64.b64encode(inside.read_bytes()).decode() in page
+    assert page.count("not embedded: outside the report folder") == 5
+    assert str(outside) not in page.replace("[figure abs", "")  # never linked either

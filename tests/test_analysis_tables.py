@@ -46,7 +46,7 @@ def test_hand_worked_table_and_missing() -> None:
     table, missing = rung_contrast_table(_frame(), ["env", "schedule"], "seed")
     assert list(table.columns) == ["env", "schedule", "A-ZOH", "F-blind", "F", "delta",
                                    "half_width", "n"]
-    assert table["schedule"].tolist() == ["periodic", "jitter50"]  # SPEC order, not alphabetic
+    assert table["schedule"].tolist() == ["periodic", "jitter50"]  # vocabulary order, not alphabetic
     per, jit = table.iloc[0], table.iloc[1]
     # periodic: d = F - F-blind = [1, 2, 3] -> mean 2, sd 1
     assert (per["A-ZOH"], per["F-blind"], per["F"]) == pytest.approx((2.0, 3.0, 5.0))

@@ -1,4 +1,4 @@
-"""Fault injection with real processes: a node of a 2-node Ray cluster is lost mid-sweep (DESIGN §4).
+"""Fault injection with real processes: a node of a 2-node Ray cluster is lost mid-sweep (docs/ARCHITECTURE.md §4).
 
 The cluster is a real multi-node `ray.cluster_utils.Cluster` (one GCS, a raylet per node, all on
 127.0.0.1); the sweep is `asyncwm run --address <gcs>` in its own process, so it joins the cluster

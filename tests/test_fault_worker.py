@@ -1,4 +1,4 @@
-"""Fault injection with real processes: a Ray worker SIGKILLed mid-training (DESIGN §4)."""
+"""Fault injection with real processes: a Ray worker SIGKILLed mid-training (docs/ARCHITECTURE.md §4)."""
 
 import json
 import os

@@ -111,5 +111,5 @@ def test_modules_stay_small():
 def test_no_citations_of_documents_outside_the_repo():
     bad = [f"{f.relative_to(ROOT)}:{i}" for f in [*ROOT.glob("*/**/*.py"), *ROOT.glob("configs/*.yaml")]
            if ".venv" not in f.parts
-           for i, line in enumerate(f.read_text().splitlines(), 1) if "SPEC §" in line or "DESIGN §" in line]
+           for i, line in enumerate(f.read_text().splitlines(), 1) if ("SPEC" + " §") in line or ("DESIGN" + " §") in line]
     assert not bad, bad

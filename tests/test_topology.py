@@ -5,7 +5,7 @@ A Ray head and a Ray worker node (separate raylets, one GCS: `ray.cluster_utils.
 ... --tracking-uri http://...` as its own process (the compose `driver` service) run the smoke
 act3 grid to the end; `report` and `query` then read the store and the server. While everything
 runs, every socket that a process started here listens on must be a loopback address
-(DESIGN §4: services listen on 127.0.0.1). A second test checks the same for the local cluster
+(docs/ARCHITECTURE.md §4: services listen on 127.0.0.1). A second test checks the same for the local cluster
 that the driver starts itself when no `--address` is given.
 
 Measured here (Ray 2.61, MLflow 3.18, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0): the GCS, raylets,

@@ -28,8 +28,8 @@ MIN_SHARE = 0.01               # a fractional resource below this floods the sch
 
 PosInt = Annotated[int, Field(gt=0, le=MAX_COUNT)]
 NonNegInt = Annotated[int, Field(ge=0, le=2**31 - 1)]
-PosFloat = Annotated[float, Field(gt=0.0, le=1e6)]
-NonNegFloat = Annotated[float, Field(ge=0.0, le=1e6)]
+PosFloat = Annotated[float, Field(gt=0.0)]             # finite (no inf, no nan), no upper bound
+NonNegFloat = Annotated[float, Field(ge=0.0)]
 Width = Annotated[int, Field(gt=0, le=MAX_WIDTH)]
 Depth = Annotated[int, Field(gt=0, le=MAX_DEPTH)]
 Epochs = Annotated[int, Field(gt=0, le=10_000)]

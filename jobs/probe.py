@@ -1,4 +1,4 @@
-"""Paired-world probe of the refresh-gated study (SPEC §7).
+"""Paired-world probe of the refresh-gated study.
 
 Worlds A and B share the initial state, the command stream and every channel's schedule except
 the gating channel v[0]'s next refresh after step 30: 37 in A, 44 in B (later intervals shared).
@@ -13,15 +13,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from jobs import seeds
+from jobs.device import Predictor
 from jobs.envs.latched import LatchedConfig, check_world, gate_channel, periods, simulate, velocity_channels
-from jobs.evaluate import PROTOCOLS, Episodes, Predictor, rollout
+from jobs.names import PROBE_SCHEDULES, PROTOCOLS, check
+from jobs.rollout import Episodes, rollout
 from jobs.sensing.dataset import Norm
 from jobs.sensing.schedules import episode_refresh_mask, interval_bounds, refresh_times
 
 PREV_REFRESH, REFRESH_A, REFRESH_B = 30, 37, 44
 T0, HORIZON, CONTEXT = 36, 50, 32   # context = steps 5..36, predictions of steps 37..86
-PROBE_SCHEDULES = ("periodic", "jitter50")
 
 
 @dataclass(frozen=True)
@@ -36,8 +39,7 @@ class ProbeConfig:
 
 def gate_schedules(schedule: str, horizon: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Refresh masks (horizon,) of the gating channel in worlds A and B."""
-    if schedule not in PROBE_SCHEDULES:
-        raise ValueError(f"the probe supports schedules {', '.join(PROBE_SCHEDULES)}; got {schedule!r}")
+    check("probe schedule", schedule, PROBE_SCHEDULES)
     period = 10
     if schedule == "periodic":
         times_a = [0, *range(REFRESH_A % period, horizon, period)]
@@ -63,9 +65,9 @@ def gate_schedules(schedule: str, horizon: int, rng: np.random.Generator) -> tup
 def probe_pair(world: str, schedule: str, cfg: LatchedConfig, k: int, probe_seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pair k: states (2, T+1, D), actions (2, T, m), refresh (2, T_ext, D) for worlds A, B."""
     check_world(world)
-    rng = np.random.default_rng(np.random.SeedSequence([probe_seed, k]))
+    rng = seeds.rng(*seeds.probe_pair(probe_seed, k))
     per = periods(cfg)
-    refresh = episode_refresh_mask(schedule, per, cfg.n_steps, [probe_seed, 99], k)
+    refresh = episode_refresh_mask(schedule, per, cfg.n_steps, seeds.probe_schedule(probe_seed), k)
     g = gate_channel(cfg)
     ga, gb = gate_schedules(schedule, refresh.shape[0], rng)
     ref = np.stack([refresh, refresh.copy()])
@@ -90,7 +92,8 @@ def probe(predict: Predictor, rung: str, norm: Norm, world: str, schedule: str, 
     target = np.linalg.norm(true_v[:, 0] - true_v[:, 1], axis=-1).max(axis=-1)     # (K,)
     rows = []
     for protocol in PROTOCOLS:
-        preds = norm.invert(rollout(predict, rung, ep, np.full(len(states), T0), HORIZON, protocol, CONTEXT))
+        with torch.no_grad():
+            preds = norm.invert(rollout(predict, rung, ep, np.full(len(states), T0), HORIZON, protocol, CONTEXT).numpy())
         v = preds[:, :, vel].reshape(pcfg.pairs, 2, HORIZON, -1)
         peak = np.linalg.norm(v[:, 0] - v[:, 1], axis=-1).max(axis=-1)               # (K,)
         rows.append({"protocol": protocol, "metric": "peak_separation", "value": float(peak.mean())})

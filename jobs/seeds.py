@@ -52,3 +52,22 @@ def act3_schedule(seed: int, world: str, schedule: str) -> list[int]:
 def control_schedule(eval_seed: int, schedule: str) -> list[int]:
     """Schedule entropy of an Act 2 control job (the evaluation seed's own realization)."""
     return [int(eval_seed), CONTROL_SCHEDULE, SCHEDULES.index(schedule)]
+
+
+# Streams older than the tags, kept as they are (changing their entropy changes results).
+PROBE_SCHEDULE = 99          # Act 3 probe pairs' schedules: [probe seed, 99] (+ pair index)
+
+
+def train_windows(seed: int, epoch: int) -> list[int]:
+    """Entropy of a training epoch's window offsets and order: [seed, epoch] (untagged)."""
+    return [int(seed), int(epoch)]
+
+
+def probe_pair(probe_seed: int, k: int) -> list[int]:
+    """Entropy of probe pair k's commands, initial state and gate draws: [probe seed, k] (untagged)."""
+    return [int(probe_seed), int(k)]
+
+
+def probe_schedule(probe_seed: int) -> list[int]:
+    """Schedule entropy of the probe pairs (episode_refresh_mask adds the pair index)."""
+    return [int(probe_seed), PROBE_SCHEDULE]

@@ -1,5 +1,5 @@
 """An Act 1 episode's schedule is reproducible from (seed, episode index) alone and matches the
-features the training consumed (SPEC §1: no hidden global RNG)."""
+features the training consumed (no hidden global RNG)."""
 
 import numpy as np
 import torch

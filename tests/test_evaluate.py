@@ -1,11 +1,12 @@
-"""Rollout evaluation (SPEC §4): protocols, scoring, ZOH baseline."""
+"""Rollout evaluation (jobs.rollout, jobs.evaluate): protocols, scoring, ZOH baseline."""
 
 import numpy as np
 import pytest
 import torch
 
 from jobs.envs.latched import LatchedConfig, toy_dataset
-from jobs.evaluate import Episodes, evaluate, rollout, start_points, tier_scores
+from jobs.evaluate import evaluate, tier_scores
+from jobs.rollout import Episodes, rollout, start_points
 from jobs.sensing.dataset import Norm, split_episodes
 from jobs.sensing.rungs import token_dim
 
@@ -42,13 +43,13 @@ def test_oracle_scores_skill_one_and_held_model_zero_under_cutoff(data):
     ep_idx, t0 = start_points(ds.lengths, split["test"], stride=7, horizon=50)
     ep = Episodes.build(ds.states[ep_idx], ds.actions[ep_idx], ds.refresh[ep_idx], ds.periods, norm)
     for protocol in ("sensor_faithful", "cutoff"):
-        preds = rollout(Oracle(ep, t0, 50), "F", ep, t0, 50, protocol)
+        preds = rollout(Oracle(ep, t0, 50), "F", ep, t0, 50, protocol).numpy()
         rows = tier_scores(preds, ep, t0, ds.tiers, protocol)
         skill = [r["value"] for r in rows if r["metric"] == "zoh_skill"]
         assert np.allclose(skill, 1.0)
         assert all(r["value"] > 0 for r in rows if r["metric"] == "mse_zoh" and r["horizon"] >= 2)
     for rung in ("A-ZOH", "F"):
-        preds = rollout(held_value_model(ds.n_channels), rung, ep, t0, 50, "cutoff")
+        preds = rollout(held_value_model(ds.n_channels), rung, ep, t0, 50, "cutoff").numpy()
         rows = tier_scores(preds, ep, t0, ds.tiers, "cutoff")
         skill = np.array([r["value"] for r in rows if r["metric"] == "zoh_skill"])
         assert np.array_equal(skill, np.zeros_like(skill))          # exactly 0: it is the ZOH baseline
@@ -60,7 +61,7 @@ def test_sensor_faithful_writes_truth_only_on_refresh(data):
     ep = Episodes.build(ds.states[ep_idx], ds.actions[ep_idx], ds.refresh[ep_idx], ds.periods, norm)
     # the held-value model under sensor_faithful predicts, for step t0+k, the buffer after step t0+k-1:
     # the true value of each channel at its latest refresh <= t0+k-1 (= the data's held value there)
-    preds = rollout(held_value_model(ds.n_channels), "F", ep, t0, 50, "sensor_faithful")
+    preds = rollout(held_value_model(ds.n_channels), "F", ep, t0, 50, "sensor_faithful").numpy()
     for b in range(len(t0)):
         for k in range(1, 51):
             assert np.allclose(preds[b, k - 1], ep.held_n[b, t0[b] + k - 1])

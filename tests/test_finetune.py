@@ -9,17 +9,18 @@ import numpy as np
 import pytest
 import torch
 
-from jobs.evaluate import Episodes, evaluate, rollout
+from jobs.device import predictor
+from jobs.evaluate import evaluate
 from jobs.finetune import (
     BatchStream,
     FinetuneConfig,
-    differentiable_rollout,
     finetune,
     rollout_loss,
     selection_metric_name,
     selection_scores,
 )
 from jobs.models.checkpoint import load_checkpoint
+from jobs.rollout import Episodes, rollout
 from jobs.sensing.dataset import Dataset, Norm, split_episodes
 from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
 from jobs.train import NonFiniteLossError, TrainConfig, train
@@ -79,6 +80,17 @@ def np_predict(model):
     return lambda w: model(w).float()
 
 
+def eval_rollout(*args) -> np.ndarray:
+    """The rollout as evaluation runs it: no gradients, numpy out."""
+    with torch.no_grad():
+        return rollout(*args).numpy()
+
+
+def grad_rollout(model, ep, t0, protocol, episode, one_pass=True) -> torch.Tensor:
+    """The rollout as the aligned arm runs it: with gradients, fp32."""
+    return rollout(predictor(model, "fp32"), "F", ep, t0, H, protocol, C, episode=episode, one_pass=one_pass)
+
+
 @pytest.mark.parametrize("field,value", [("arm", "both"), ("epochs", 0), ("lr", 0.0), ("lr", float("nan")),
                                          ("lr_schedule", "linear"), ("weight_decay", -1.0), ("grad_clip", 0.0),
                                          ("batch_size", 0), ("rollout_batch", 0), ("steps_per_epoch", 0),
@@ -89,7 +101,7 @@ def test_bad_setting_raises_naming_the_field(field: str, value: object) -> None:
         FinetuneConfig(**{field: value})
 
 
-def test_differentiable_rollout_mirrors_the_evaluation_rollout(base) -> None:
+def test_rollout_with_gradients_equals_the_evaluation_rollout(base) -> None:
     ds, d = base
     model, meta = load_checkpoint(d)
     ep = episodes_of(ds, meta)
@@ -97,9 +109,9 @@ def test_differentiable_rollout_mirrors_the_evaluation_rollout(base) -> None:
     t0 = np.array([15, 15, 33, 50])
     sub = Episodes(ep.states_n[e], ep.actions[e], ep.refresh[e], ep.stale[e], ep.ttr[e], ep.held_n[e])
     for protocol in ("sensor_faithful", "cutoff"):
-        ref = rollout(np_predict(model), "F", sub, t0, H, protocol, C)
-        for loop in (False, True):
-            got = differentiable_rollout(model, "F", ep, t0, H, protocol, C, "fp32", episode=e, loop=loop)
+        ref = eval_rollout(np_predict(model), "F", sub, t0, H, protocol, C)
+        for one_pass in (True, False):
+            got = grad_rollout(model, ep, t0, protocol, e, one_pass)
             np.testing.assert_allclose(got.detach().numpy(), ref, rtol=1e-5, atol=1e-5)
 
 
@@ -112,7 +124,7 @@ def test_aligned_loss_is_the_sensor_faithful_rollout_loss(base, arms) -> None:
     rows = BatchStream("aligned", ds.lengths, split_episodes(ds.n_episodes)["train"], cfg, 3).rows(0)
     assert rows.shape == (4, 2)
     sub = Episodes(*(a[rows[:, 0]] for a in (ep.states_n, ep.actions, ep.refresh, ep.stale, ep.ttr, ep.held_n)))
-    preds = rollout(np_predict(model), "F", sub, rows[:, 1], H, "sensor_faithful", C)
+    preds = eval_rollout(np_predict(model), "F", sub, rows[:, 1], H, "sensor_faithful", C)
     truth = sub.states_n[np.arange(4)[:, None], rows[:, 1:2] + np.arange(1, H + 1)]
     expected = float(((preds - truth) ** 2).mean())
     _, logs, _ = arms["aligned"]
@@ -126,12 +138,12 @@ def test_gradient_reaches_the_first_layer_through_every_rollout_step(base) -> No
     model, meta = load_checkpoint(d)
     ep = episodes_of(ds, meta)
     e, t0 = np.array([1, 2, 5]), np.array([15, 30, 48])
-    preds = differentiable_rollout(model, "F", ep, t0, H, "sensor_faithful", C, episode=e)
+    preds = grad_rollout(model, ep, t0, "sensor_faithful", e)
     rollout_loss(preds, ep, t0, e).backward()
     assert model.embed.weight.grad is not None and model.embed.weight.grad.abs().sum() > 0
     for protocol in ("sensor_faithful", "cutoff"):
         model.zero_grad(set_to_none=True)
-        preds = differentiable_rollout(model, "F", ep, t0, H, protocol, C, episode=e)
+        preds = grad_rollout(model, ep, t0, protocol, e)
         rollout_loss(preds[:, -1:], ep, t0 + H - 1, e).backward()  # the k = H term alone
         assert model.embed.weight.grad.abs().sum() > 0
 
@@ -140,8 +152,8 @@ def test_gradient_reaches_the_first_layer_through_every_rollout_step(base) -> No
     bumped.actions[e, t0] += 0.5
     with torch.no_grad():
         for protocol in ("cutoff", "sensor_faithful"):
-            diff = (differentiable_rollout(model, "F", bumped, t0, H, protocol, C, episode=e)
-                    - differentiable_rollout(model, "F", ep, t0, H, protocol, C, episode=e)).abs().amax(dim=(0, 2))
+            diff = (grad_rollout(model, bumped, t0, protocol, e)
+                    - grad_rollout(model, ep, t0, protocol, e)).abs().amax(dim=(0, 2))
             assert diff[:C].min() > 0  # every step whose window holds the token
             if protocol == "cutoff":  # predictions are fed back: the change reaches the last step
                 assert diff[H - 1] > 1e-6
@@ -200,8 +212,9 @@ def test_resume_equals_an_uninterrupted_run(base, arms, tmp_path: Path) -> None:
     ds, d = base
     cfg = FinetuneConfig(arm="aligned", **FT)
     first = finetune(d, ds, cfg, 3, tmp_path, should_stop=lambda: True)
-    assert not first.finished and first.epochs_run == 1
+    assert not first.finished and first.epochs_run == 1 and first.resumed_from_epoch == 0
     done = finetune(d, ds, cfg, 3, tmp_path)
+    assert done.resumed_from_epoch == 1
     ref = arms["aligned"][0]
     strip = lambda h: [{k: v for k, v in r.items() if k != "wall_s"} for r in h]  # noqa: E731
     assert strip(done.history) == strip(ref.history) and done.best_epoch == ref.best_epoch

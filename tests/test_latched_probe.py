@@ -1,11 +1,11 @@
-"""The latched-actuator system and its paired-world probe (SPEC §7)."""
+"""The latched-actuator system and its paired-world probe."""
 
 import numpy as np
 import torch
 
 from jobs.envs.latched import LatchedConfig, gate_channel, simulate, toy_dataset
-from jobs.evaluate import Episodes, rollout
 from jobs.probe import REFRESH_A, REFRESH_B, T0, ProbeConfig, probe, probe_pair
+from jobs.rollout import Episodes, rollout
 from jobs.sensing.dataset import Norm
 from jobs.sensing.features import hold, schedule_features
 

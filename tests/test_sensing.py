@@ -1,4 +1,4 @@
-"""Schedules, features and rungs with hand-worked values (SPEC §1-2, paper Figure 2)."""
+"""Schedules, features and rungs with hand-worked values (paper Figure 2)."""
 
 import numpy as np
 import pytest

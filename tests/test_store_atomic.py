@@ -8,8 +8,12 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
+from jobs.models.checkpoint import load_tensors, save_tensors
+from jobs.sensing.dataset import Dataset
 from store.atomic import atomic_write, atomic_write_bytes, atomic_write_text, clean_temp_files
 from store.layout import Layout
 from store.results import committed_keys, read_results, write_result
@@ -96,3 +100,38 @@ def test_cleanup_keeps_fresh_temp_of_live_writer(tmp_path: Path) -> None:
 
 def test_cleanup_of_missing_dir(tmp_path: Path) -> None:
     assert clean_temp_files(tmp_path / "nope") == []
+
+
+def _dataset(n: int) -> Dataset:
+    return Dataset(np.zeros((n, 5, 2), np.float32), np.zeros((n, 4, 1), np.float32), np.full(n, 4, np.int64),
+                   np.array([1, 2], np.int64), ("fast", "slow"), np.ones((n, 5, 2), bool), {"m": 1})
+
+
+def test_dataset_saves_as_one_unit_with_meta_json_as_commit_marker(tmp_path: Path) -> None:
+    import hashlib
+    import json
+
+    d = tmp_path / "ds"
+    _dataset(3).save(d)
+    meta = json.loads((d / "meta.json").read_text())
+    data = (d / "arrays.safetensors").read_bytes()
+    assert meta["arrays"] == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    assert Dataset.load(d).n_episodes == 3 and _temps(tmp_path) == []
+    # arrays of another save under an older marker: refused, not silently mixed
+    _dataset(4).save(tmp_path / "other")
+    (d / "arrays.safetensors").write_bytes((tmp_path / "other" / "arrays.safetensors").read_bytes())
+    with pytest.raises(ValueError, match="meta.json"):
+        Dataset.load(d)
+    # a dataset written before the marker carried a size still loads
+    (d / "meta.json").write_text(json.dumps({"tiers": meta["tiers"], "meta": meta["meta"]}))
+    assert Dataset.load(d).n_episodes == 4
+
+
+def test_checkpoint_writer_uses_unique_temp_names(tmp_path: Path) -> None:
+    path = tmp_path / "best.safetensors"
+    squatter = tmp_path / ".best.safetensors.tmp"  # the fixed temp name a concurrent writer once shared
+    squatter.write_bytes(b"another writer's half file")
+    save_tensors(path, {"w": torch.ones(2)}, {"epoch": 1})
+    tensors, meta = load_tensors(path)
+    assert meta == {"epoch": 1} and torch.equal(tensors["w"], torch.ones(2))
+    assert squatter.read_bytes() == b"another writer's half file" and _temps(tmp_path) == []

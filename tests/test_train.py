@@ -149,15 +149,15 @@ def test_resumed_run_is_bit_identical_to_an_uninterrupted_one(tmp_path: Path) ->
     ds = linear_dataset(lengths=np.r_[np.full(25, 40), np.arange(5, 30, 5)])
     straight = train(ds, "F", TINY, cfg(epochs=3), 1, tmp_path / "straight")
     first = train(ds, "F", TINY, cfg(epochs=3), 1, tmp_path / "resumed", should_stop=lambda: True)
-    assert not first.finished and first.epochs_run == 1
+    assert not first.finished and first.epochs_run == 1 and first.resumed_from_epoch == 0
     assert json.loads((tmp_path / "resumed" / "epoch.json").read_text())["epoch"] == 1
     resumed = train(ds, "F", TINY, cfg(epochs=3), 1, tmp_path / "resumed")
-    assert resumed.finished and metrics(resumed) == metrics(straight)
+    assert resumed.finished and metrics(resumed) == metrics(straight) and resumed.resumed_from_epoch == 1
     for name in ("best.safetensors", "epoch.safetensors"):
         x, y = load_file(tmp_path / "straight" / name), load_file(tmp_path / "resumed" / name)
         assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
     again = train(ds, "F", TINY, cfg(epochs=3), 1, tmp_path / "resumed")  # finished: nothing to redo
-    assert metrics(again) == metrics(straight)
+    assert metrics(again) == metrics(straight) and again.resumed_from_epoch == 3
 
 
 def test_a_workdir_of_another_run_is_refused(tmp_path: Path) -> None:

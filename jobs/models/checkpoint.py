@@ -1,4 +1,4 @@
-"""Checkpoints as safetensors + JSON, never pickle (DESIGN §4).
+"""Checkpoints as safetensors + JSON, never pickle.
 
 A checkpoint file holds tensors plus its metadata JSON embedded in the safetensors header, so the
 file alone is self-consistent (one atomic rename commits weights and metadata together). The
@@ -8,39 +8,24 @@ sibling `<name>.json` carries the same metadata for people and scripts.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 
+from jobs.atomic import atomic_write_bytes, atomic_write_text
 from jobs.models.gpt import WorldModel, WorldModelConfig
 
 META_KEY = "asyncwm.meta"  # safetensors header key holding the metadata JSON
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` via a temp file in the same folder, fsync and os.replace."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> None:
-    """Atomically write `path` (.safetensors, with `meta` embedded) and `path.with_suffix('.json')`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Atomically write `path` (.safetensors, with `meta` embedded), then `path.with_suffix('.json')`."""
     text = json.dumps(meta, indent=1, sort_keys=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     cpu = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    save_file(cpu, str(tmp), metadata={META_KEY: text})
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    atomic_write_bytes(path.with_suffix(".json"), text.encode())
+    atomic_write_bytes(path, save(cpu, metadata={META_KEY: text}))
+    atomic_write_text(path.with_suffix(".json"), text)
 
 
 def load_tensors(path: Path, device: torch.device | str = "cpu") -> tuple[dict[str, torch.Tensor], dict]:

@@ -1,4 +1,4 @@
-"""nanoGPT-style causal world model (SPEC §3).
+"""nanoGPT-style causal world model.
 
 One linear projection of each step's token into d_model, a learned positional embedding,
 pre-LayerNorm blocks (causal self-attention + GELU MLP), a final LayerNorm and a linear head to

@@ -6,12 +6,15 @@ longest). Held values, staleness and ttr are derived from it (`features`), never
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from jobs import seeds
+from jobs.atomic import atomic_write_bytes, atomic_write_json
 from jobs.sensing.features import hold, schedule_features
 
 
@@ -51,25 +54,29 @@ class Dataset:
         return Dataset(self.states, self.actions, self.lengths, self.periods, self.tiers, refresh, {**self.meta, **meta})
 
     def save(self, directory: Path) -> None:
-        from safetensors.numpy import save_file
+        """Write `arrays.safetensors`, then `meta.json`, the commit marker carrying the arrays' size and sha256."""
+        from safetensors.numpy import save
 
-        directory.mkdir(parents=True, exist_ok=True)
         arrays = {
             "states": self.states, "actions": self.actions, "lengths": self.lengths,
             "periods": self.periods, "refresh": self.refresh.astype(np.uint8),
         }
-        tmp = directory / ".arrays.safetensors.tmp"
-        save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp))
-        (directory / ".meta.json.tmp").write_text(json.dumps({"tiers": list(self.tiers), "meta": self.meta}))
-        tmp.replace(directory / "arrays.safetensors")
-        (directory / ".meta.json.tmp").replace(directory / "meta.json")
+        data = save({k: np.ascontiguousarray(v) for k, v in arrays.items()})
+        atomic_write_bytes(Path(directory) / "arrays.safetensors", data)
+        atomic_write_json(Path(directory) / "meta.json", {
+            "tiers": list(self.tiers), "meta": self.meta,
+            "arrays": {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}})
 
     @staticmethod
     def load(directory: Path) -> Dataset:
+        """The dataset `save` committed; refuses arrays that are not the ones `meta.json` names."""
         from safetensors.numpy import load_file
 
-        a = load_file(str(directory / "arrays.safetensors"))
-        m = json.loads((directory / "meta.json").read_text())
+        m = json.loads((Path(directory) / "meta.json").read_text())
+        arrays_path = Path(directory) / "arrays.safetensors"
+        a = load_file(str(arrays_path))
+        if "arrays" in m and arrays_path.stat().st_size != m["arrays"]["bytes"]:  # older datasets carry no size
+            raise ValueError(f"{arrays_path} is not the file {directory}/meta.json commits (size differs)")
         return Dataset(a["states"], a["actions"], a["lengths"], a["periods"], tuple(m["tiers"]),
                        a["refresh"].astype(bool), m["meta"])
 
@@ -81,7 +88,7 @@ def split_episodes(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     """80/10/10 split by episode, fixed per dataset (depends on n and a dataset-level seed only)."""
     if n < 3:
         raise ValueError(f"need at least 3 episodes to split train/val/test, got {n}")
-    perm = np.random.default_rng(np.random.SeedSequence([int(seed), n, 8010])).permutation(n)
+    perm = seeds.rng(seed, n, seeds.SPLIT).permutation(n)
     n_val = max(1, round(SPLIT_FRACTIONS[1] * n))
     n_test = max(1, round(SPLIT_FRACTIONS[2] * n))
     n_train = n - n_val - n_test

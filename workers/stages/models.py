@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
+from jobs.device import predictor
 from jobs.envs.latched import LatchedConfig, toy_dataset
+from jobs.models.checkpoint import load_checkpoint
 from jobs.probe import ProbeConfig, probe
 from jobs.sensing.dataset import Dataset, Norm
 from store.layout import Layout
 from workers.job import Job
-from workers.stages.common import StageContext, StageOutput, dep_dir, predictor
+from workers.stages.common import StageContext, StageOutput, dep_dir
 
 
 def toy_config(spec: dict) -> LatchedConfig:
@@ -41,20 +41,19 @@ def load_training_data(job: Job, layout: Layout) -> Dataset:
 
 def stage_evaluate(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.evaluate import evaluate
+    from jobs.rollout import start_points
     from jobs.sensing.dataset import split_episodes
-    from jobs.train import load_checkpoint
 
-    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"), ctx.device)
     if meta["rung"] != job.cell["rung"]:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     ds = load_training_data(job, layout)
     test = split_episodes(ds.n_episodes, meta.get("train", {}).get("split_seed", 0))["test"]
     e = job.spec["eval"]
-    rows = evaluate(predictor(model, job.spec["precision"], ctx.device), job.cell["rung"], Norm.from_json(meta["norm"]),
+    rows = evaluate(predictor(model, job.spec["precision"]), job.cell["rung"], Norm.from_json(meta["norm"]),
                     ds, test, stride=e["stride"], horizon=e["horizon"], context=model.cfg.context)
     head = {f"{r['metric']}.{r['protocol']}.{r['tier']}.k{r['horizon']}": r["value"] for r in rows
             if r["horizon"] in (5, 15, 50) and r["metric"] in ("zoh_skill", "transition_mse")}
-    from jobs.evaluate import start_points
     n_start = len(start_points(ds.lengths, test, e["stride"], e["horizon"], model.cfg.context)[0])
     head["start_points"] = n_start    # test episodes shorter than context + horizon contribute none
     return StageOutput(rows + [{"metric": "start_points", "value": float(n_start)}], head)
@@ -68,26 +67,21 @@ def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     cfg = TrainConfig(lr=t["lr"], weight_decay=t["weight_decay"], grad_clip=t["grad_clip"], batch_size=t["batch_size"],
                       epochs=t["epochs"], context=job.spec["model"]["context"], precision=job.spec["precision"],
                       device=ctx.device)
-    workdir = layout.artifacts_dir(job.stage, job.key)
-    resume_point = workdir / "epoch.json"
-    resumed_from = json.loads(resume_point.read_text())["epoch"] if resume_point.exists() else 0
-    out = train(ds, job.cell["rung"], job.spec["model"], cfg, job.cell["seed"], workdir,
+    out = train(ds, job.cell["rung"], job.spec["model"], cfg, job.cell["seed"], layout.artifacts_dir(job.stage, job.key),
                 log=ctx.log_metric, should_stop=ctx.should_stop)
-    metrics = {"resumed_from_epoch": resumed_from, "best_val_loss": out.best_val_loss, "best_epoch": out.best_epoch, "test_loss": out.test_loss,
+    metrics = {"resumed_from_epoch": out.resumed_from_epoch, "best_val_loss": out.best_val_loss, "best_epoch": out.best_epoch, "test_loss": out.test_loss,
                "epochs_run": out.epochs_run, "optimizer_steps": out.steps, "train_wall_s": out.wall_s}
     attempt_only = {"resumed_from_epoch", "train_wall_s"}   # MLflow only: results stay attempt-independent
     return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items() if k not in attempt_only], metrics)
 
 
 def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
-    from jobs.train import load_checkpoint
-
-    model, meta = load_checkpoint(dep_dir(job, layout, "model"))
+    model, meta = load_checkpoint(dep_dir(job, layout, "model"), ctx.device)
     if meta["rung"] != job.cell["rung"]:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     norm = Norm.from_json(meta["norm"])
     p = job.spec["probe"]
-    rows = probe(predictor(model, job.spec["precision"], ctx.device), job.cell["rung"], norm, job.cell["world"],
+    rows = probe(predictor(model, job.spec["precision"]), job.cell["rung"], norm, job.cell["world"],
                  job.cell["schedule"], toy_config(job.spec), ProbeConfig(pairs=p["pairs"], probe_seed=p["probe_seed"]))
     if not all(np.isfinite(r["value"]) for r in rows):
         raise FloatingPointError("probe produced a non-finite separation (diverging rollout)")

@@ -1,0 +1,168 @@
+"""`asyncwm invalidate`: forget the committed jobs of one stage (and what was computed from them).
+
+The targets are the planned jobs of ``--study``/``--stage`` whose cell matches every ``--filter
+field=value``; their dependents follow the plan's dependencies transitively (any study of the
+root's recorded runs). Listed first, then, after confirmation (``--yes``; with no terminal and
+no ``--yes`` nothing is removed), each job's artifact folder (checkpoints, resume points) and
+then its result file are deleted, so the next ``run`` recomputes them from scratch.
+:func:`stale_code` tells `status` which stages hold rows of another code version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import shutil
+import sys
+from collections import Counter
+
+from jobs.names import CELL_FIELDS, STAGES, STUDIES
+from store.integrity import artifact_folder
+from store.results import committed_keys, read_results
+from workers.job import Job
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "invalidate", help="remove the committed results of a stage (and their dependents) so `run` recomputes them",
+        description="List the committed jobs of --study/--stage matching every --filter, and their committed "
+                    "dependents, then delete their results, checkpoints and resume points after confirmation.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  asyncwm invalidate --study act3 --stage train\n"
+               "  asyncwm invalidate --study act3 --stage probe --filter world=causal --filter seed=0 --yes\n"
+               "  asyncwm invalidate --root asyncwm-runs/smoke --study act1 --stage collect --yes && asyncwm run")
+    p.add_argument("--study", dest="target_study", required=True, choices=STUDIES, help="the study of the jobs")
+    p.add_argument("--stage", required=True, choices=STAGES, help="the stage of the jobs")
+    p.add_argument("--filter", dest="filters", action="append", default=[], metavar="FIELD=VALUE",
+                   help=f"only cells with this value (repeatable); fields: {', '.join(CELL_FIELDS)}")
+    p.add_argument("--yes", action="store_true", help="remove without asking")
+    p.add_argument("--profile", default=None, help="plan with this profile (default: the root's recorded runs)")
+    p.add_argument("--root", default=None, help="store root (default: as for `status`)")
+    p.add_argument("--set", dest="sets", action="append", default=None, metavar="KEY=VALUE",
+                   help="plan with this override (default: the root's recorded runs)")
+    p.set_defaults(func=cmd_invalidate, study=None)
+    return p
+
+
+def parse_filters(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        field, sep, value = item.partition("=")
+        if not sep or field not in CELL_FIELDS:
+            raise ValueError(f"--filter {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(CELL_FIELDS)}")
+        out[field] = value
+    return out
+
+
+def dependents(jobs: list[Job], keys: set[str]) -> list[Job]:
+    """The jobs that depend on `keys`, directly or through others (plan order)."""
+    found = set(keys)
+    out: list[Job] = []
+    grew = True
+    while grew:
+        grew = False
+        for job in jobs:
+            if job.key not in found and any(d in found for d in job.dep_keys()):
+                found.add(job.key)
+                out.append(job)
+                grew = True
+    order = {j.key: i for i, j in enumerate(jobs)}
+    return sorted(out, key=lambda j: order[j.key])
+
+
+def remove_job(layout, job: Job) -> None:
+    """Delete one job's artifacts (resume points first: a crash midway leaves it visibly damaged), then its result."""
+    folder = artifact_folder(layout, job.stage, job.key)
+    if folder.exists():
+        shutil.rmtree(folder)
+    result = layout.result_path(job.study, job.stage, job.key)
+    if layout.remote is not None:
+        prefix = layout.rel(folder)
+        for rel in layout.remote.list_files(prefix, recursive=True):
+            layout.remote.delete(f"{prefix}/{rel}")
+        with contextlib.suppress(FileNotFoundError):
+            layout.remote.delete(layout.rel(result))
+        return
+    result.unlink(missing_ok=True)
+
+
+def _confirm(n: int) -> bool | None:
+    """True/False from the terminal, None when there is none to ask."""
+    if not sys.stdin.isatty():
+        return None
+    answer = input(f"remove these {n} jobs' results and artifacts? [y/N] ")
+    return answer.strip().lower() in ("y", "yes")
+
+
+def cmd_invalidate(args) -> int:
+    from orchestrator.selection import open_selection
+    try:
+        filters = parse_filters(args.filters)
+    except ValueError as exc:
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 2
+    sel, status = open_selection(args, "invalidate", must_exist=True)
+    if sel is None:
+        return status
+    layout, jobs = sel.layout, sel.jobs
+    targets = [j for j in jobs if j.study == args.target_study and j.stage == args.stage
+               and all(str(j.cell.get(f)) == v for f, v in filters.items())]
+    downstream = dependents(jobs, {j.key for j in targets})
+    committed = committed_keys(layout)
+    chosen = [j for j in targets + downstream
+              if j.key in committed or artifact_folder(layout, j.stage, j.key).exists()]
+    if not chosen:
+        print(f"nothing to invalidate: no committed {args.target_study}/{args.stage} job matches "
+              f"({len(targets)} planned match) under {layout.display}")
+        return 0
+    target_keys = {j.key for j in targets}
+    n_results = sum(j.key in committed for j in chosen)
+    print(f"would remove {n_results} committed results ({sum(j.key in committed for j in targets)} of "
+          f"{args.target_study}/{args.stage}, the rest depending on them) and the artifacts of {len(chosen)} jobs "
+          f"under {layout.display}:")
+    for j in chosen:
+        what = "" if j.key in target_keys else "  (dependent)"
+        state = "committed" if j.key in committed else "resume point"
+        print(f"  {j.key[:12]} {state:<12} {j.name}{what}")
+    if not args.yes:
+        ok = _confirm(len(chosen))
+        if ok is None:
+            print("asyncwm: error: not removing anything without confirmation: no terminal to ask (pass --yes)",
+                  file=sys.stderr)
+            return 1
+        if not ok:
+            print("nothing removed")
+            return 1
+    for j in chosen:
+        remove_job(layout, j)
+    print(f"removed {len(chosen)} jobs; `asyncwm run --root {layout.display}` recomputes them")
+    return 0
+
+
+def stale_code(layout, jobs: list[Job], current: str) -> dict[tuple[str, str], Counter]:
+    """{(study, stage): Counter(code_version -> committed jobs)} of planned jobs committed by other code."""
+    keys = {j.key for j in jobs}
+    df = read_results(layout, columns=["key", "study", "stage", "code_version"])
+    if df.empty:
+        return {}
+    df = df[df["key"].isin(keys)].drop_duplicates("key")
+    df = df[df["code_version"].fillna("?") != current]
+    out: dict[tuple[str, str], Counter] = {}
+    for (study, stage), group in df.groupby(["study", "stage"]):
+        out[(study, stage)] = Counter(group["code_version"].fillna("?"))
+    return out
+
+
+def stale_code_lines(layout, jobs: list[Job]) -> list[str]:
+    """Lines for `status`: stages with committed rows of another code version than this one."""
+    from orchestrator.driver import code_version
+    current = code_version()
+    stale = stale_code(layout, jobs, current)
+    if not stale:
+        return []
+    lines = [f"\ncode changed since these were committed (current code {current}; recompute a stage with "
+             "`asyncwm invalidate --study S --stage T`):"]
+    for (study, stage), versions in sorted(stale.items()):
+        shown = ", ".join(f"{n} by {v}" for v, n in versions.most_common())
+        lines.append(f"  {study:<9} {stage:<18} {shown}")
+    return lines

@@ -1,0 +1,91 @@
+"""When the store runs out: the free-space warning before a run, and the clean stop during one.
+
+Estimate of what a run writes: per job to run, the mean bytes (result file + recorded
+artifacts) of the stage's jobs already committed in this root, else :data:`STAGE_BYTES` (the
+smoke profile's sizes, rounded up: a floor for bigger profiles), plus :data:`JOB_OVERHEAD`
+(MLflow records, ledger, log), plus :data:`BASE_BYTES` once (a new MLflow database).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from store.results import ARTIFACTS_KEY
+from store.space import free_bytes, store_error
+
+STAGE_BYTES = {"toy_data": 200_000, "train": 350_000, "probe": 10_000, "train_policy": 4_000_000,
+               "collect": 200_000, "evaluate": 20_000, "finetune": 350_000, "control": 15_000,
+               "reference_control": 15_000}
+JOB_OVERHEAD = 50_000
+BASE_BYTES = 2_000_000
+
+
+class StoreUnwritable(SystemExit):
+    """The driver stops: the store is full or cannot be written (the one line is already printed)."""
+
+
+class WorkerStoreError(OSError):
+    """A worker's report that the store is full or unwritable (``args[0]`` says what and where)."""
+
+
+def _committed_sizes(layout, stage_of: dict[str, tuple[str, str]], sample: int = 20) -> dict[str, list[int]]:
+    """Bytes (result file + recorded artifacts) of up to `sample` committed jobs per stage."""
+    import pyarrow.parquet as pq
+    sizes: dict[str, list[int]] = {}
+    for key, (study, stage) in stage_of.items():
+        if len(sizes.get(stage, ())) >= sample:
+            continue
+        path = layout.result_path(study, stage, key)
+        try:
+            meta = pq.read_schema(path).metadata or {}
+            if ARTIFACTS_KEY in meta:
+                artifacts = json.loads(meta[ARTIFACTS_KEY])
+                sizes.setdefault(stage, []).append(path.stat().st_size + sum(s for _, s in artifacts.values()))
+        except (OSError, ValueError):
+            continue
+    return sizes
+
+
+def estimate_bytes(layout, todo, done_index: dict[str, tuple[str, str]]) -> int:
+    """Rough bytes the jobs `todo` will write (see the module docstring)."""
+    measured = _committed_sizes(layout, done_index) if layout.remote is None else {}
+    total = 0 if layout.mlflow_db.exists() else BASE_BYTES
+    for job in todo:
+        seen = measured.get(job.stage)
+        total += (sum(seen) // len(seen) if seen else STAGE_BYTES.get(job.stage, 100_000)) + JOB_OVERHEAD
+    return total
+
+
+def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
+    """One warning line when the root's file system has less free space than the run is estimated to write."""
+    if layout.remote is not None or not todo:
+        return
+    free = free_bytes(layout.root)
+    todo_keys = {t.key for t in todo}
+    need = estimate_bytes(layout, todo, {j.key: (j.study, j.stage) for j in jobs if j.key not in todo_keys})
+    if free is not None and free < need:
+        print(f"asyncwm: warning: {free / 1e6:.1f} MB free at {layout.display}, and the {len(todo)} jobs to run "
+              f"are estimated to write about {need / 1e6:.1f} MB; the run stops cleanly (and resumes) if the disk "
+              "fills", file=out, flush=True)
+
+
+def raise_store_error(result: dict) -> None:
+    """A worker reported that the store is full or unwritable: the driver must stop."""
+    if result.get("store_error"):
+        raise WorkerStoreError(result["store_error"])
+
+
+def stop_if_store_error(exc: BaseException, layout, jobs, out=sys.stderr) -> None:
+    """Return when `exc` is not about the store; else print one line and raise :class:`StoreUnwritable`."""
+    what = str(exc.args[0]) if isinstance(exc, WorkerStoreError) else store_error(exc, layout.root)
+    if what is None:
+        return
+    from store.results import committed_keys
+    try:
+        done = len(committed_keys(layout) & {j.key for j in jobs})
+    except OSError:
+        done = "?"
+    print(f"asyncwm: stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
+          f"free space, then resume with: asyncwm run --root {layout.display}", file=out, flush=True)
+    raise StoreUnwritable(1) from None

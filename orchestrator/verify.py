@@ -1,0 +1,102 @@
+"""`asyncwm verify`, and the check `run` and `status` make before they trust a committed job.
+
+- `run` (:func:`trusted_done`): every planned committed job gets the cheap check (its result
+  file's footer reads; each recorded artifact exists with its recorded size), and every committed
+  input of a job about to run also the full one (row groups read, sha256 of its artifacts).
+- `status`: the cheap check only.
+- `verify`: the full check of every committed job under the root, planned or not.
+
+A damaged job's result file and artifact folder are moved to ``<root>/quarantine/<time>/``
+(never deleted) and it counts as not done: the next `run` recomputes it, then what waits on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from store.integrity import Damage, check_job, quarantine
+from store.results import committed_index
+from workers.job import Job
+
+
+def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bool) -> None:
+    for d in damaged:
+        label = names.get(d.key) or f"{d.study}/{d.stage}"
+        for problem in d.problems:
+            print(f"asyncwm: damaged {d.key[:12]} {label}: {problem}", file=out)
+    if not damaged:
+        return
+    if moved:
+        target = quarantine(layout, damaged)
+        print(f"asyncwm: moved {len(damaged)} damaged job(s) aside to {target}; they count as not done and are "
+              "recomputed by the next run", file=out, flush=True)
+
+
+def trusted_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True, out=sys.stderr) -> set[str]:
+    """`done` without the jobs found damaged (which are reported and quarantined)."""
+    by_key = {j.key: j for j in jobs}
+    damaged: dict[str, Damage] = {}
+
+    def check(key: str, full: bool) -> None:
+        job = by_key[key]
+        found = check_job(layout, job.study, job.stage, key, full=full)
+        if found is not None:
+            damaged[key] = found
+
+    for key in sorted(done):
+        check(key, full=False)
+    trusted = set(done) - set(damaged)
+    checked: set[str] = set()
+    while full_inputs:   # inputs of the jobs to run; a damaged input is to run too, so look again
+        inputs = {d for j in jobs if j.key not in trusted for d in j.dep_keys() if d in trusted} - checked
+        if not inputs:
+            break
+        for key in sorted(inputs):
+            check(key, full=True)
+        checked |= inputs
+        trusted -= set(damaged)
+    _report(layout, list(damaged.values()), {k: j.name for k, j in by_key.items()}, out, moved=True)
+    return trusted
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "verify", help="check every committed job of a root: readable results, artifact checksums",
+        description="Read every committed result file in full and compare each job's artifacts with the sha256 "
+                    "and size its commit recorded. Damaged jobs are moved to <root>/quarantine/<time>/ (never "
+                    "deleted) so that the next `run` recomputes them; exit status 1 when any was found.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  asyncwm verify\n  asyncwm verify --root asyncwm-runs/smoke --dry-run\n"
+               "  asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke")
+    p.add_argument("--root", default=None, help="store root (default: as for `status`)")
+    p.add_argument("--profile", default=None, help=argparse.SUPPRESS)   # names the default root only
+    p.add_argument("--dry-run", action="store_true", help="report only; move nothing")
+    p.set_defaults(func=cmd_verify)
+    return p
+
+
+def cmd_verify(args) -> int:
+    from orchestrator.selection import root_arg
+    from store.layout import Layout
+    from store.redact import redact
+    try:
+        layout = Layout(root_arg(args))
+    except ValueError as exc:
+        print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
+        return 2
+    if layout.remote is not None:
+        print("asyncwm verify: error: a filesystem URI root is not verified (checksums are checked on local "
+              "roots only)", file=sys.stderr)
+        return 2
+    if not layout.root.is_dir():
+        print(f"asyncwm: error: no store at {layout.display}", file=sys.stderr)
+        return 1
+    index = committed_index(layout)
+    damaged = [d for key, (study, stage) in sorted(index.items())
+               if (d := check_job(layout, study, stage, key, full=True)) is not None]
+    _report(layout, damaged, {}, sys.stdout, moved=not args.dry_run)
+    print(f"verified {len(index)} committed jobs under {layout.display}: "
+          + (f"{len(damaged)} damaged" + (" (dry run: nothing moved)" if args.dry_run else "") if damaged
+             else "all intact"))
+    return 1 if damaged else 0

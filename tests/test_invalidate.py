@@ -1,0 +1,87 @@
+"""`asyncwm invalidate` and the stale-code flag of `status`."""
+
+import os
+import subprocess
+import sys
+
+import pandas as pd
+
+from orchestrator.config import load_profile
+from orchestrator.driver import code_version
+from orchestrator.grid import plan
+from store.integrity import artifact_folder, checksum_folder
+from store.layout import Layout
+from store.results import committed_keys, read_results, write_result
+
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+SETS = ["--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
+FLAGS = ["--profile", "smoke", *SETS]
+
+
+def cli(*args, check=True):
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                       timeout=900, env=ENV, stdin=subprocess.DEVNULL)
+    if check and p.returncode != 0:
+        raise AssertionError(f"asyncwm {' '.join(args)} -> {p.returncode}\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def fake_root(root, versions=None):
+    """Every act3 job of the grid committed (one row, one artifact), without running anything."""
+    layout = Layout(root)
+    jobs = plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3")
+    for job in jobs:
+        folder = artifact_folder(layout, job.stage, job.key)
+        folder.mkdir(parents=True)
+        (folder / "epoch.json").write_text("{}")
+        write_result(layout, job.study, job.stage, job.key, [{**job.cell, "metric": "m", "value": 1.0}],
+                     {"code_version": (versions or {}).get(job.stage, code_version())},
+                     artifacts=checksum_folder(folder))
+    return layout, jobs
+
+
+def test_invalidate_lists_dependents_asks_then_removes(tmp_path):
+    layout, jobs = fake_root(tmp_path / "root")
+    root = str(layout.root)
+    trains = {j.key for j in jobs if j.stage == "train" and j.cell["world"] == "reveal" and j.cell["rung"] == "F"}
+    probes = {j.key for j in jobs if j.stage == "probe" and j.deps["model"].key in trains}
+    assert len(trains) == 2 and len(probes) == 2
+    args = ["invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "train",
+            "--filter", "world=reveal", "--filter", "rung=F"]
+    p = cli(*args, check=False)                         # no terminal and no --yes: refuse, remove nothing
+    assert p.returncode == 1 and "pass --yes" in p.stderr
+    assert "would remove 4 committed results" in p.stdout
+    assert all(k[:12] in p.stdout for k in trains | probes) and p.stdout.count("(dependent)") == 2
+    assert len(committed_keys(layout)) == len(jobs)
+    p = cli(*args, "--yes")
+    assert committed_keys(layout) == {j.key for j in jobs} - trains - probes
+    for job in jobs:
+        assert artifact_folder(layout, job.stage, job.key).exists() == (job.key not in trains | probes)
+    assert "nothing to invalidate" in cli(*args, "--yes").stdout
+    p = cli("invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "train", "--filter", "nope=1",
+            check=False)
+    assert p.returncode == 2 and "rung" in p.stderr
+
+
+def test_status_flags_stages_committed_by_other_code(tmp_path):
+    layout, _ = fake_root(tmp_path / "root", versions={"train": "0123456789ab"})
+    out = cli("status", "--root", str(layout.root), *FLAGS, "--study", "act3").stdout
+    assert "code changed" in out
+    flagged = out[out.index("code changed"):]
+    assert "train" in flagged and "12 by 0123456789ab" in flagged and "probe" not in flagged
+
+
+def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path):
+    root = str(tmp_path / "root")
+    small = ["--profile", "smoke", "--study", "act3", *SETS, "--set", "act3.worlds=[reveal]",
+             "--set", "act3.schedules=[periodic]"]
+    cli("run", "--root", root, *small)
+    cols = ["key", "stage", "rung", "metric", "protocol", "horizon", "value"]
+    before = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
+    p = cli("invalidate", "--root", root, "--study", "act3", "--stage", "toy_data", "--yes")
+    assert "would remove 7 committed results" in p.stdout
+    assert committed_keys(Layout(root)) == set()
+    p = cli("run", "--root", root)
+    assert "7 ran" in p.stderr
+    after = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(after, before)

@@ -63,3 +63,59 @@ def paired_t_interval(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> P
     tq = float(_st.t.ppf((1.0 + confidence) / 2.0, n - 1))
     half = tq * sd / math.sqrt(n)
     return PairedInterval(mean=mean, half_width=half, low=mean - half, high=mean + half, n=n, sd=sd)
+
+
+def interval_from_half_width(mean: float, half_width: float, n: int, confidence: float = 0.95) -> PairedInterval:
+    """The :class:`PairedInterval` a table row reports (``mean``, its ``confidence`` half-width, ``n`` pairs), with
+    ``sd`` recovered as ``half_width * sqrt(n) / t_{(1+c)/2, n-1}``; NaN spread for ``n < 2`` or a NaN half-width."""
+    n = int(n)
+    if n < 2 or not math.isfinite(half_width):
+        nan = math.nan
+        return PairedInterval(mean=float(mean), half_width=nan, low=nan, high=nan, n=n, sd=nan)
+    sd = float(half_width) * math.sqrt(n) / float(_st.t.ppf((1.0 + confidence) / 2.0, n - 1))
+    return PairedInterval(mean=float(mean), half_width=float(half_width), low=mean - half_width,
+                          high=mean + half_width, n=n, sd=sd)
+
+
+def at_confidence(iv: PairedInterval, confidence: float) -> PairedInterval:
+    """``iv`` with its half-width at another two-sided ``confidence`` (same mean, sd and n)."""
+    if iv.n < 2 or not math.isfinite(iv.sd):
+        return iv
+    half = float(_st.t.ppf((1.0 + confidence) / 2.0, iv.n - 1)) * iv.sd / math.sqrt(iv.n)
+    return PairedInterval(mean=iv.mean, half_width=half, low=iv.mean - half, high=iv.mean + half, n=iv.n, sd=iv.sd)
+
+
+def p_greater(iv: PairedInterval, threshold: float = 0.0) -> float:
+    """One-sided paired-t p-value of H0 ``mean <= threshold`` (small: the mean is above ``threshold``).
+
+    With ``sd == 0`` it is 0 or 1; NaN for ``n < 2``."""
+    if iv.n < 2 or not math.isfinite(iv.sd):
+        return math.nan
+    if iv.sd == 0.0:
+        return 0.0 if iv.mean > threshold else 1.0
+    t = (iv.mean - threshold) / (iv.sd / math.sqrt(iv.n))
+    return float(_st.t.sf(t, iv.n - 1))
+
+
+def p_less(iv: PairedInterval, threshold: float = 0.0) -> float:
+    """One-sided paired-t p-value of H0 ``mean >= threshold`` (small: the mean is below ``threshold``)."""
+    if iv.n < 2 or not math.isfinite(iv.sd):
+        return math.nan
+    if iv.sd == 0.0:
+        return 0.0 if iv.mean < threshold else 1.0
+    t = (iv.mean - threshold) / (iv.sd / math.sqrt(iv.n))
+    return float(_st.t.cdf(t, iv.n - 1))
+
+
+def tost(iv: PairedInterval, low: float, high: float) -> float:
+    """Two one-sided paired t-tests (TOST) of equivalence: the p-value ``max(p(mean > low), p(mean < high))``.
+
+    Equivalence to the interval ``(low, high)`` is shown at level alpha when the p-value is below alpha, which is
+    the same as the ``1 - 2 alpha`` two-sided interval lying inside ``(low, high)``. Equals statsmodels'
+    ``ttost_paired(a, b, low, high)[0]``. NaN for ``n < 2``."""
+    return max(p_greater(iv, low), p_less(iv, high))
+
+
+def tost_paired(a: ArrayLike, b: ArrayLike, low: float, high: float) -> float:
+    """:func:`tost` of the paired differences ``a - b`` (1-D, same length)."""
+    return tost(paired_t_interval(a, b), low, high)

@@ -1,0 +1,385 @@
+"""Verdicts: the method's predicted ordering checked against the report's own tables, one row per prediction.
+
+Each row gives the statistic, its two-sided ``1 - alpha`` paired-t interval (the tables' 95 % at alpha = 0.05), the
+bound (a profile field, ``verdicts``) and the test, and says ``holds``, ``fails``, ``undecided`` or ``not run``:
+
+==============  ===========================================  ================================================
+kind            holds when                                   fails when
+==============  ===========================================  ================================================
+positive        interval above 0                             interval below 0, or TOST: equivalent to 0
+equivalent      TOST: equivalent to 0 within +-bound         interval entirely above +bound or below -bound
+vanishes        TOST equivalent and interval not above 0     interval above 0, or entirely below -bound
+not_positive    one-sided t: below +bound, interval not > 0  interval above 0
+below           every rung: one-sided t: mean below bound    some rung's interval above the bound
+none_above      every cell has an interval, none above 0     some cell's interval above 0
+==============  ===========================================  ================================================
+
+TOST: two one-sided paired t-tests at alpha (the ``1 - 2 alpha`` interval inside +-bound), ``p_bound`` its p; for
+``below``/``not_positive`` ``p_bound`` is the one-sided test against the bound. Anything else is ``undecided`` (the
+interval is too wide to decide), as is a row with fewer than 2 pairs. A prediction whose table or cell is absent
+from the plan, or has no complete pair yet, is ``not run``. ``holds`` for an equivalence with an interval that
+excludes 0 says so in ``reason``: a small effect inside the bound, not a null.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+from analysis.act1 import HEADLINE
+from analysis.act3 import GROUP as ACT3_GROUP
+from analysis.stats import PairedInterval, at_confidence, interval_from_half_width, p_less, paired_t_interval, tost
+from analysis.tables import CONTRAST, POOLED, rung_contrast_table
+from jobs.config import VerdictSpec
+from jobs.names import PROTOCOLS, RUNGS
+
+HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
+TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
+JITTER = {"periodic": 0.0, "jitter10": 0.2, "jitter50": 1.0}  # dose: jitter as a fraction of jitter50's ±50 %
+COLUMNS = ["prediction", "setting", "statistic", "estimate", "low", "high", "n", "bound", "bound_rule", "test",
+           "p_bound", "verdict", "reason"]
+NO_INTERVAL = "fewer than 2 pairs: no interval"
+NOT_DONE = "no complete pairs (cell not planned, or not run yet)"
+EMPTY = PairedInterval(mean=math.nan, half_width=math.nan, low=math.nan, high=math.nan, n=0, sd=math.nan)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    prediction: str
+    setting: str
+    statistic: str
+    test: str
+    bound: float
+    bound_rule: str
+    estimate: float = math.nan
+    low: float = math.nan
+    high: float = math.nan
+    n: int = 0
+    p_bound: float = math.nan
+    verdict: str = NOT_RUN
+    reason: str = ""
+
+
+Decision = tuple[str, float, str]      # (verdict, p_bound, reason)
+Decide = Callable[[PairedInterval, float, float], Decision]
+
+
+def _undecidable(iv: PairedInterval, bound: float) -> Decision | None:
+    if iv.n == 0:
+        return NOT_RUN, math.nan, NOT_DONE
+    if iv.n < 2 or not math.isfinite(iv.low):
+        return UNDECIDED, math.nan, NO_INTERVAL
+    if not math.isfinite(bound):
+        return UNDECIDED, math.nan, "no bound (the bound's reference value is absent)"
+    return None
+
+
+def positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean > 0``."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0:
+        return HOLDS, p, "interval above 0" + (", but inside +-bound (a small effect)" if p < alpha else "")
+    if iv.high < 0:
+        return FAILS, p, "interval below 0"
+    if p < alpha:
+        return FAILS, p, "equivalent to 0 within +-bound (TOST)"
+    return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
+
+
+def equivalent(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``|mean| < bound`` (no effect that matters)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if p < alpha:
+        small = iv.low > 0 or iv.high < 0
+        return HOLDS, p, "equivalent to 0 within +-bound (TOST)" + (
+            "; the interval excludes 0: a small nonzero effect inside the bound, not a null" if small else "")
+    if iv.low > bound or iv.high < -bound:
+        return FAILS, p, "interval entirely beyond " + ("+bound" if iv.low > bound else "-bound")
+    return UNDECIDED, p, "interval reaches past +-bound"
+
+
+def vanishes(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean`` not above 0 and ``|mean| < bound`` (an advantage disappears)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0:
+        return FAILS, p, "interval above 0: an advantage remains"
+    if p < alpha:
+        return HOLDS, p, "not above 0 and equivalent to 0 within +-bound (TOST)" + (
+            "; the interval is below 0 (inside the bound)" if iv.high < 0 else "")
+    if iv.high < -bound:
+        return FAILS, p, "interval entirely below -bound"
+    return UNDECIDED, p, "interval reaches past +-bound"
+
+
+def not_positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean <= 0``: refuted by an interval above 0, supported by a mean shown below +bound."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = p_less(iv, bound)
+    if iv.low > 0:
+        return FAILS, p, "interval above 0"
+    if p < alpha:
+        return HOLDS, p, "below +bound (one-sided t) and the interval is not above 0"
+    return UNDECIDED, p, "interval reaches past +bound"
+
+
+def _not_run(base: Verdict, reason: str) -> Verdict:
+    return Verdict(**{**asdict(base), "verdict": NOT_RUN, "reason": reason})
+
+
+class _Act:
+    """Verdict rows of one table: ``table`` None means its study is not in the plan."""
+
+    def __init__(self, name: str, table: pd.DataFrame | None, spec: VerdictSpec):
+        self.name, self.table, self.spec = name, table, spec
+
+    def row(self, **keys: str) -> pd.Series | None:
+        if self.table is None or self.table.empty:
+            return None
+        mask = np.ones(len(self.table), dtype=bool)
+        for col, value in keys.items():
+            mask &= (self.table[col] == value).to_numpy()
+        hits = self.table[mask]
+        return hits.iloc[0] if len(hits) else None
+
+    def interval(self, row: pd.Series | None, col: str = "delta") -> PairedInterval:
+        if row is None:
+            return EMPTY
+        hw = "half_width" if col == "delta" else f"{col}_half_width"
+        n = "n" if col == "delta" else f"{col}_n"
+        iv = interval_from_half_width(float(row[col]), float(row[hw]), int(row[n]), TABLE_CONFIDENCE)
+        return at_confidence(iv, 1.0 - self.spec.alpha)
+
+    @property
+    def absent(self) -> str:
+        return f"{self.name} is not in this plan"
+
+    def verdict(self, base: Verdict, iv: PairedInterval, decide: Decide) -> Verdict:
+        if self.table is None:
+            return _not_run(base, self.absent)
+        verdict, p, reason = decide(iv, base.bound, self.spec.alpha)
+        return Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high, "n": iv.n,
+                          "p_bound": p, "verdict": verdict, "reason": reason})
+
+
+def _level(alpha: float) -> str:
+    return f"{100 * (1 - alpha):g} %"
+
+
+def _per_seed(rows: pd.DataFrame | None, group: list[str]) -> pd.DataFrame:
+    """Rung values and F - F-blind per ``group + [seed]`` (the table builder, one pair per row)."""
+    if rows is None or rows.empty:
+        return pd.DataFrame(columns=[*group, "seed", *RUNGS, "delta", "half_width", "n"])
+    table, _ = rung_contrast_table(rows, [*group, "seed"], "seed", RUNGS, CONTRAST)
+    return table
+
+
+def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+    """P1-P4 and the dose-response from the ``act3_probe`` table and its probe rows (per-seed statistics)."""
+    act = _Act("act3", table, spec)
+    frac = spec.act3_bound_frac
+
+    def bound(protocol: str, schedule: str) -> tuple[float, str]:
+        causal = act.row(protocol=protocol, world="causal", schedule=schedule)
+        target = float(causal["target"]) if causal is not None else math.nan
+        return frac * abs(target), f"act3_bound_frac={frac:g} x causal target {target:.4g}"
+
+    if rows is not None and not rows.empty:
+        stage_ok = rows["stage"].isna() | (rows["stage"] == "probe") if "stage" in rows.columns else True
+        rows = rows[stage_ok & (rows["metric"] == "peak_separation")]
+    seeds = _per_seed(rows, ACT3_GROUP)
+    level = _level(spec.alpha)
+    out = []
+    b, rule = bound("cutoff", "jitter50")
+    out.append(act.verdict(Verdict("Act 3 P1: ttr helps under causal jitter", "cutoff / causal / jitter50",
+                                   "delta(ttr) peak separation", f"paired t {level} interval > 0", b, rule),
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="jitter50")), positive))
+    for schedule in ("periodic", "jitter50"):
+        b, rule = bound("cutoff", schedule)
+        setting = f"cutoff / reveal / {schedule}"
+        sub = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "reveal") & (seeds["schedule"] == schedule)]
+        out.append(_below(act, Verdict("Act 3 P2a: no separation under reveal", setting,
+                                       "peak separation (highest rung)", "one-sided t: every rung < bound", b, rule),
+                          sub, spec.alpha))
+        out.append(act.verdict(Verdict("Act 3 P2b: no ttr effect under reveal", setting, "delta(ttr) peak separation",
+                                       f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
+                               act.interval(act.row(protocol="cutoff", world="reveal", schedule=schedule)),
+                               equivalent))
+    b, rule = bound("cutoff", "periodic")
+    out.append(act.verdict(Verdict("Act 3 P3: no ttr effect when timing is inferable from phase",
+                                   "cutoff / causal / periodic", "delta(ttr) peak separation",
+                                   f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="periodic")), equivalent))
+    b, rule = bound("sensor_faithful", "jitter50")
+    out.append(act.verdict(Verdict("Act 3 P4: the advantage vanishes sensor-faithful",
+                                   "sensor_faithful / causal / jitter50", "delta(ttr) peak separation",
+                                   f"not above 0 ({level}) and TOST +-bound", b, rule),
+                           act.interval(act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")),
+                           vanishes))
+    b, rule = bound("cutoff", "jitter50")
+    causal = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "causal") & (seeds["n"] == 1)]
+    by_schedule = {s: causal[causal["schedule"] == s].set_index("seed")["delta"] for s in ("jitter50", "periodic")}
+    both = by_schedule["jitter50"].index.intersection(by_schedule["periodic"].index)
+    iv = (at_confidence(paired_t_interval(by_schedule["jitter50"][both].to_numpy(float),
+                                          by_schedule["periodic"][both].to_numpy(float)), 1.0 - spec.alpha)
+          if len(both) else EMPTY)
+    out.append(act.verdict(Verdict("Act 3 dose-response: more jitter, more ttr advantage",
+                                   "cutoff / causal / jitter50 - periodic", "delta(ttr) difference, paired by seed",
+                                   f"paired t {level} interval > 0", b, rule), iv, positive))
+    return out
+
+
+def _below(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float) -> Verdict:
+    """``below``: every rung's mean separation over seeds shown below the bound (one-sided t at alpha)."""
+    if act.table is None:
+        return _not_run(base, act.absent)
+    values = {r: seeds[r].dropna().to_numpy(float) for r in RUNGS}
+    ivs = {r: at_confidence(paired_t_interval(v, np.zeros(len(v))), 1.0 - alpha) for r, v in values.items() if len(v)}
+    if not ivs:
+        return _not_run(base, NOT_DONE)
+    top_rung, top = max(ivs.items(), key=lambda kv: kv[1].mean)
+    fields = {"setting": f"{base.setting} (highest: {top_rung})", "estimate": top.mean, "low": top.low,
+              "high": top.high, "n": top.n}
+    if any(iv.n < 2 for iv in ivs.values()):
+        return Verdict(**{**asdict(base), **fields, "verdict": UNDECIDED, "reason": NO_INTERVAL})
+    if not math.isfinite(base.bound):
+        return Verdict(**{**asdict(base), **fields, "verdict": UNDECIDED, "reason": "no causal target"})
+    p = max(p_less(iv, base.bound) for iv in ivs.values())
+    above = [r for r, iv in ivs.items() if iv.low > base.bound]
+    if above:
+        verdict, reason = FAILS, f"interval above the bound for {', '.join(above)}"
+    elif p < alpha:
+        verdict, reason = HOLDS, "every rung below the bound (one-sided t)"
+    else:
+        verdict, reason = UNDECIDED, "some rung's interval reaches past the bound"
+    return Verdict(**{**asdict(base), **fields, "p_bound": p, "verdict": verdict, "reason": reason})
+
+
+def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+    """Per protocol: the pooled delta(ttr) equivalent to 0 and the dose-response slope over schedules not positive."""
+    act = _Act("act1", table, spec)
+    bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
+    if rows is not None and not rows.empty:
+        rows = rows[(rows["stage"] == "evaluate") & (rows["metric"] == HEADLINE["metric"])
+                    & (rows["tier"] == HEADLINE["tier"])]
+        rows = rows[rows["horizon"].astype(int) == HEADLINE["horizon"]]
+    seeds = _per_seed(rows, ["protocol", "env", "schedule"])
+    level = _level(spec.alpha)
+    out = []
+    for protocol in PROTOCOLS:
+        out.append(act.verdict(Verdict("Act 1: no ttr effect (pooled)", f"{protocol} / pooled",
+                                       "delta(ttr) slow-tier ZOH skill k=50", f"TOST +-bound, alpha={spec.alpha:g}",
+                                       bound, rule),
+                               act.interval(act.row(protocol=protocol, env=POOLED, schedule=POOLED)), equivalent))
+        out.append(act.verdict(Verdict("Act 1: no dose-response", f"{protocol} / per (env, seed)",
+                                       "slope of delta(ttr) over periodic -> jitter10 -> jitter50 (per jitter50)",
+                                       f"not above 0 ({level}), one-sided t < +bound", bound, rule),
+                               _slopes(seeds[seeds["protocol"] == protocol], spec.alpha), not_positive))
+    return out
+
+
+def _slopes(seeds: pd.DataFrame, alpha: float) -> PairedInterval:
+    """Interval of the least-squares slopes of delta on :data:`JITTER`, one per (env, seed) with >= 2 schedules."""
+    slopes = []
+    complete = seeds[seeds["n"] == 1]
+    for _, g in complete.groupby(["env", "seed"]):
+        x = np.array([JITTER[s] for s in g["schedule"]], dtype=float)
+        if len(set(x)) >= 2:
+            xc = x - x.mean()
+            slopes.append(float(np.dot(xc, g["delta"].to_numpy(float)) / np.dot(xc, xc)))
+    if not slopes:
+        return EMPTY
+    return at_confidence(paired_t_interval(np.array(slopes), np.zeros(len(slopes))), 1.0 - alpha)
+
+
+def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+    """No cell with delta(ttr) above 0, and the pooled delta(ttr) per schedule equivalent to 0."""
+    act = _Act("act2", table, spec)
+    frac = spec.act2_bound_frac
+    level = _level(spec.alpha)
+    base = Verdict("Act 2: no cell where ttr helps", "every (env, schedule)", "delta(ttr) mean return (largest)",
+                   f"no cell's paired t {level} interval > 0", math.nan, "")
+    out = [_none_above(act, base)]
+    schedules = [] if table is None else [s for s in dict.fromkeys(table["schedule"])]
+    for schedule in schedules or ["periodic", "jitter50"]:
+        cells = table[(table["schedule"] == schedule) & (table["env"] != POOLED)] if table is not None else None
+        ok = cells[cells["reference"].notna() & (cells["n"] > 0)] if cells is not None else None
+        ref = (float(np.average(ok["reference"], weights=ok["n"])) if ok is not None and len(ok) else math.nan)
+        out.append(act.verdict(Verdict("Act 2: no ttr effect (pooled)", f"pooled / {schedule}",
+                                       "delta(ttr) mean return", f"TOST +-bound, alpha={spec.alpha:g}",
+                                       frac * abs(ref), f"act2_bound_frac={frac:g} x reference return {ref:.4g}"),
+                               act.interval(act.row(env=POOLED, schedule=schedule)), equivalent))
+    return out
+
+
+def _none_above(act: _Act, base: Verdict) -> Verdict:
+    if act.table is None:
+        return _not_run(base, act.absent)
+    cells = act.table[(act.table["env"] != POOLED) & (act.table["n"] > 0)]
+    if cells.empty:
+        return _not_run(base, NOT_DONE)
+    ivs = {f"{r['env']} / {r['schedule']}": act.interval(r) for _, r in cells.iterrows()}
+    name, top = max(ivs.items(), key=lambda kv: kv[1].mean)
+    fields = {"setting": f"{base.setting} (largest: {name})", "estimate": top.mean, "low": top.low,
+              "high": top.high, "n": top.n}
+    above = [k for k, iv in ivs.items() if iv.n >= 2 and iv.low > 0]
+    lacking = [k for k, iv in ivs.items() if iv.n < 2]
+    if above:
+        verdict, reason = FAILS, f"interval above 0 in {', '.join(above)}"
+    elif lacking:
+        verdict, reason = UNDECIDED, f"{len(lacking)} of {len(ivs)} cells have fewer than 2 pairs"
+    else:
+        verdict, reason = HOLDS, f"no interval above 0 in {len(ivs)} cells"
+    return Verdict(**{**asdict(base), **fields, "verdict": verdict, "reason": reason})
+
+
+def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+    """Per protocol and arm (slow-tier ZOH skill, pooled envs): the gate above 0 and delta(ttr) after fine-tuning
+    (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent to 0."""
+    act = _Act("finetune", table, spec)
+    bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
+    level = _level(spec.alpha)
+    cols = [] if table is None else [c for c in table.columns
+                                     if f"{c}_half_width" in table.columns and f"{c}_n" in table.columns]
+    gates = [c for c in cols if c == "gate" or c.startswith("gate_")] or ["gate"]
+    after = (["dttr_after"] if "dttr_after" in cols else
+             [c for c in cols if c.startswith("dttr_") and c != "dttr_before"] or ["dttr_after"])
+    arms = list(dict.fromkeys(table["arm"])) if table is not None and "arm" in table.columns else [None]
+    out = []
+    for protocol in PROTOCOLS:
+        for arm in arms or [None]:
+            row = act.row(metric="zoh_skill", protocol=protocol, env=POOLED, **({"arm": arm} if arm else {}))
+            setting = f"{protocol} / {arm + ' / ' if arm else ''}pooled"
+            for col in gates:
+                out.append(act.verdict(Verdict(f"fine-tuning: the gate is positive ({col})", setting,
+                                               f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
+                                               f"paired t {level} > 0", bound, rule), act.interval(row, col), positive))
+            for col in after:
+                out.append(act.verdict(Verdict(f"fine-tuning: no ttr effect after ({col})", setting,
+                                               f"{col}: F - F-blind after fine-tuning, ZOH skill",
+                                               f"TOST +-bound, alpha={spec.alpha:g}", bound, rule),
+                                       act.interval(row, col), equivalent))
+    return out
+
+
+def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.DataFrame],
+                   spec: VerdictSpec) -> pd.DataFrame:
+    """Every verdict, in prediction order. ``tables``: the report's built tables by name (an absent one: its study is
+    not planned); ``rows``: the result rows of ``act1`` and ``act3`` for the per-seed statistics."""
+    verdicts = [*act3_verdicts(tables.get("act3_probe"), rows.get("act3"), spec),
+                *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec),
+                *act2_verdicts(tables.get("act2_control"), spec),
+                *finetune_verdicts(tables.get("finetune"), spec)]
+    frame = pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS)
+    frame["n"] = frame["n"].astype("int64")
+    return frame

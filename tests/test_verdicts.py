@@ -1,0 +1,224 @@
+"""Verdicts: TOST against statsmodels, each decision rule's holds / fails / undecided on hand-built data, and the
+verdicts table built from the report's own tables (not run where a study is not planned)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from statsmodels.stats.weightstats import ttost_paired
+
+from analysis import verdicts as V
+from analysis.act1 import prediction_table
+from analysis.act2 import control_table
+from analysis.act3 import act3_probe_table
+from analysis.registry import REPORTS, StageResults, write_study_reports
+from analysis.stats import at_confidence, interval_from_half_width, paired_t_interval, tost, tost_paired
+from jobs.config import VerdictSpec
+from jobs.names import RUNGS
+
+SPEC = VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10)
+BOUND = 0.2
+
+
+def iv(diffs):
+    d = np.asarray(diffs, dtype=float)
+    return paired_t_interval(d, np.zeros_like(d))
+
+
+@pytest.mark.parametrize("n", [2, 3, 9, 27])
+def test_tost_matches_statsmodels(n: int) -> None:
+    rng = np.random.default_rng(n)
+    for _ in range(5):
+        a, b = rng.normal(size=n), rng.normal(0.1, 0.5, size=n)
+        for low, high in ((-0.5, 0.5), (-0.1, 0.3), (-2.0, 2.0)):
+            want = ttost_paired(a, b, low, high)[0]
+            assert tost_paired(a, b, low, high) == pytest.approx(want, rel=1e-9, abs=1e-15)
+            pi = paired_t_interval(a, b)   # the same from a table row's (delta, half_width, n)
+            row = interval_from_half_width(pi.mean, pi.half_width, pi.n)
+            assert row.sd == pytest.approx(pi.sd, rel=1e-12)
+            assert tost(row, low, high) == pytest.approx(want, rel=1e-9, abs=1e-15)
+
+
+def test_interval_levels() -> None:
+    pi = iv([0.1, 0.3, 0.2, 0.4])
+    assert at_confidence(pi, 0.95).half_width == pytest.approx(pi.half_width)
+    assert at_confidence(pi, 0.90).half_width < pi.half_width
+    assert math.isnan(interval_from_half_width(0.1, math.nan, 1).sd)
+
+
+CASES = {   # kind -> {expected verdict: paired differences}
+    "positive": {"holds": [0.5, 0.6, 0.55, 0.52], "fails": [-0.5, -0.6, -0.55, -0.52],
+                 "undecided": [1.0, -0.8, 0.3, 0.1]},
+    "equivalent": {"holds": [0.01, -0.01, 0.0, 0.02], "fails": [0.5, 0.6, 0.55, 0.52],
+                   "undecided": [1.0, -0.8, 0.3, 0.1]},
+    "vanishes": {"holds": [0.01, -0.01, 0.0, -0.02], "fails": [0.05, 0.06, 0.055, 0.052],
+                 "undecided": [-0.1, -0.4, 0.05, -0.3]},
+    "not_positive": {"holds": [-0.05, 0.01, -0.02, 0.0], "fails": [0.05, 0.06, 0.055, 0.052],
+                     "undecided": [1.0, -0.8, 0.3, 0.1]},
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CASES))
+def test_each_rule_has_every_outcome(kind: str) -> None:
+    decide = getattr(V, kind)
+    for expected, diffs in CASES[kind].items():
+        verdict, p, reason = decide(iv(diffs), BOUND, 0.05)
+        assert verdict == expected, (kind, diffs, reason)
+    assert decide(iv([0.3]), BOUND, 0.05)[0] == V.UNDECIDED          # one pair: no interval
+    assert decide(V.EMPTY, BOUND, 0.05)[0] == V.NOT_RUN
+
+
+def test_positive_fails_by_equivalence_and_small_effects_are_not_nulls() -> None:
+    assert V.positive(iv([0.01, -0.01, 0.0, 0.005]), BOUND, 0.05)[:1] == ("fails",)
+    verdict, _, reason = V.equivalent(iv([0.05, 0.06, 0.055, 0.052]), BOUND, 0.05)
+    assert verdict == "holds" and "not a null" in reason      # inside the bound, but the interval excludes 0
+
+
+def probe_rows(deltas: dict[tuple[str, str, str], list[float]], target: float = 2.0) -> pd.DataFrame:
+    """Probe rows: per cell and seed, A-ZOH 0.01, F-blind 1.0 + seed/100, F = F-blind + delta; targets per rung."""
+    rows = []
+    for (protocol, world, schedule), ds in deltas.items():
+        for seed, d in enumerate(ds):
+            base = {"stage": "probe", "protocol": protocol, "world": world, "schedule": schedule, "seed": seed}
+            fb = 0.01 if world == "reveal" else 1.0 + seed / 100
+            values = {"A-ZOH": 0.01, "F-blind": fb, "F": fb + d}
+            for rung in RUNGS:
+                key = f"{protocol}-{world}-{schedule}-{rung}-{seed}"
+                rows.append({**base, "key": key, "rung": rung, "metric": "peak_separation", "value": values[rung]})
+                rows.append({**base, "key": key, "rung": rung, "metric": "target_separation",
+                             "value": 0.0 if world == "reveal" else target})
+    return pd.DataFrame(rows)
+
+
+def act3(deltas) -> dict[str, V.Verdict]:
+    rows = probe_rows(deltas)
+    table, _ = act3_probe_table(rows)
+    return {f"{v.prediction} | {v.setting}": v for v in V.act3_verdicts(table, rows, SPEC)}, table
+
+
+def test_act3_p1_outcomes_and_interval_from_the_table() -> None:
+    cell = ("cutoff", "causal", "jitter50")
+    for expected, ds in (("holds", [0.5, 0.6, 0.55]), ("fails", [-0.5, -0.6, -0.55]),
+                         ("fails", [0.001, -0.002, 0.0]), ("undecided", [1.0, -0.8, 0.3])):
+        out, table = act3({cell: ds})
+        p1 = next(v for k, v in out.items() if k.startswith("Act 3 P1"))
+        assert p1.verdict == expected, (ds, p1.reason)
+        row = table[(table["world"] == "causal") & (table["schedule"] == "jitter50")].iloc[0]
+        assert p1.estimate == pytest.approx(row["delta"]) and p1.n == 3
+        assert p1.high - p1.estimate == pytest.approx(row["half_width"])
+        assert p1.bound == pytest.approx(0.1 * 2.0)
+
+
+def test_act3_reveal_separation_and_dose_response() -> None:
+    out, _ = act3({("cutoff", "reveal", "periodic"): [0.0, 0.001, -0.001],
+                   ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01],
+                   ("cutoff", "causal", "jitter50"): [0.5, 0.62, 0.55]})
+    p2a = next(v for k, v in out.items() if k.startswith("Act 3 P2a") and "periodic" in k)
+    assert p2a.verdict == "holds" and "highest" in p2a.setting
+    dose = next(v for k, v in out.items() if k.startswith("Act 3 dose"))
+    assert dose.verdict == "holds" and dose.n == 3
+    p3 = next(v for k, v in out.items() if k.startswith("Act 3 P3"))
+    assert p3.verdict == "holds"
+    p2a_j = next(v for k, v in out.items() if k.startswith("Act 3 P2a") and "jitter50" in k)
+    assert p2a_j.verdict == "not run"                     # no reveal / jitter50 rows
+    loud = probe_rows({("cutoff", "reveal", "periodic"): [0.0, 0.0, 0.0]})
+    loud.loc[(loud["metric"] == "peak_separation") & (loud["rung"] == "F"), "value"] = [0.5, 0.55, 0.6]
+    loud = pd.concat([loud, probe_rows({("cutoff", "causal", "periodic"): [0.0, 0.0, 0.0]})])
+    table, _ = act3_probe_table(loud)
+    p2a = next(v for v in V.act3_verdicts(table, loud, SPEC) if v.prediction.startswith("Act 3 P2a"))
+    assert p2a.verdict == "fails" and "F" in p2a.reason
+
+
+def act1_rows(slope: dict[str, float], noise: float = 0.001) -> pd.DataFrame:
+    """Act 1 evaluate rows: delta(ttr) = slope * jitter + noise per (env, seed)."""
+    rows, rng = [], np.random.default_rng(0)
+    for protocol, s in slope.items():
+        for env in ("Ant-v4", "Walker2d-v4"):
+            for schedule, x in V.JITTER.items():
+                for seed in range(3):
+                    d = s * x + rng.normal(0, noise)
+                    for rung, value in (("A-ZOH", 0.5), ("F-blind", 0.6), ("F", 0.6 + d)):
+                        rows.append({"stage": "evaluate", "protocol": protocol, "env": env, "schedule": schedule,
+                                     "seed": seed, "rung": rung, "metric": "zoh_skill", "tier": "slow",
+                                     "horizon": 50, "value": value})
+    return pd.DataFrame(rows)
+
+
+def test_act1_pooled_equivalence_and_slope() -> None:
+    rows = act1_rows({"cutoff": 0.0, "sensor_faithful": 0.2})
+    table, _ = prediction_table(rows)
+    out = {(v.prediction, v.setting.split(" / ")[0]): v for v in V.act1_verdicts(table, rows, SPEC)}
+    assert out[("Act 1: no ttr effect (pooled)", "cutoff")].verdict == "holds"
+    assert out[("Act 1: no dose-response", "cutoff")].verdict == "holds"
+    assert out[("Act 1: no dose-response", "sensor_faithful")].verdict == "fails"
+    assert out[("Act 1: no dose-response", "sensor_faithful")].estimate == pytest.approx(0.2, abs=0.01)
+    assert out[("Act 1: no ttr effect (pooled)", "sensor_faithful")].verdict == "fails"   # mean 0.08 >> 0.01
+
+
+def control_rows(deltas: dict[str, list[float]]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    rows = []
+    for env, ds in deltas.items():
+        for seed, d in enumerate(ds):
+            for rung, value in (("A-ZOH", 9.0), ("F-blind", 10.0 + seed), ("F", 10.0 + seed + d)):
+                for schedule in ("periodic", "jitter50"):
+                    rows.append({"stage": "control", "env": env, "schedule": schedule, "rung": rung,
+                                 "eval_seed": seed, "metric": "return", "value": value})
+    ref = pd.DataFrame([{"stage": "reference_control", "env": env, "eval_seed": 0, "metric": "return",
+                         "value": 20.0} for env in deltas])
+    return pd.DataFrame(rows), ref
+
+
+def test_act2_cells_and_pooled() -> None:
+    table, _ = control_table(*control_rows({"Ant-v4": [0.01, -0.01, 0.0], "Walker2d-v4": [0.0, 0.02, -0.02]}))
+    out = V.act2_verdicts(table, SPEC)
+    assert [v.verdict for v in out] == ["holds", "holds", "holds"]
+    assert out[1].bound == pytest.approx(2.0)                      # 10 % of the reference return 20
+    table, _ = control_table(*control_rows({"Ant-v4": [5.0, 5.5, 5.2], "Walker2d-v4": [0.0, 0.02, -0.02]}))
+    out = V.act2_verdicts(table, SPEC)
+    assert out[0].verdict == "fails" and "Ant-v4" in out[0].reason
+    table, _ = control_table(*control_rows({"Ant-v4": [0.1], "Walker2d-v4": [0.0]}))
+    assert V.act2_verdicts(table, SPEC)[0].verdict == "undecided"   # one evaluation seed: no interval
+
+
+def test_finetune_gate_and_after_per_arm() -> None:
+    def row(arm: str, gate: float, after: float) -> dict:
+        return {"metric": "zoh_skill", "protocol": "cutoff", "arm": arm, "env": "pooled", "gate": gate,
+                "gate_half_width": 0.01, "gate_n": 18, "dttr_jitter50": 0.3, "dttr_jitter50_half_width": 0.01,
+                "dttr_jitter50_n": 9, "dttr_after": after, "dttr_after_half_width": 0.002, "dttr_after_n": 18,
+                "dttr_before": 0.3, "dttr_before_half_width": 0.01, "dttr_before_n": 18}
+    table = pd.DataFrame([row("aligned", 0.05, 0.0), row("aligned_cutoff", -0.05, 0.05)])
+    out = {(v.prediction, v.setting): v.verdict for v in V.finetune_verdicts(table, SPEC)}
+    assert out == {("fine-tuning: the gate is positive (gate)", "cutoff / aligned / pooled"): "holds",
+                   ("fine-tuning: no ttr effect after (dttr_after)", "cutoff / aligned / pooled"): "holds",
+                   ("fine-tuning: the gate is positive (gate)", "cutoff / aligned_cutoff / pooled"): "fails",
+                   ("fine-tuning: no ttr effect after (dttr_after)", "cutoff / aligned_cutoff / pooled"): "fails",
+                   ("fine-tuning: the gate is positive (gate)", "sensor_faithful / aligned / pooled"): "not run",
+                   ("fine-tuning: no ttr effect after (dttr_after)", "sensor_faithful / aligned / pooled"): "not run",
+                   ("fine-tuning: the gate is positive (gate)", "sensor_faithful / aligned_cutoff / pooled"): "not run",
+                   ("fine-tuning: no ttr effect after (dttr_after)", "sensor_faithful / aligned_cutoff / pooled"):
+                       "not run"}
+
+
+def test_table_lists_every_prediction_and_not_run(tmp_path: Path) -> None:
+    only_act3 = V.verdicts_table({"act3_probe": act3({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})[1]},
+                                 {"act3": probe_rows({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})}, SPEC)
+    assert list(only_act3.columns) == V.COLUMNS
+    assert only_act3.loc[0, "verdict"] == "holds"
+    rest = only_act3[~only_act3["prediction"].str.startswith("Act 3")]
+    assert len(rest) == 11 and set(rest["verdict"]) == {"not run"}
+    assert set(rest["reason"]) == {"act1 is not in this plan", "act2 is not in this plan",
+                                   "finetune is not in this plan"}
+    # through the registry: verdicts first, even with no results at all
+    study = next(s for s in REPORTS if s.study == "act3")
+    empty = StageResults(probe_rows({})[:0].reindex(columns=["key", "stage", "protocol", "world", "schedule",
+                                                              "rung", "seed", "metric", "value"]),
+                         pd.DataFrame(columns=["world", "schedule", "rung", "seed"]))
+    out = write_study_reports(tmp_path, [study], {study.reads[0]: empty}, bounds=SPEC)
+    assert set(out["verdicts"][0]["verdict"]) == {"not run"}
+    md = (tmp_path / "report.md").read_text()
+    assert md.index("## Verdicts") < md.index("## Act 3")
+    assert (tmp_path / "tables" / "verdicts.tex").is_file()

@@ -1,14 +1,11 @@
-"""Act 1 tables and figures: slow-tier ZOH skill at k=50 per cell and pooled, Δ(ttr) by horizon, two figures."""
+"""Act 1 tables: slow-tier ZOH skill at k=50 per cell and pooled, Δ(ttr) by horizon (figures: `analysis.figures`)."""
 
 from __future__ import annotations
 
-from contextlib import contextmanager
-from pathlib import Path
-
 import pandas as pd
 
-from analysis.tables import CONTRAST, END_SCHEDULES, POOLED, rung_contrast_table
-from jobs.names import PROTOCOLS, RUNGS, SCHEDULES
+from analysis.tables import CONTRAST, END_SCHEDULES, rung_contrast_table
+from jobs.names import PROTOCOLS, RUNGS
 
 HEADLINE = {"metric": "zoh_skill", "tier": "slow", "horizon": 50}
 HORIZONS = (5, 15, 50)
@@ -55,52 +52,3 @@ def horizon_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> tuple[
         c["pair"] = c["env"].astype(str) + "/" + c["seed"].astype(str)
         exp = _expected(c, {"protocol": PROTOCOLS, "horizon": HORIZONS})
     return rung_contrast_table(d, ["protocol", "schedule", "horizon"], "pair", RUNGS, CONTRAST, exp)
-
-
-@contextmanager
-def _protocol_panels(path: Path, ylabel: str):
-    """One panel per protocol (shared y, zero line); saves the figure to `path` on exit."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(PROTOCOLS), figsize=(10, 3.6), sharey=True)
-    yield list(zip(axes, PROTOCOLS, strict=True))
-    for ax, prot in zip(axes, PROTOCOLS, strict=True):
-        ax.axhline(0, color="grey", lw=0.8)
-        ax.set_title(prot)
-    axes[0].set_ylabel(ylabel)
-    axes[-1].legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def dose_response_figure(table: pd.DataFrame, path: Path) -> Path:
-    """Δ(ttr) ± half-width against schedule (periodic → jitter10 → jitter50), per env and protocol."""
-    t = table[table["env"] != POOLED]
-    order = list(SCHEDULES)
-    with _protocol_panels(path, "Δ(ttr) slow-tier ZOH skill, k=50") as panels:
-        for ax, prot in panels:
-            for env, g in t[t["protocol"] == prot].groupby("env"):
-                g = g.set_index("schedule").reindex([s for s in order if s in set(g["schedule"])])
-                x = [order.index(s) for s in g.index]
-                ax.errorbar(x, g["delta"], yerr=g["half_width"].fillna(0), marker="o", capsize=3, label=env)
-            ax.set_xticks(range(3), order)
-            ax.set_xlabel("schedule")
-    return path
-
-
-def skill_horizon_figure(df: pd.DataFrame, path: Path) -> Path:
-    """Slow-tier zoh_skill against horizon k=1..50 per rung (mean over envs, schedules, seeds)."""
-    d = _select(df, horizons=range(1, 51))
-    with _protocol_panels(path, "slow-tier ZOH skill") as panels:
-        for ax, prot in panels:
-            g = d[d["protocol"] == prot]
-            for rung in RUNGS:
-                s = g[g["rung"] == rung].groupby(g["horizon"].astype(int))["value"].mean()
-                if len(s):
-                    ax.plot(s.index, s.values, label=rung)
-            ax.set_xlabel("horizon k")
-    return path

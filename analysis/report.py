@@ -1,52 +1,79 @@
 """``report.md`` and a self-contained ``report.html`` from sections.
 
-The HTML comes from a small converter of the Markdown the report uses (headings, pipe tables, ``- `` lists,
-``**bold**``, backslash escapes, image lines, paragraphs). Figures are embedded as data URIs, and only
-files inside the report folder are ever read. User-provided text (profile values) is escaped.
+A :class:`Section` holds Markdown (CommonMark + pipe tables); the HTML page renders it with markdown-it-py (raw
+HTML in the Markdown is escaped, never passed through) into the jinja2 template ``templates/report.html.j2``.
+Figures are embedded as data URIs, and only files inside the report folder are ever read; a figure or
+Markdown image outside it is replaced by a note. Folds (``<details>``) hold long parts: missing cells, budgets.
 """
 
 from __future__ import annotations
 
 import base64
-import html
 import os
-import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import pandas as pd
+from jinja2 import Environment, FileSystemLoader, select_autoescape
+from markdown_it import MarkdownIt
+from markupsafe import Markup, escape
 
 from analysis.render import md_code, md_text, missing_section, to_markdown
 from store.atomic import atomic_write_text
 
 _MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".svg": "image/svg+xml"}
-_IMG_RE = re.compile(r"^!\[(?P<alt>[^\]]*)\]\((?P<src>[^)]+)\)$")
-_ESCAPED = re.compile(r"\\([!-/:-@\[-`{-~])")    # a backslash escape of an ASCII punctuation character
-_HELD = re.compile(r"\x00(\d+)\x00")
-_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-        "table{border-collapse:collapse;margin:1em 0}th,td{border:1px solid #bbb;"
-        "padding:.25em .6em}th{background:#eee}td.num{text-align:right}img{max-width:100%}")
+TEMPLATE = "report.html.j2"
+MISSING_SHOWN = 100   # missing cells listed in a fold; the rest are counted (all of them are in the table's CSV)
+
+
+class Fold(NamedTuple):
+    """A folded part of a section: a one-line Markdown summary and a Markdown body."""
+
+    summary: str
+    body: str
 
 
 @dataclass(frozen=True)
 class Section:
-    """One report section: a title, a Markdown body and figure paths (shown after the body)."""
+    """One report section: a title, a Markdown body, figure paths, notes and folds (shown in that order)."""
 
     title: str
     body: str
     figures: Sequence[Path | str] = field(default_factory=tuple)
+    notes: Sequence[str] = field(default_factory=tuple)     # one-line Markdown notes (e.g. a skipped figure)
+    folds: Sequence[Fold] = field(default_factory=tuple)
 
 
-def table_section(title: str, table: pd.DataFrame, missing: pd.DataFrame | None = None,
-                  caption: str = "", figures: Sequence[Path | str] = ()) -> Section:
-    """A :class:`Section` whose body is ``caption``, the table's Markdown and its missing cells."""
-    parts = [caption] if caption else []
-    parts.append(to_markdown(table))
-    if missing is not None:
-        parts.append(missing_section(missing))
-    return Section(title=title, body="\n\n".join(parts), figures=tuple(figures))
+def missing_fold(missing: pd.DataFrame, shown: int = MISSING_SHOWN, where: str = "") -> Fold | None:
+    """Missing cells as a fold: counts per stage (when the frame has one) and the first ``shown`` cells."""
+    if missing is None or not len(missing):
+        return None
+    counts = ""
+    if "stage" in missing.columns:
+        per = missing["stage"].astype(str).value_counts(sort=False)
+        counts = " (" + ", ".join(f"{md_text(s)}: {n}" for s, n in per.items()) + ")"
+    head = missing_section(missing.head(shown))
+    rest = len(missing) - shown
+    more = f"\n\n... and {rest} more{f' in {where}' if where else ''}." if rest > 0 else ""
+    return Fold(f"Missing cells: {len(missing)}{counts}", head + more)
+
+
+def table_section(title: str, table: pd.DataFrame, missing: pd.DataFrame | None = None, caption: str = "",
+                  figures: Sequence[Path | str] = (), notes: Sequence[str] = (), where: str = "") -> Section:
+    """A :class:`Section` with ``caption``, the table's Markdown and its missing cells folded away."""
+    body = "\n\n".join([*([caption] if caption else []), to_markdown(table)])
+    fold = missing_fold(missing, where=where) if missing is not None else None
+    if missing is not None and fold is None:
+        body += "\n\nNo missing cells."
+    return Section(title, body, tuple(figures), tuple(notes), (fold,) if fold else ())
+
+
+def pending_section(title: str, caption: str, missing: pd.DataFrame | None) -> Section:
+    """A study without any result yet: its caption and a count, no list."""
+    count = 0 if missing is None else len(missing)
+    return Section(title, f"{caption}\n\nNo results yet: {count} planned cells have none.")
 
 
 def _leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -58,15 +85,16 @@ def _leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, An
 
 
 def budget_section(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> Section:
-    """Every field of the ``profile`` tree that differs from the ``paper`` tree, side by side (escaped)."""
+    """One line counting the fields of ``profile`` that differ from ``paper``; the fields side by side, folded."""
     ref = dict(_leaves(paper))
     diff = [(k, v, ref.get(k)) for k, v in _leaves(profile) if k != "name" and ref.get(k) != v]
     if not diff:
         return Section("Budgets", "This report uses the paper profile's budgets.")
     rows = "\n".join(f"| {md_code(k)} | {md_text(v)} | {md_text(p)} |" for k, v, p in diff)
-    return Section("Budgets", f"Profile {md_code(profile.get('name'))} differs from the paper profile in these "
-                   "fields (budgets shrunk to fit this machine, or execution settings):\n\n"
-                   f"| field | this profile | paper |\n|---|---|---|\n{rows}")
+    return Section("Budgets", f"Profile {md_code(profile.get('name'))} differs from the paper profile in "
+                   f"{len(diff)} fields (budgets shrunk to fit this machine, or execution settings).",
+                   folds=(Fold(f"{len(diff)} fields differ from `paper`",
+                               f"| field | this profile | paper |\n|---|---|---|\n{rows}"),))
 
 
 def _rel(path: Path, base: Path) -> str:
@@ -77,107 +105,78 @@ def _rel(path: Path, base: Path) -> str:
 
 
 def render_markdown(sections: Sequence[Section], report_dir: Path, title: str) -> str:
-    """The report as Markdown; figure links are relative to ``report_dir``."""
+    """The report as Markdown (folds as ``<details>``); figure links are relative to ``report_dir``."""
     out = [f"# {title}", ""]
     for s in sections:
         out += [f"## {s.title}", "", s.body.strip(), ""]
         for fig in s.figures:
             out += [f"![{Path(fig).stem}]({_rel(Path(fig), report_dir)})", ""]
+        out += [f"*{note}*\n" for note in s.notes]
+        for fold in s.folds:
+            out += [f"<details><summary>{fold.summary}</summary>", "", fold.body.strip(), "", "</details>", ""]
     return "\n".join(out).rstrip() + "\n"
 
 
-def _split_row(line: str) -> list[str]:
-    cells = re.split(r"(?<!\\)\|", line.strip().strip("|"))
-    return [c.strip().replace(r"\|", "|") for c in cells]
-
-
-def _inline(text: str) -> str:
-    """Inline Markdown as HTML: backslash-escaped characters literal, ``**bold**`` bold, the rest escaped."""
-    held = _ESCAPED.sub(lambda m: f"\x00{ord(m[1])}\x00", text.replace("\x00", ""))
-    bold = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", html.escape(held))
-    return _HELD.sub(lambda m: html.escape(chr(int(m[1]))), bold)
-
-
-def _table_html(lines: list[str]) -> str:
-    header = _split_row(lines[0])
-    is_sep = len(lines) > 1 and set(lines[1].replace("|", "").strip()) <= set("-: ")
-    align = [c.endswith(":") for c in _split_row(lines[1])] if is_sep else [False] * len(header)
-    body = lines[2:] if is_sep else lines[1:]
-    out = ["<table>", "<thead><tr>" + "".join(f"<th>{_inline(h)}</th>" for h in header)
-           + "</tr></thead>", "<tbody>"]
-    for line in body:
-        cells = _split_row(line)
-        out.append("<tr>" + "".join(
-            f'<td class="num">{_inline(c)}</td>' if i < len(align) and align[i]
-            else f"<td>{_inline(c)}</td>" for i, c in enumerate(cells)) + "</tr>")
-    out += ["</tbody>", "</table>"]
-    return "\n".join(out)
-
-
-def _img_html(alt: str, src: str, report_dir: Path) -> str:
-    """An embedded figure; a path that resolves outside ``report_dir`` (links included) is never read."""
+def embedded(alt: str, src: str | Path, report_dir: Path) -> dict[str, str]:
+    """``{"alt", "src"}`` of an embedded figure, or ``{"note"}`` when ``src`` resolves (links included) outside
+    ``report_dir`` or is no image file there; such a file is never read."""
     path = (report_dir / src).resolve()
     if not path.is_relative_to(report_dir.resolve()):
-        return f"<p>{html.escape(f'[figure {alt} not embedded: outside the report folder]')}</p>"
+        return {"note": f"[figure {alt} not embedded: outside the report folder]"}
     mime = _MIME.get(path.suffix.lower())
-    if mime and path.is_file():
-        data = base64.b64encode(path.read_bytes()).decode("ascii")
-        src = f"data:{mime};base64,{data}"
-    return f'<figure><img alt="{html.escape(alt)}" src="{html.escape(src)}"></figure>'
+    if not (mime and path.is_file()):
+        return {"note": f"[figure {alt} not embedded: no image file]"}
+    return {"alt": alt, "src": f"data:{mime};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"}
 
 
-def markdown_to_html(md: str, report_dir: Path, title: str) -> str:
-    """Convert the Markdown subset the report uses into a standalone HTML page."""
-    lines = md.splitlines()
-    out: list[str] = []
-    i = 0
-    while i < len(lines):
-        line = lines[i].rstrip()
-        if not line.strip():
-            i += 1
-            continue
-        if m := re.match(r"^(#{1,6})\s+(.*)$", line):
-            level = len(m.group(1))
-            out.append(f"<h{level}>{_inline(m.group(2))}</h{level}>")
-            i += 1
-        elif line.lstrip().startswith("|"):
-            block = []
-            while i < len(lines) and lines[i].lstrip().startswith("|"):
-                block.append(lines[i])
-                i += 1
-            out.append(_table_html(block))
-        elif line.startswith("- "):
-            items = []
-            while i < len(lines) and lines[i].startswith("- "):
-                items.append(f"<li>{_inline(lines[i][2:])}</li>")
-                i += 1
-            out.append("<ul>\n" + "\n".join(items) + "\n</ul>")
-        elif m := _IMG_RE.match(line.strip()):
-            out.append(_img_html(m.group("alt"), m.group("src"), report_dir))
-            i += 1
-        else:
-            para = [line.strip()]
-            i += 1
-            while i < len(lines) and lines[i].strip() and not re.match(
-                    r"^(#{1,6}\s|\||- |!\[)", lines[i].lstrip()):
-                para.append(lines[i].strip())
-                i += 1
-            out.append(f"<p>{_inline(' '.join(para))}</p>")
-    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-            f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
-            + "\n".join(out) + "\n</body>\n</html>\n")
+def _cell_open(self, tokens, idx, options, env) -> str:
+    """Table cells: right-aligned columns become ``class="num"`` (data) or plain (headers)."""
+    token = tokens[idx]
+    right = (token.attrs or {}).pop("style", None) == "text-align:right"
+    if right and token.type == "td_open":
+        token.attrSet("class", "num")
+    return self.renderToken(tokens, idx, options, env)
+
+
+def _image(self, tokens, idx, options, env) -> str:
+    token = tokens[idx]
+    alt = "".join(child.content for child in token.children or [])
+    fig = embedded(alt, str(token.attrGet("src") or ""), env["report_dir"])
+    if "note" in fig:
+        return str(escape(fig["note"]))
+    return f'<img alt="{escape(fig["alt"])}" src="{fig["src"]}">'
+
+
+def _markdown() -> MarkdownIt:
+    md = MarkdownIt("commonmark", {"html": False}).enable("table")
+    for rule in ("th_open", "td_open"):
+        md.add_render_rule(rule, _cell_open)
+    md.add_render_rule("image", _image)
+    return md
+
+
+def render_html(sections: Sequence[Section], report_dir: Path, title: str) -> str:
+    """The standalone HTML page (no external resource)."""
+    md, env = _markdown(), {"report_dir": report_dir}
+    jinja = Environment(loader=FileSystemLoader(Path(__file__).parent / "templates"),
+                        autoescape=select_autoescape(default=True, default_for_string=True))
+    view = [{"id": f"s{i}", "title": s.title, "body": Markup(md.render(s.body, env)),
+             "figures": [embedded(Path(f).stem, _rel(Path(f), report_dir), report_dir) for f in s.figures],
+             "notes": [Markup(md.renderInline(n, env)) for n in s.notes],
+             "folds": [{"summary": Markup(md.renderInline(f.summary, env)), "body": Markup(md.render(f.body, env))}
+                       for f in s.folds]}
+            for i, s in enumerate(sections)]
+    return jinja.get_template(TEMPLATE).render(title=title, sections=view)
 
 
 def write_report(report_dir: Path | str, sections: Sequence[Section],
                  title: str = "asyncwm report") -> dict[str, Path]:
-    """Write ``report.md`` and ``report.html`` into ``report_dir`` (atomically).
-
-    Returns ``{"md": path, "html": path}``.
-    """
+    """Write ``report.md`` and ``report.html`` into ``report_dir`` (atomically); returns ``{"md", "html"}`` paths."""
     rd = Path(report_dir)
     rd.mkdir(parents=True, exist_ok=True)
-    md = render_markdown(sections, rd, title)
-    return {
-        "md": atomic_write_text(rd / "report.md", md),
-        "html": atomic_write_text(rd / "report.html", markdown_to_html(md, rd, title)),
-    }
+    return {"md": atomic_write_text(rd / "report.md", render_markdown(sections, rd, title)),
+            "html": atomic_write_text(rd / "report.html", render_html(sections, rd, title))}
+
+
+__all__ = ["Fold", "Section", "budget_section", "embedded", "missing_fold", "pending_section",
+           "render_html", "render_markdown", "table_section", "write_report"]

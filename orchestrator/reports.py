@@ -1,14 +1,25 @@
-"""`asyncwm report`: the planned results of every reported study, from the store, through `analysis.registry`."""
+"""`asyncwm report`: the planned results of every reported study, from the store, through `analysis.registry`.
+
+Gathers what the registry's studies read (result rows, planned cells, MLflow step metrics, saved JSON files),
+the provenance of the planned jobs, and the budgets; `analysis` turns them into tables, figures and the report.
+"""
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
+
 import pandas as pd
 
-from analysis.registry import StageResults, reads_of, reported, write_study_reports
+from analysis.provenance import JOB_COLUMNS, Provenance, provenance_section
+from analysis.registry import Inputs, StageResults, curves_of, reads_of, reported, saved_of, write_study_reports
 from analysis.report import budget_section
 from jobs.config import Profile
-from orchestrator.config import load_tree
+from orchestrator.config import config_hash, load_tree
+from orchestrator.selection import describe
+from orchestrator.states import job_states
 from store.layout import Layout
+from store.manifest import read_runs
 from store.results import read_results
 from workers.job import Job
 
@@ -17,19 +28,62 @@ def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
     return pd.DataFrame([j.cell for j in jobs if j.study == study and j.stage == stage])
 
 
+def _keys(jobs: list[Job], study: str, stage: str) -> set[str]:
+    return {j.key for j in jobs if j.study == study and j.stage == stage}
+
+
 def planned_results(layout: Layout, jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
     """Committed rows of the planned jobs only: a root may also hold results of older configs."""
     df = read_results(layout, study=study, stage=stage)
-    keys = {j.key for j in jobs if j.study == study and j.stage == stage}
-    return df[df["key"].isin(keys)] if not df.empty else df
+    return df[df["key"].isin(_keys(jobs, study, stage))] if not df.empty else df
 
 
-def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None) -> dict:
+def saved_files(layout: Layout, keys: set[str], stage: str, name: str) -> dict[str, dict]:
+    """``{key: parsed JSON}`` of the jobs of ``keys`` whose artifact folder holds ``name`` (unreadable: skipped)."""
+    out = {}
+    for key in sorted(keys):
+        path = layout.artifacts_dir(stage, key, create=False) / name
+        try:
+            out[key] = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None) -> Provenance:
+    """Profile, overrides and runs from the manifest, committed jobs' provenance and every planned job's state."""
+    runs = read_runs(layout)
+    keys = {j.key for j in jobs}
+    rows = read_results(layout, columns=JOB_COLUMNS)
+    committed = (rows[rows["key"].isin(keys)].drop_duplicates("key") if not rows.empty
+                 else pd.DataFrame(columns=JOB_COLUMNS))
+    states = job_states(jobs, layout)
+    return Provenance(
+        profile=cfg.name if cfg else (runs[-1].get("profile", "?") if runs else "?"),
+        config_hash=config_hash(cfg) if cfg else None,
+        overrides=list(dict.fromkeys(s for r in runs for s in r.get("sets") or [])) if runs else None,
+        runs=[describe(str(r.get("profile")), list(r.get("sets") or []), str(r.get("study"))) for r in runs],
+        jobs=committed,
+        states=pd.DataFrame([{"study": j.study, "stage": j.stage, "key": j.key, "state": states[j.key]}
+                             for j in jobs], columns=["study", "stage", "key", "state"]))
+
+
+def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = ()) -> dict:
     """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}."""
+    from store.tracking import step_metrics  # MLflow is slow to import
+
     studies = reported({(j.study, j.stage) for j in jobs})
-    inputs = {read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
-              for read in reads_of(studies)}
-    preamble = [budget_section(cfg.model_dump(mode="json"), load_tree("paper"))] if cfg else []
-    out = write_study_reports(layout.report_dir, studies, inputs, preamble)
+    inputs = Inputs(
+        results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
+                 for read in reads_of(studies)},
+        curves={(c.study, c.stage): step_metrics(layout.mlflow_uri, c.study, c.stage, c.metrics,
+                                                 _keys(jobs, c.study, c.stage))
+                for c in curves_of(studies)},
+        saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
+               for s in saved_of(studies)})
+    preamble = [provenance_section(provenance(layout, jobs, cfg))]
+    appendix = [budget_section(cfg.model_dump(mode="json"), load_tree("paper"))] if cfg else []
+    out = write_study_reports(layout.report_dir, studies, inputs, preamble, appendix,
+                              bounds=cfg.verdicts if cfg else None, references=references)
     layout.push_report()   # remote root: the report also lands under <uri>/report/
     return out

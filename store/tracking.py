@@ -21,7 +21,7 @@ import contextlib
 import fcntl
 import os
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 from mlflow.utils.validation import MAX_METRICS_PER_BATCH, MAX_PARAMS_TAGS_PER_BATCH
 
+from jobs.names import CELL_FIELDS
 from store._mlflow import (  # also sets MLflow's environment defaults (read lazily by MLflow)
     ATTEMPT_TAG,
     ERROR_TAG,
@@ -311,6 +312,31 @@ def search(
     return _tidy(df, metrics, params)
 
 
+def step_metrics(tracking_uri: str, study: str, stage: str, metrics: Iterable[str],
+                 keys: Collection[str] | None = None) -> pd.DataFrame:
+    """Histories of ``metrics`` of the FINISHED runs of one (study, stage) (only ``keys`` when given), long:
+    ``key``, the cell fields (tag text, None when absent), ``metric``, ``step``, ``value``."""
+    columns = ["key", *CELL_FIELDS, "metric", "step", "value"]
+    db = sqlite_path(tracking_uri) if is_sqlite(tracking_uri) else None
+    if db is not None and not db.is_file():   # nothing ran yet: never create the database here
+        return pd.DataFrame(columns=columns)
+    client = MlflowClient(tracking_uri=check_uri(tracking_uri, "tracking URI"))
+    exp = client.get_experiment_by_name(experiment_name(study))
+    if exp is None:
+        return pd.DataFrame(columns=columns)
+    runs = all_runs(client, [exp.experiment_id], f"tags.stage = {quote(stage)} and attributes.status = 'FINISHED'")
+    rows = []
+    for run in runs:
+        key = run.data.tags.get(KEY_TAG)
+        if keys is not None and key not in keys:
+            continue
+        cell = {f: run.data.tags.get(f) for f in CELL_FIELDS}
+        for metric in (m for m in metrics if m in run.data.metrics):
+            history = retry(lambda r=run.info.run_id, m=metric: client.get_metric_history(r, m))
+            rows += [{"key": key, **cell, "metric": metric, "step": p.step, "value": p.value} for p in history]
+    return pd.DataFrame(rows, columns=columns)
+
+
 def _tidy(df: pd.DataFrame, metrics: list[str] | None, params: bool) -> pd.DataFrame:
     base = ["run_id", "run_name", "experiment_id", "status", "start_time", "end_time"]
     if df.empty and not len(df.columns):
@@ -343,4 +369,5 @@ __all__ = [
     "flatten",
     "init_tracking",
     "search",
+    "step_metrics",
 ]

@@ -176,3 +176,26 @@ def test_html_embeds_only_files_inside_the_report_folder(tmp_path: Path) -> None
     assert base64.b64encode(inside.read_bytes()).decode() in page
     assert page.count("not embedded: outside the report folder") == 5
     assert str(outside) not in page.replace("[figure abs", "")  # never linked either
+
+
+def test_budgets_are_one_line_and_a_fold(tmp_path: Path) -> None:
+    section = budget_section({"name": "smoke", "seeds": [0], "train": {"epochs": 1, "lr": 1e-3}},
+                             {"name": "paper", "seeds": [0, 1, 2], "train": {"epochs": 100, "lr": 1e-3}})
+    assert "in 2 fields" in section.body and "|" not in section.body
+    assert [f.summary for f in section.folds] == ["2 fields differ from `paper`"]
+    page = write_report(tmp_path, [section])["html"].read_text(encoding="utf-8")
+    assert "<summary>2 fields differ from <code>paper</code></summary>" in page
+    assert "<td><code>train.epochs</code></td>" in page and "`" not in page
+
+
+def test_missing_cells_are_counted_per_stage_and_folded(tmp_path: Path) -> None:
+    from analysis.report import missing_fold
+
+    missing = pd.DataFrame({"stage": ["control"] * 150 + ["reference_control"] * 2, "eval_seed": range(152)})
+    fold = missing_fold(missing, where="tables/x_missing.csv")
+    assert fold.summary == "Missing cells: 152 (control: 150, reference\\_control: 2)"
+    assert fold.body.count("\n- ") == 100 and fold.body.endswith("... and 52 more in tables/x_missing.csv.")
+    section = table_section("T", _table(), missing)
+    page = write_report(tmp_path, [section])["html"].read_text(encoding="utf-8")
+    assert page.count("<details>") == 1 and "<summary>Missing cells: 152 (control: 150, reference_control: 2)" in page
+    assert "No missing cells." in table_section("T", _table(), missing.iloc[:0]).body

@@ -1,0 +1,87 @@
+"""The report's provenance and completeness section: where the numbers came from and how many are there.
+
+Input is plain data gathered by the caller (:class:`Provenance`): the profile, its overrides and config hash,
+one row per committed planned job (its config hash, code version and dates) and the planned jobs' states.
+Output is one short :class:`Section` whatever the size of the grid: counts, never a list per job.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import pandas as pd
+
+from analysis.render import md_code, md_text, to_markdown
+from analysis.report import Section
+from analysis.tables import sort_rows
+
+JOB_COLUMNS = ["study", "stage", "key", "config_hash", "code_version", "started_at", "finished_at"]
+STATE_COLUMNS = ["study", "stage", "key", "state"]
+
+
+@dataclass(frozen=True)
+class Provenance:
+    profile: str
+    config_hash: str | None = None                   # of the profile this report was asked for
+    overrides: Sequence[str] | None = None            # the --set values of the recorded runs (None: not recorded)
+    runs: Sequence[str] = field(default_factory=tuple)   # the recorded runs, as flags
+    jobs: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=JOB_COLUMNS))    # committed jobs
+    states: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=STATE_COLUMNS))  # planned jobs
+
+
+def _versions(jobs: pd.DataFrame, column: str) -> str:
+    counts = jobs[column].fillna("?").astype(str).value_counts()
+    if counts.empty:
+        return "none yet"
+    text = ", ".join(f"{md_code(v)} ({n} jobs)" for v, n in counts.items())
+    return f"**{len(counts)} different**: {text}" if len(counts) > 1 else text
+
+
+def _dates(jobs: pd.DataFrame) -> str:
+    start = pd.to_datetime(jobs["started_at"], utc=True, errors="coerce").dropna()
+    end = pd.to_datetime(jobs["finished_at"], utc=True, errors="coerce").dropna()
+    if start.empty or end.empty:
+        return "no job finished yet"
+    fmt = "%Y-%m-%d %H:%M UTC"
+    return f"first job started {start.min().strftime(fmt)}, last finished {end.max().strftime(fmt)}"
+
+
+def completeness_table(states: pd.DataFrame) -> pd.DataFrame:
+    """Per (study, stage): planned, done, failed, running and missing (= not done, failed or running) jobs."""
+    if states.empty:
+        return pd.DataFrame(columns=["study", "stage", "planned", "done", "failed", "running", "missing"])
+    counts = pd.crosstab([states["study"], states["stage"]], states["state"])
+    table = pd.DataFrame({"planned": counts.sum(axis=1)})
+    for state in ("done", "failed", "running"):
+        table[state] = counts[state] if state in counts.columns else 0
+    table["missing"] = table["planned"] - table["done"] - table["failed"] - table["running"]
+    return sort_rows(table.reset_index(), ["study", "stage"]).astype(
+        {c: "int64" for c in ("planned", "done", "failed", "running", "missing")})
+
+
+def provenance_section(prov: Provenance) -> Section:
+    """Profile, overrides, config hash, code version(s), dates and jobs done / failed / missing per stage."""
+    jobs = prov.jobs
+    if prov.overrides is None:
+        overrides = "not recorded (the root has no manifest)"
+    else:
+        overrides = ", ".join(md_code(f"--set {s}") for s in prov.overrides) or "none"
+    hashes = jobs["config_hash"].fillna("?").astype(str) if not jobs.empty else pd.Series(dtype=str)
+    other = int((hashes != prov.config_hash).sum()) if prov.config_hash else 0
+    hash_text = md_code(prov.config_hash) if prov.config_hash else "unknown"
+    if other:
+        hash_text += f" (**{other} committed jobs carry another hash**: {_versions(jobs, 'config_hash')})"
+    table = completeness_table(prov.states)
+    totals = table[["planned", "done", "failed", "running", "missing"]].sum() if len(table) else None
+    summary = (f"{int(totals['done'])} of {int(totals['planned'])} planned jobs done, {int(totals['failed'])} "
+               f"failed, {int(totals['missing']) + int(totals['running'])} not done yet"
+               if totals is not None else "no job planned")
+    lines = [f"- Profile: {md_code(prov.profile)}; overrides: {overrides}",
+             f"- Config hash: {hash_text}",
+             f"- Code version: {_versions(jobs, 'code_version') if not jobs.empty else 'none yet'}",
+             f"- Dates: {_dates(jobs) if not jobs.empty else 'no job finished yet'}",
+             f"- Jobs: {summary}"]
+    if prov.runs:
+        lines.append("- Recorded runs: " + "; ".join(md_text(r) for r in prov.runs))
+    return Section("Provenance and completeness", "\n".join(lines) + "\n\n" + to_markdown(table))

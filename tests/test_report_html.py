@@ -1,0 +1,236 @@
+"""report.html of every study: one self-contained page whose images decode, whose tables have rows and whose
+text holds no Markdown markup; provenance first, budgets folded last; short on an empty root."""
+
+from __future__ import annotations
+
+import base64
+import io
+import itertools
+import os
+import re
+import shutil
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.figures import TRAJECTORIES
+from analysis.provenance import Provenance, provenance_section
+from analysis.registry import REPORTS, Inputs, StageResults, write_study_reports
+from analysis.report import budget_section
+from jobs.names import ARMS, CELL_FIELDS, PROTOCOLS, RUNGS, WORLDS
+
+MARKUP = re.compile(r"`|\*\*|\]\(|^\s*#|\|\s*---|^\s*- |&lt;details|&lt;/?summary", re.M)
+
+
+class Page(HTMLParser):
+    """Images, tables (their body rows), folds, headings and the visible text of a page."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.images: list[str] = []
+        self.table_rows: list[int] = []
+        self.details = 0
+        self.h2: list[str] = []
+        self.text: list[str] = []
+        self._skip = self._in_body = self._in_h2 = False
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        a = dict(attrs)
+        if tag in ("style", "title"):
+            self._skip = True
+        elif tag == "img":
+            self.images.append(a.get("src", ""))
+        elif tag == "table":
+            self.table_rows.append(0)
+        elif tag == "tbody":
+            self._in_body = True
+        elif tag == "tr" and self._in_body:
+            self.table_rows[-1] += 1
+        elif tag == "details":
+            self.details += 1
+        elif tag == "h2":
+            self._in_h2 = True
+            self.h2.append("")
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("style", "title"):
+            self._skip = False
+        elif tag == "tbody":
+            self._in_body = False
+        elif tag == "h2":
+            self._in_h2 = False
+
+    @property
+    def words(self) -> str:
+        """The visible text, whitespace collapsed."""
+        return " ".join("".join(self.text).split())
+
+    def handle_data(self, data: str) -> None:
+        if self._in_h2:
+            self.h2[-1] += data
+        if not self._skip:
+            self.text.append(data)
+
+
+def check_page(path: Path) -> Page:
+    """Parse ``path`` and assert what every report page must hold."""
+    from PIL import Image
+
+    raw = path.read_text(encoding="utf-8")
+    page = Page()
+    page.feed(raw)
+    assert raw.startswith("<!DOCTYPE html>")
+    assert not re.search(r'(src|href)="(?!data:|#)', raw), "the page links an outside resource"
+    for src in page.images:
+        head, _, data = src.partition(",")
+        assert head == "data:image/png;base64"
+        with Image.open(io.BytesIO(base64.b64decode(data, validate=True))) as im:
+            im.verify()
+            assert im.size[0] > 100 and im.size[1] > 100
+    assert page.table_rows and all(n > 0 for n in page.table_rows), page.table_rows
+    text = "".join(page.text)
+    assert not MARKUP.search(text), MARKUP.search(text)
+    return page
+
+
+def _rows(n: int, **cols) -> pd.DataFrame:
+    return pd.DataFrame({"key": [f"k{i}" for i in range(n)], **cols})
+
+
+def study_inputs(seeds: tuple[int, ...] = (0, 1, 2)) -> Inputs:
+    """Small rows of every study, step metrics and saved trajectories, enough for every table and figure."""
+    rng = np.random.default_rng(0)
+    envs, schedules = ("Ant-v4", "Walker2d-v4"), ("periodic", "jitter50")
+    ev = pd.DataFrame([{"stage": "evaluate", "env": e, "schedule": s, "rung": r, "seed": sd, "protocol": p,
+                        "tier": "slow", "horizon": k, "metric": m, "value": rng.normal(0.5, 0.1)}
+                       for e, s, r, sd, p, k, m in itertools.product(envs, schedules, RUNGS, seeds, PROTOCOLS,
+                                                                      range(1, 51), ("zoh_skill", "transition_mse"))])
+    ev.insert(0, "key", [f"ev-{e}-{s}-{r}-{sd}" for e, s, r, sd in ev[["env", "schedule", "rung", "seed"]].values])
+    ft = pd.concat([ev[ev["horizon"] == 50].assign(arm=a, value=lambda d: d["value"] + rng.normal(0, .01, len(d)))
+                    for a in ARMS], ignore_index=True)
+    ctl = pd.DataFrame([{"stage": "control", "env": e, "schedule": s, "rung": r, "eval_seed": sd, "metric": "return",
+                         "value": rng.normal(5, 1)} for e, s, r, sd in itertools.product(envs, schedules, RUNGS, seeds)])
+    ref = pd.DataFrame([{"stage": "reference_control", "env": e, "eval_seed": sd, "metric": "return", "value": 7.0}
+                        for e, sd in itertools.product(envs, seeds)])
+    probe = pd.DataFrame([{"stage": "probe", "key": f"p-{w}-{s}-{r}-{sd}", "world": w, "schedule": s, "rung": r,
+                           "seed": sd, "protocol": p, "metric": m,
+                           "value": (3.0 if w == "causal" else 0.0) if m == "target_separation" else rng.random()}
+                          for w, s, r, sd, p, m in itertools.product(WORLDS, schedules, RUNGS, seeds, PROTOCOLS,
+                                                                     ("peak_separation", "target_separation"))])
+    t = np.arange(37, 87)
+    traj = {"t": t.tolist(), "true_A": np.sin(t / 5).tolist(), "true_B": np.cos(t / 5).tolist(),
+            "pred_A": (np.sin(t / 5) * .9).tolist(), "pred_B": (np.cos(t / 5) * .9).tolist()}
+    saved = {f"p-causal-jitter50-{r}-0": {"format": 1, "pair": 0, "channel": 0, "refresh": {"A": 37, "B": 44},
+                                          "protocols": {p: traj for p in PROTOCOLS}} for r in RUNGS}
+    curves = pd.DataFrame([{"key": f"{e}{sd}", "env": e, "rung": r, "metric": "val_loss", "step": st,
+                            "value": 1 / st + rng.random() * .1}
+                           for e, r, sd, st in itertools.product(envs, RUNGS, seeds, range(1, 6))])
+    sac = pd.DataFrame([{"key": f"{e}{sd}", "env": e, "rung": None, "metric": "eval_return", "step": st,
+                         "value": st + rng.random()} for e, sd, st in itertools.product(envs, seeds, (150, 300))])
+
+    def res(rows: pd.DataFrame) -> StageResults:
+        return StageResults(rows, rows[[c for c in CELL_FIELDS if c in rows.columns]].drop_duplicates())
+
+    results = {("act1", "evaluate"): res(ev), ("act2", "control"): res(ctl), ("act2", "reference_control"): res(ref),
+               ("act3", "probe"): res(probe), ("finetune", "evaluate"): res(ft)}
+    return Inputs(results, curves={("act1", "train"): curves, ("act1", "train_policy"): sac},
+                  saved={("act3", "probe", TRAJECTORIES): saved})
+
+
+def _provenance(jobs: int = 4) -> Provenance:
+    states = pd.DataFrame({"study": ["act1"] * jobs, "stage": ["train"] * jobs, "key": list("abcd")[:jobs],
+                           "state": ["done", "done", "failed", "pending"][:jobs]})
+    committed = pd.DataFrame({"study": "act1", "stage": "train", "key": ["a", "b"], "config_hash": "h1",
+                              "code_version": ["v1", "v2"],
+                              "started_at": pd.to_datetime(["2026-01-01T10:00Z", "2026-01-01T11:00Z"]),
+                              "finished_at": pd.to_datetime(["2026-01-01T10:30Z", "2026-01-02T09:00Z"])})
+    return Provenance("smoke", "h1", ["train.epochs=1"], ["--profile smoke --study all"], committed, states)
+
+
+def test_every_study_report_html(tmp_path: Path) -> None:
+    out = write_study_reports(tmp_path, REPORTS, study_inputs(), [provenance_section(_provenance())],
+                              [budget_section({"name": "smoke", "seeds": [0], "train": {"epochs": 1}},
+                                              {"name": "paper", "seeds": [0, 1, 2], "train": {"epochs": 100}})])
+    page = check_page(out["paths"]["html"])
+    figures = sorted(p.stem for p in (tmp_path / "figures").iterdir())
+    assert figures == sorted(f.name for s in REPORTS for t in s.tables for f in t.figures)
+    assert len(page.images) == len(figures)
+    assert page.h2[0] == "Provenance and completeness" and page.h2[-1] == "Budgets"
+    assert page.details == 1   # the budgets; no missing cells here
+    text = page.words
+    assert "2 different" in text and "train.epochs=1" in text and "2 fields differ from paper" in text
+    assert "first job started 2026-01-01 10:00 UTC, last finished 2026-01-02 09:00 UTC" in text
+    md = out["paths"]["md"].read_text(encoding="utf-8")
+    assert all(f"figures/{name}.png" in md for name in figures)
+
+
+@pytest.mark.parametrize("saved", [{}, {"p-causal-jitter50-F-0": {"protocols": {"cutoff": {"t": [37]}}}}],
+                         ids=["absent", "unreadable"])
+def test_absent_trajectories_leave_a_note(tmp_path: Path, saved: dict) -> None:
+    inputs = study_inputs()
+    inputs = Inputs(inputs.results, inputs.curves, {("act3", "probe", TRAJECTORIES): saved})
+    out = write_study_reports(tmp_path, [s for s in REPORTS if s.study == "act3"], inputs)
+    check_page(out["paths"]["html"])
+    assert not (tmp_path / "figures" / "act3_trajectories.png").exists()
+    assert "Figure act3_trajectories not drawn" in out["paths"]["md"].read_text(encoding="utf-8")
+
+
+def test_missing_cells_folded_and_counted(tmp_path: Path) -> None:
+    inputs = study_inputs(seeds=(0, 1))
+    control = inputs[("act2", "control")]
+    cells = pd.DataFrame([{"env": e, "schedule": s, "rung": r, "eval_seed": sd} for e, s, r, sd in itertools.product(
+        ("Ant-v4", "Walker2d-v4"), ("periodic", "jitter50"), RUNGS, range(60))])
+    results = {**inputs.results, ("act2", "control"): StageResults(control.rows, cells)}
+    out = write_study_reports(tmp_path, [s for s in REPORTS if s.study == "act2"], Inputs(results))
+    page = check_page(out["paths"]["html"])
+    assert page.details == 1
+    text = page.words
+    assert "Missing cells: 696 (control: 696)" in text and "596 more in tables/act2_control_missing.csv" in text
+    assert len(pd.read_csv(tmp_path / "tables" / "act2_control_missing.csv")) == 696
+
+
+def test_empty_root_report_is_short(tmp_path: Path) -> None:
+    from orchestrator.config import load_profile
+    from orchestrator.grid import plan
+    from orchestrator.reports import write_reports
+    from store.layout import Layout
+
+    cfg = load_profile("paper")
+    jobs = plan(cfg, "all")
+    out = write_reports(Layout(tmp_path / "root"), jobs, cfg)
+    html = out["paths"]["html"]
+    page = check_page(html)
+    assert html.stat().st_size < 40_000, html.stat().st_size
+    assert page.details == 0   # paper budgets, and nothing to list
+    text = page.words
+    assert f"0 of {len(jobs)} planned jobs done" in text and "No results yet" in text
+    assert not (tmp_path / "root" / "mlflow.db").exists()
+
+
+@pytest.mark.skipif(not os.environ.get("ASYNCWM_SMOKE_ROOT"), reason="set ASYNCWM_SMOKE_ROOT to a finished smoke root")
+def test_smoke_root_report(tmp_path: Path) -> None:
+    from orchestrator.config import load_profile
+    from orchestrator.grid import plan
+    from orchestrator.reports import write_reports
+    from store.layout import Layout
+
+    root = tmp_path / "root"
+    shutil.copytree(os.environ["ASYNCWM_SMOKE_ROOT"], root, symlinks=True)
+    cfg = load_profile("smoke")
+    out = write_reports(Layout(root), plan(cfg, "all"), cfg)
+    page = check_page(out["paths"]["html"])
+    assert len(page.images) == len(list((root / "report" / "figures").iterdir())) >= 4
+
+
+def test_saved_files_read_from_the_artifact_folders(tmp_path: Path) -> None:
+    from orchestrator.reports import saved_files
+    from store.layout import Layout
+
+    layout = Layout(tmp_path)
+    good = layout.artifacts_dir("probe", "k1") / TRAJECTORIES
+    good.write_text('{"protocols": {}}')
+    (layout.artifacts_dir("probe", "k2") / TRAJECTORIES).write_text("{not json")
+    assert saved_files(layout, {"k1", "k2", "k3"}, "probe", TRAJECTORIES) == {"k1": {"protocols": {}}}

@@ -245,15 +245,16 @@ def gate_forest_figure(table: pd.DataFrame, path: Path) -> Path:
         for ax, metric in zip(axes[0], metrics, strict=True):
             t = table[table["metric"] == metric]
             labels = []
-            for i, (prot, env, gate, hw) in enumerate(t[["protocol", "env", "gate", "gate_half_width"]]
-                                                      .itertuples(index=False)):
-                labels.append(f"{env} · {prot}")
+            arm_col = t["arm"] if "arm" in t else pd.Series("aligned", index=t.index)
+            for i, (prot, env, arm, gate, hw) in enumerate(zip(t["protocol"], t["env"], arm_col, t["gate"],
+                                                               t["gate_half_width"], strict=True)):
+                labels.append(f"{env} · {prot} · {arm}")
                 ax.errorbar([gate], [i], xerr=[0 if math.isnan(hw) else hw], fmt="D" if env == POOLED else "o",
                             color=PROTOCOL_COLORS.get(prot), capsize=3, ms=5)
             ax.axvline(0, color="grey", lw=0.8)
             ax.set_yticks(range(len(labels)), labels)
             ax.invert_yaxis()
-            ax.set(title=f"gate, {metric}", xlabel="aligned − teacher_forced (positive = helped)")
+            ax.set(title=f"gate, {metric}", xlabel="arm − teacher_forced (positive = helped)")
     return path
 
 

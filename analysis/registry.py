@@ -107,7 +107,7 @@ class StudyReport:
 
 
 ACT1, ACT2_CONTROL, ACT2_REFERENCE = ("act1", "evaluate"), ("act2", "control"), ("act2", "reference_control")
-ACT3, FINETUNE = ("act3", "probe"), ("finetune", "evaluate")
+ACT3, FINETUNE, FINETUNE_RUNS = ("act3", "probe"), ("finetune", "evaluate"), ("finetune", "finetune")
 ACT1_TRAIN, ACT1_POLICY = ("act1", "train"), ("act1", "train_policy")   # step metrics only
 
 REPORTS: tuple[StudyReport, ...] = (
@@ -148,13 +148,15 @@ REPORTS: tuple[StudyReport, ...] = (
                Figure("act3_trajectories", lambda r, table, path: figures.trajectories_figure(
                    r[ACT3].rows, r.files(*ACT3, figures.TRAJECTORIES), path)))),
     ), saved=(Saved(*ACT3, figures.TRAJECTORIES),)),
-    StudyReport("finetune", (FINETUNE, ACT1), (
+    StudyReport("finetune", (FINETUNE, ACT1, FINETUNE_RUNS), (
         Table("finetune", "Fine-tuning appendix — gate and Δ(ttr)",
-              "Fine-tuning appendix (slow tier, k=50): gate = aligned - teacher_forced paired by (rung, schedule, "
-              "seed); dttr = F - F-blind within the aligned arm (jitter50, periodic) and before fine-tuning (base "
-              "Act 1 checkpoints, periodic + jitter50); positive = helped (the error metric's differences are taken "
-              "the other way round); gate_flag marks a gate interval containing 0.",
-              lambda r: finetune_table(r[FINETUNE].rows, r[ACT1].rows, r[FINETUNE].cells),
+              "Fine-tuning appendix (slow tier, k=50), one row group per rollout arm (aligned; aligned_cutoff when "
+              "planned): gate = arm - teacher_forced paired by (rung, schedule, seed); dttr = F - F-blind within the "
+              "arm (jitter50, periodic, and dttr_after pooling both) and before fine-tuning (base Act 1 checkpoints); "
+              "runs / base_kept count the arm's runs and those whose selected checkpoint is the base one (epoch 0; "
+              "_tf for teacher forcing, both_base_kept for pairs with a gate of exactly 0); positive = helped (the "
+              "error metric's differences are taken the other way round); gate_flag marks a gate interval containing 0.",
+              lambda r: finetune_table(r[FINETUNE].rows, r[ACT1].rows, r[FINETUNE].cells, runs=r[FINETUNE_RUNS].rows),
               (Figure("finetune_gate", lambda r, table, path: figures.gate_forest_figure(table, path)),)),
     )),
 )

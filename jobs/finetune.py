@@ -1,12 +1,15 @@
-"""Fine-tuning appendix: an Act 1 checkpoint fine-tuned in one of two matched arms.
+"""Fine-tuning appendix: an Act 1 checkpoint fine-tuned in one of three matched arms.
 
 - `teacher_forced`: the one-step loss of `jobs.train` on its training windows (more of the
   original training);
 - `aligned`: the MSE of the H-step rollout's predictions (`jobs.rollout.rollout`, protocol
   `rollout_protocol`, default sensor_faithful, with gradients) against the true states, over all
-  channels, k = 1..H and start points.
+  channels, k = 1..H and start points;
+- `aligned_cutoff`: the same loss on the cutoff rollout, where refreshes write the model's own
+  predictions into the held buffer, so gradients also flow from one step's prediction into later
+  steps' inputs (under sensor_faithful the buffer holds true values and no such path exists).
 
-Both arms start from the same base (its rung, norm and data split), a fresh AdamW, and share the
+All arms start from the same base (its rung, norm and data split), a fresh AdamW, and share the
 epochs, the optimizer steps per epoch (`steps_per_epoch`, default one teacher-forced epoch of
 windows), the learning-rate sequence and the selection metric: validation slow-tier `zoh_skill`
 at k = H under sensor_faithful, scored for the base (epoch 0) and after every epoch; the best
@@ -38,28 +41,29 @@ from jobs.rollout import Episodes, rollout, start_points
 from jobs.sensing.dataset import Dataset, Norm, split_episodes
 from jobs.train import build_sequences, epoch_windows, evaluate_loss, gather, one_step_loss, windows_per_episode
 
-__all__ = ["ARMS", "LR_SCHEDULES", "SELECTION_TIER", "BatchStream", "FinetuneConfig", "FinetuneOutcome",
-           "finetune", "rollout_loss", "selection_metric_name", "selection_scores"]
+__all__ = ["ARMS", "LR_SCHEDULES", "ROLLOUT_ARMS", "SELECTION_TIER", "BatchStream", "FinetuneConfig", "FinetuneOutcome",
+           "finetune", "loss_protocol", "rollout_loss", "selection_metric_name", "selection_scores"]
 
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 SELECTION_TIER = "slow"
 SELECTION_PROTOCOL = "sensor_faithful"
+ROLLOUT_ARMS: tuple[str, ...] = ("aligned", "aligned_cutoff")   # arms whose loss is the H-step rollout's
 
 
 @dataclass(frozen=True)
 class FinetuneConfig(FitConfig):
-    arm: str = "aligned"  # "aligned" (loss on the H-step rollout) or "teacher_forced" (one-step loss)
+    arm: str = "aligned"  # "aligned" / "aligned_cutoff" (loss on the H-step rollout) or "teacher_forced" (one-step)
     epochs: int = 5  # ours (the paper gives none); the same for both arms
     lr: float = 1e-4  # ours; peak of the cosine, or the constant rate; the same for both arms
     lr_schedule: str = "cosine"  # "cosine": lr -> 0 over all steps (as jobs.train); "constant"
     batch_size: int = 128  # teacher-forced arm: windows per optimizer step (Act 1's batch)
-    rollout_batch: int = 32  # aligned arm: rollout start points per optimizer step (x horizon predictions)
+    rollout_batch: int = 32  # aligned arms: rollout start points per optimizer step (x horizon predictions)
     steps_per_epoch: int | None = None  # both arms; None = ceil(training windows / batch_size)
     horizon: int = 50  # rollout length H of the aligned loss and of the selection metric
     context: int = 32  # window length; must equal the base model's context
-    stride: int = 1  # training start points every `stride` steps (aligned arm's pool)
+    stride: int = 1  # training start points every `stride` steps (aligned arms' pool)
     val_stride: int = 10  # validation start points every `val_stride` steps (selection metric)
-    rollout_protocol: str = "sensor_faithful"  # protocol of the aligned loss; the paper's arm: sensor_faithful
+    rollout_protocol: str = "sensor_faithful"  # protocol of the `aligned` arm's loss (the paper's: sensor_faithful)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -89,6 +93,11 @@ class FinetuneOutcome:
     resumed_from_epoch: int = 0  # the resume point this call started from (0: none)
 
 
+def loss_protocol(cfg: FinetuneConfig) -> str | None:
+    """The rollout protocol of the arm's loss (None: the teacher-forced one-step loss)."""
+    return {"aligned": cfg.rollout_protocol, "aligned_cutoff": "cutoff"}.get(cfg.arm)
+
+
 def selection_metric_name(horizon: int) -> str:
     return f"zoh_skill.{SELECTION_PROTOCOL}.{SELECTION_TIER}.k{horizon}"
 
@@ -107,22 +116,22 @@ class BatchStream:
 
     Pool rows are (episode, start): training windows (`epoch_windows` with a random offset per
     episode) for `teacher_forced`, rollout start points (episode, t0) every `stride` steps for
-    `aligned`. Pass p uses `seeds.rng(seed, FINETUNE_BATCHES, p)`; every pass keeps its last
-    partial batch (as jobs.train does), so with the default `steps_per_epoch` a teacher-forced epoch is one
-    pass. Deterministic in (pool, seed, j): resume draws the same batches.
+    the aligned arms (the same batches for both). Pass p uses `seeds.rng(seed, FINETUNE_BATCHES,
+    p)`; every pass keeps its last partial batch (as jobs.train does), so with the default
+    `steps_per_epoch` a teacher-forced epoch is one pass. Deterministic in (pool, seed, j): resume draws the same batches.
     """
 
     def __init__(self, arm: str, lengths: np.ndarray, episodes: np.ndarray, cfg: FinetuneConfig, seed: int) -> None:
         self.arm, self.lengths, self.episodes, self.cfg, self.seed = arm, lengths, episodes, cfg, int(seed)
-        self.size = cfg.rollout_batch if arm == "aligned" else cfg.batch_size
-        if arm == "aligned":
+        self.size = cfg.rollout_batch if arm in ROLLOUT_ARMS else cfg.batch_size
+        if arm in ROLLOUT_ARMS:
             e, t0 = start_points(lengths, episodes, cfg.stride, cfg.horizon, cfg.context)
             self._starts = np.stack([e, t0], axis=1).reshape(-1, 2)
             n = len(self._starts)
         else:
             n = sum(windows_per_episode(int(lengths[x]), cfg.context) for x in episodes)
         if n == 0:
-            what = "rollout start point (episodes shorter than context + horizon)" if arm == "aligned" else "window"
+            what = "rollout start point (episodes shorter than context + horizon)" if arm in ROLLOUT_ARMS else "window"
             raise ValueError(f"the training episodes contain no {what}")
         self.batches_per_pass = math.ceil(n / self.size)
         self._cache: tuple[int, np.ndarray] | None = None
@@ -130,7 +139,7 @@ class BatchStream:
     def _pass(self, p: int) -> np.ndarray:
         if self._cache is None or self._cache[0] != p:
             rng = seeds.rng(self.seed, seeds.FINETUNE_BATCHES, p)
-            if self.arm == "aligned":
+            if self.arm in ROLLOUT_ARMS:
                 pool = self._starts[rng.permutation(len(self._starts))]
             else:
                 pool = epoch_windows(self.lengths, self.episodes, self.cfg.context, rng)
@@ -203,12 +212,13 @@ def finetune(base_dir: Path, dataset: Dataset, cfg: FinetuneConfig, seed: int, w
     best_meta = {**base_meta, "selection_metric": metric, "finetune": record,
                  "base": {k: base_meta.get(k) for k in ("epoch", "step", "val_loss")}}
 
-    if cfg.arm == "aligned":
+    if cfg.arm in ROLLOUT_ARMS:
+        protocol = loss_protocol(cfg)
         episodes = Episodes.build(dataset.states, dataset.actions, dataset.refresh, dataset.periods, norm)
         predict = predictor(model, cfg.precision)
 
         def loss(rows: np.ndarray) -> torch.Tensor:
-            preds = rollout(predict, rung, episodes, rows[:, 1], H, cfg.rollout_protocol, C, episode=rows[:, 0],
+            preds = rollout(predict, rung, episodes, rows[:, 1], H, protocol, C, episode=rows[:, 0],
                             device=device, one_pass=True)
             return rollout_loss(preds, episodes, rows[:, 1], rows[:, 0])
     else:

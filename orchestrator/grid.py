@@ -12,6 +12,8 @@ from jobs.names import STUDIES as STUDY_NAMES
 from orchestrator.config import ConfigError
 from workers.job import Dep, Job, job_key
 
+PROBE_CONSTRUCTION = "shared_history"   # = jobs.probe.CONSTRUCTION (keys hash specs, not code)
+
 
 def make_job(cfg: Profile, study: str, stage: str, cell: dict, spec: dict, deps: dict[str, Job] | None = None) -> Job:
     """`deps` maps role -> the input Job; the new job records each as Dep(stage, key)."""
@@ -37,7 +39,7 @@ def plan_act3(cfg: Profile) -> list[Job]:
                     tr = make_job(cfg, "act3", "train", cell, train_spec, {"data": data})
                     pr = make_job(cfg, "act3", "probe", cell,
                                   {"probe": cfg.act3.probe.model_dump(), "toy": cfg.act3.toy.model_dump(),
-                                   "precision": cfg.precision}, {"model": tr})
+                                   "precision": cfg.precision, "construction": PROBE_CONSTRUCTION}, {"model": tr})
                     jobs += [tr, pr]
     return jobs
 

@@ -66,3 +66,50 @@ def test_zero_gate_flagged_and_missing_listed():
     assert len(missing) == 4                                          # 2 metrics x 2 protocols
     row = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "Ant-v4")].iloc[0]
     assert row["gate_n"] == 17 and row["dttr_jitter50_n"] == 2 and row["dttr_before_n"] == 0
+
+
+def test_after_pooled_over_schedules_and_third_arm_rows():
+    def v3(metric, sch, rung, seed, arm):
+        v = 0.5 + 0.1 * seed
+        if arm == "aligned_cutoff":
+            v += 0.03 + 0.01 * seed        # gate differences vs teacher_forced: 0.03, 0.04, 0.05
+        if rung == "F" and arm == "aligned":
+            v += 0.02 if sch == "jitter50" else 0.04 * seed   # dttr: 0.02 (jitter50); 0, 0.04, 0.08 (periodic)
+        return v
+
+    ft = frame(v3, arms=("aligned", "teacher_forced", "aligned_cutoff"))
+    table, _ = finetune_table(ft, ft.iloc[:0])
+    assert list(dict.fromkeys(table["arm"])) == ["aligned", "aligned_cutoff"]
+    sel = (table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "Ant-v4")
+    al, cut = table[sel & (table.arm == "aligned")].iloc[0], table[sel & (table.arm == "aligned_cutoff")].iloc[0]
+    after = np.array([0.02, 0.02, 0.02, 0.0, 0.04, 0.08])           # (schedule, seed) pairs of F − F-blind
+    assert al["dttr_after"] == pytest.approx(after.mean()) and al["dttr_after_n"] == 6
+    assert al["dttr_after_half_width"] == pytest.approx(stats.t.ppf(0.975, 5) * after.std(ddof=1) / np.sqrt(6))
+    pooled = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "pooled")
+                   & (table.arm == "aligned")].iloc[0]
+    assert pooled["dttr_after"] == pytest.approx(after.mean()) and pooled["dttr_after_n"] == 12
+    gate = np.array([0.03 + 0.01 * s for _ in range(6) for s in (0, 1, 2)])
+    assert cut["gate"] == pytest.approx(gate.mean()) and cut["gate_n"] == 18
+    assert cut["dttr_after"] == pytest.approx(0.0) and cut["dttr_jitter50"] == pytest.approx(0.0)
+    assert np.isnan(cut["runs"])                                      # no finetune-stage rows given
+    # paper profile: no third arm anywhere -> only the aligned rows, as before
+    only, _ = finetune_table(frame(value), ft.iloc[:0])
+    assert set(only["arm"]) == {"aligned"} and len(only) == 2 * 2 * 3
+
+
+def test_base_kept_counts_from_finetune_stage_rows():
+    ft = frame(value, arms=("aligned", "teacher_forced", "aligned_cutoff"))
+    runs = []
+    for env, sch, rung, seed, arm in itertools.product(ENVS, ["periodic", "jitter50"], ["A-ZOH", "F-blind", "F"],
+                                                       [0, 1, 2], ["aligned", "teacher_forced", "aligned_cutoff"]):
+        kept = (seed == 0) if arm != "teacher_forced" else (seed in (0, 1) and env == "Ant-v4")
+        runs.append({"stage": "finetune", "env": env, "schedule": sch, "rung": rung, "seed": seed, "arm": arm,
+                     "metric": "best_epoch", "value": 0.0 if kept else 1.0})
+        runs.append({**runs[-1], "metric": "best_val_skill", "value": 0.0})
+    table, _ = finetune_table(ft, ft.iloc[:0], runs=pd.DataFrame(runs))
+    ant = table[(table.env == "Ant-v4") & (table.arm == "aligned")].iloc[0]
+    assert (ant["runs"], ant["base_kept"], ant["runs_tf"], ant["base_kept_tf"], ant["both_base_kept"]) == (18, 6, 18, 12, 6)
+    hc = table[(table.env == "HalfCheetah-v4") & (table.arm == "aligned_cutoff")].iloc[0]
+    assert (hc["base_kept"], hc["base_kept_tf"], hc["both_base_kept"]) == (6, 0, 0)
+    pooled = table[(table.env == "pooled") & (table.arm == "aligned")].iloc[0]
+    assert (pooled["runs"], pooled["base_kept"], pooled["base_kept_tf"], pooled["both_base_kept"]) == (36, 12, 12, 6)

@@ -24,6 +24,17 @@ def test_paper_finetune_plan_each_on_its_own_base():
         assert {k: v for k, v in j.cell.items() if k != "arm"} == base.cell
     bases = [j.deps["model"].key for j in ft]
     assert len(set(bases)) == 54 and all(bases.count(b) == 2 for b in set(bases))   # both arms share a base
+    assert {j.cell["arm"] for j in ft} == {"aligned", "teacher_forced"}             # the third arm is off in paper
+
+
+def test_local_finetune_plan_adds_the_cutoff_arm_on_the_same_bases():
+    paper = {j.key for j in plan(load_profile("paper"), "finetune")}
+    jobs = plan(load_profile("local"), "finetune")
+    ft = [j for j in jobs if j.stage == "finetune"]
+    assert len(ft) == 162 and sum(j.cell["arm"] == "aligned_cutoff" for j in ft) == 54
+    bases = [j.deps["model"].key for j in ft]
+    assert len(set(bases)) == 54 and all(bases.count(b) == 3 for b in set(bases))
+    assert paper.isdisjoint(j.key for j in ft if j.cell["arm"] == "aligned_cutoff")
 
 
 def test_smoke_finetune_to_table(tmp_path):
@@ -34,7 +45,9 @@ def test_smoke_finetune_to_table(tmp_path):
                            env=ENV)
         assert p.returncode == 0, p.stdout + p.stderr
     t = pd.read_csv(root / "report" / "tables" / "finetune.csv")
-    assert len(t) == 2 * 2 * 2                                  # metric x protocol x (env, pooled)
+    assert len(t) == 2 * 2 * 2 * 2                              # metric x protocol x arm x (env, pooled)
+    assert list(dict.fromkeys(t["arm"])) == ["aligned", "aligned_cutoff"]   # smoke runs the third arm
     assert (t[t.env == "HalfCheetah-v4"]["gate_n"] == 12).all()  # 3 rungs x 2 schedules x 2 seeds
     assert (t["dttr_jitter50_n"] == 2).all() and (t["dttr_before_n"] == 4).all()
+    assert (t["dttr_after_n"] == 4).all()                       # both schedules x 2 seeds
     assert "Fine-tuning appendix" in (root / "report" / "report.md").read_text()

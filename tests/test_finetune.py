@@ -15,6 +15,7 @@ from jobs.finetune import (
     BatchStream,
     FinetuneConfig,
     finetune,
+    loss_protocol,
     rollout_loss,
     selection_metric_name,
     selection_scores,
@@ -236,3 +237,48 @@ def test_selection_scores_match_the_recorded_base_skill(base, arms) -> None:
     s = selection_scores(model, "F", Norm.from_json(meta["norm"]), ds, split_episodes(ds.n_episodes)["val"],
                          FinetuneConfig(**FT))
     assert s["val_skill"] == arms["aligned"][0].base_val_skill
+
+
+def test_aligned_cutoff_arm_is_the_cutoff_rollout_loss(base, tmp_path: Path) -> None:
+    """The third arm: the aligned loss on the cutoff rollout, on the aligned arm's batches."""
+    ds, d = base
+    cfg = FinetuneConfig(arm="aligned_cutoff", **{**FT, "epochs": 1, "steps_per_epoch": 2})
+    assert loss_protocol(cfg) == "cutoff" and loss_protocol(FinetuneConfig(**FT)) == "sensor_faithful"
+    assert loss_protocol(FinetuneConfig(arm="teacher_forced", **FT)) is None
+    train_eps = split_episodes(ds.n_episodes)["train"]
+    rows = BatchStream("aligned_cutoff", ds.lengths, train_eps, cfg, 3).rows(0)
+    assert np.array_equal(rows, BatchStream("aligned", ds.lengths, train_eps, cfg, 3).rows(0))
+    model, meta = load_checkpoint(d)
+    ep = episodes_of(ds, meta)
+    sub = Episodes(*(a[rows[:, 0]] for a in (ep.states_n, ep.actions, ep.refresh, ep.stale, ep.ttr, ep.held_n)))
+    preds = eval_rollout(np_predict(model), "F", sub, rows[:, 1], H, "cutoff", C)
+    truth = sub.states_n[np.arange(len(rows))[:, None], rows[:, 1:2] + np.arange(1, H + 1)]
+    logs: list[tuple[str, float, int]] = []
+    res = finetune(d, ds, cfg, 3, tmp_path, log=lambda n, v, s: logs.append((n, v, s)))
+    first = [v for n, v, s in logs if n == "train_loss" and s == 1]
+    assert first == pytest.approx([float(((preds - truth) ** 2).mean())], rel=1e-5, abs=1e-6)
+    assert res.steps == 2 and json.loads((tmp_path / "best.json").read_text())["finetune"]["arm"] == "aligned_cutoff"
+
+
+def test_cutoff_loss_backpropagates_through_the_written_predictions(base) -> None:
+    """Under cutoff an earlier prediction gets gradient from the last step's loss; under sensor_faithful none."""
+    ds, d = base
+    model, meta = load_checkpoint(d)
+    ep = episodes_of(ds, meta)
+    e, t0 = np.array([1, 2]), np.array([15, 30])
+    for protocol in ("cutoff", "sensor_faithful"):
+        outs: list[torch.Tensor] = []
+        inner = predictor(model, "fp32")
+
+        def predict(window: torch.Tensor, outs=outs, inner=inner) -> torch.Tensor:
+            out = inner(window)
+            out.retain_grad()
+            outs.append(out)
+            return out
+        preds = rollout(predict, "F", ep, t0, H, protocol, C, episode=e, one_pass=False)
+        rollout_loss(preds[:, -1:], ep, t0 + H - 1, e).backward()     # the k = H term alone
+        early = outs[H // 2].grad
+        if protocol == "cutoff":
+            assert early is not None and early[:, -1].abs().sum() > 0
+        else:
+            assert early is None or early.abs().sum() == 0

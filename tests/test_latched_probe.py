@@ -102,9 +102,16 @@ def test_probe_oracle_recovers_target_exactly():
             oracles[key] = _truth_predictor(ep, t0)
         return oracles[key](window)
 
-    rows = probe(predict, "F", norm, "causal", "jitter50", CFG, pcfg)
+    rows, traj = probe(predict, "F", norm, "causal", "jitter50", CFG, pcfg)
     by = {(r["protocol"], r["metric"]): r["value"] for r in rows}
     for prot in ("cutoff", "sensor_faithful"):
         assert by[(prot, "target_separation")] > 0.1
         assert np.isclose(by[(prot, "peak_separation")], by[(prot, "target_separation")], rtol=1e-4)
+        # trajectories of pair 0, gate velocity v[0] in physical units: the oracle predicts the truth
+        tr = traj["protocols"][prot]
+        g = gate_channel(CFG)
+        assert tr["t"] == list(range(T0 + 1, T0 + 51))
+        assert np.allclose(tr["true_A"], pairs[0][0][0, T0 + 1:T0 + 51, g]) and len(tr["pred_B"]) == 50
+        assert np.allclose(tr["pred_A"], tr["true_A"], atol=1e-4) and np.allclose(tr["pred_B"], tr["true_B"], atol=1e-4)
+    assert traj["refresh_steps"] == [REFRESH_A, REFRESH_B] and traj["refresh"] == {"A": REFRESH_A, "B": REFRESH_B}
     _ = rollout  # imported for API presence

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from jobs.atomic import atomic_write_json
 from jobs.device import predictor
 from jobs.envs.latched import LatchedConfig, toy_dataset
 from jobs.models.checkpoint import load_checkpoint
-from jobs.probe import ProbeConfig, probe
+from jobs.probe import CONSTRUCTION, TRAJECTORIES, ProbeConfig, probe
 from jobs.sensing.dataset import Dataset, Norm
 from store.layout import Layout
 from workers.job import Job
@@ -81,10 +82,15 @@ def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
         raise RuntimeError(f"checkpoint rung {meta['rung']} != job rung {job.cell['rung']}")
     norm = Norm.from_json(meta["norm"])
     p = job.spec["probe"]
-    rows = probe(predictor(model, job.spec["precision"]), job.cell["rung"], norm, job.cell["world"],
-                 job.cell["schedule"], toy_config(job.spec), ProbeConfig(pairs=p["pairs"], probe_seed=p["probe_seed"]))
+    if job.spec.get("construction") != CONSTRUCTION:
+        raise ValueError(f"probe job spec has construction {job.spec.get('construction')!r}; this code computes "
+                         f"{CONSTRUCTION!r} (re-plan the job)")
+    rows, trajectories = probe(predictor(model, job.spec["precision"]), job.cell["rung"], norm, job.cell["world"],
+                               job.cell["schedule"], toy_config(job.spec),
+                               ProbeConfig(pairs=p["pairs"], probe_seed=p["probe_seed"]))
     if not all(np.isfinite(r["value"]) for r in rows):
         raise FloatingPointError("probe produced a non-finite separation (diverging rollout)")
+    atomic_write_json(layout.artifacts_dir(job.stage, job.key) / TRAJECTORIES, trajectories)
     metrics = {f"{r['metric']}.{r['protocol']}": r["value"] for r in rows}
     return StageOutput(rows, metrics)
 

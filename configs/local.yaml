@@ -3,6 +3,7 @@
 base: paper
 name: local
 device: cpu
+precision: auto       # bf16 where this CPU's bf16 matmul beats fp32 (AMX), else fp32 (inherited from paper; stated here)
 eval: {stride: 25}    # rollout start points every 25 steps of the test episodes (paper 10)
 act1:                 # reduced budgets (stated in the README/report): SAC 10K steps, 150 x 400-step episodes, d_model 64 / 2 layers, 10 epochs
   policy: {steps: 10000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2}
@@ -15,6 +16,7 @@ act2:                  # reduced (stated in the report): 1 episode of 60 steps, 
   cem: {candidates: 64, elites: 12, iterations: 3}
   horizon: {Ant-v4: 6, HalfCheetah-v4: 6, Walker2d-v4: 6}
 finetune:              # reduced: 1 epoch of 8 optimizer steps per arm
+  arms: [aligned, teacher_forced, aligned_cutoff]   # + the cutoff-rollout arm (paper: off)
   epochs: 1
   rollout_batch: 16
   steps_per_epoch: 8

@@ -1,8 +1,10 @@
 # paper: full fidelity (the paper's settings), for a GPU cluster. The one full profile: every other
 # profile (local, smoke, or a FILE.yaml of yours) names `base: paper` (or another profile) and the fields it changes.
 name: paper
-precision: bf16        # bf16 | fp32 autocast for world-model training/inference (fp32 kept as reference)
-device: auto           # auto | cpu | cuda
+precision: auto        # auto | bf16 | fp32 for world-model training/inference. auto: bf16 where it is faster
+                       # (CUDA with bf16; a CPU with AMX-BF16, or AVX512-BF16 when a measured probe says so), else fp32
+device: auto           # auto | cpu | cuda. A task reserving a GPU (num_gpus > 0) needs CUDA and fails with the
+                       # reason where it is missing; a task reserving none runs on the CPU. cpu: every task on the CPU
 max_jobs: 20000        # a plan with more jobs is refused (raise it for a bigger grid)
 seeds: [0, 1, 2]       # training seed = schedule seed of a cell
 rungs: [A-ZOH, F-blind, F]
@@ -40,14 +42,28 @@ act3:
   schedules: [periodic, jitter50]
   toy: {episodes: 2000, steps: 100, m: 2, alpha: 0.9, dt: 0.1}
   probe: {pairs: 8, probe_seed: 12345}
+verdicts:              # bounds of the report's verdicts (equivalence: TOST at alpha; see analysis/verdicts.py)
+  alpha: 0.05
+  act3_bound_frac: 0.10  # Act 3: 10 % of the causal target (true peak separation)
+  act1_bound: 0.01       # Act 1 and fine-tuning: +-0.01 slow-tier ZOH skill at k=50
+  act2_bound_frac: 0.10  # Act 2: 10 % of the simulator reference planner's mean return
 resources:             # per-task Ray resources; each task sets torch threads to its num_cpus
+  # GPU shares: NOT measured yet (no GPU was available when they were set); run
+  # `python benchmarks/device_check.py` on the target node and size them from its figures. Reasoning for
+  # the starting shares: a paper training (0.8M parameters, batch 128 x 32) or a CEM decision keeps an H100
+  # busy for a few percent of each step (kernel-launch bound), so what limits a node is its CPU cores
+  # (one per GPU task to launch kernels) and not GPU memory (~1 GB per process). Start at 8 trainings or
+  # control jobs per H100 (num_gpus 0.125; 2 cores each = 16 cores per GPU) and run NVIDIA MPS on the node
+  # (`nvidia-cuda-mps-control -d`): without it processes sharing a GPU time-slice, with it their kernels
+  # overlap. Every GPU task runs in a fresh worker process (its CUDA context ends with it). Probes (about
+  # 1 s each) and the CPU-bound stages run on the CPU.
   toy_data: {num_cpus: 1, num_gpus: 0}
-  train: {num_cpus: 2, num_gpus: 0.25}
-  probe: {num_cpus: 1, num_gpus: 0.1}
+  train: {num_cpus: 2, num_gpus: 0.125}
+  probe: {num_cpus: 1, num_gpus: 0}
   train_policy: {num_cpus: 1, num_gpus: 0}
   collect: {num_cpus: 1, num_gpus: 0}
-  finetune: {num_cpus: 1, num_gpus: 0.25}
+  finetune: {num_cpus: 1, num_gpus: 0.125}
   evaluate: {num_cpus: 1, num_gpus: 0.1}
-  control: {num_cpus: 1, num_gpus: 0.25}
+  control: {num_cpus: 1, num_gpus: 0.125}
   reference_control: {num_cpus: 2, num_gpus: 0}
 ray: {num_cpus: 0, max_retries: 3}   # num_cpus 0 = all cores of a local cluster; max_retries = system failures

@@ -20,6 +20,7 @@ act2:
   horizon: {Ant-v4: 3, HalfCheetah-v4: 3, Walker2d-v4: 3}
   terminate_when_unhealthy: false
 finetune:
+  arms: [aligned, teacher_forced, aligned_cutoff]   # + the cutoff-rollout arm (paper: off)
   epochs: 1
   rollout_batch: 8
   steps_per_epoch: 2

@@ -1,21 +1,28 @@
 # syntax=docker/dockerfile:1
-# asyncwm image: one image for the Ray head, the Ray workers, the MLflow server and the driver.
+# asyncwm images, two build targets of one Dockerfile:
+#   cpu   the Ray head, the MLflow server, the driver and CPU-only Ray workers: torch's CPU build
+#         (no CUDA libraries), about a quarter of the CUDA image;
+#   cuda  GPU Ray workers only: torch's CUDA 12.8 build (+cu128), which runs on NVIDIA drivers >= 570
+#         (the R570 branch common on H100 hosts; PyPI's default torch 2.13 wheel is the CUDA 13.0 build,
+#         which needs a driver >= 580 and silently leaves torch without a GPU on older ones).
+# Each checks its torch build when it is built (`python -m jobs.hardware --expect-cuda ...`); the GPU
+# worker also checks at start that torch can use the GPU (compose.yaml).
 #
 # Build (from the repository root; compose.yaml does the same):
-#   docker build -f docker/Dockerfile -t asyncwm:latest .
+#   docker build -f docker/Dockerfile --target cpu -t asyncwm:latest .
+#   docker build -f docker/Dockerfile --target cuda -t asyncwm-cuda:latest .
 #
 # Base image: python:3.11-slim-bookworm, not nvidia/cuda:*-runtime.
-#   * The CUDA user-space libraries come with the torch wheel: PyPI's Linux x86_64 torch wheel
-#     is the CUDA build and pulls cuBLAS/cuDNN/NCCL/the CUDA runtime as nvidia-* wheels, so a
-#     CUDA base image would only add a second, unused copy of the same libraries (several GB).
-#     The host's driver (libcuda, libnvidia-ml, libEGL_nvidia) is mounted at run time by the
-#     NVIDIA Container Toolkit for containers that reserve a GPU.
+#   * The CUDA user-space libraries come with the torch wheel: the +cu128 wheel pulls cuBLAS/cuDNN/
+#     NCCL/the CUDA runtime as nvidia-* wheels, so a CUDA base image would only add a second, unused
+#     copy of the same libraries (several GB). The host's driver (libcuda, libnvidia-ml,
+#     libEGL_nvidia) is mounted at run time by the NVIDIA Container Toolkit for containers that
+#     reserve a GPU.
 #   * The project needs Python >= 3.11 (pyproject.toml); nvidia/cuda:12.x-ubuntu22.04 ships 3.10.
 #   * It is the same Debian release (bookworm) and Python minor as the development machine.
-#   * The same image runs on CPU-only hosts (Ray head, MLflow, driver): torch falls back to CPU
-#     and MuJoCo's EGL falls back to Mesa's software renderer.
+#   * MuJoCo's EGL falls back to Mesa's software renderer where no NVIDIA GPU is attached.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
-FROM ${PYTHON_IMAGE}
+FROM ${PYTHON_IMAGE} AS base
 
 # MuJoCo offscreen rendering through EGL (no X server):
 #   libegl1 + libopengl0 + libglvnd0  the GLVND dispatch libraries MuJoCo's EGL backend opens,
@@ -33,13 +40,9 @@ RUN mkdir -p /usr/share/glvnd/egl_vendor.d \
  && printf '{"file_format_version": "1.0.0", "ICD": {"library_path": "libEGL_nvidia.so.0"}}\n' \
       > /usr/share/glvnd/egl_vendor.d/10_nvidia.json
 
-# MUJOCO_GL/PYOPENGL_PLATFORM: headless EGL rendering. NVIDIA_DRIVER_CAPABILITIES: besides
-# compute and utility (nvidia-smi, NVML for Ray's GPU detection) mount the driver's graphics
-# (EGL) libraries. Which GPUs a container sees is left to the GPU reservation (compose.yaml
-# deploy.resources.reservations.devices / `docker run --gpus`), not set here.
+# MUJOCO_GL/PYOPENGL_PLATFORM: headless EGL rendering.
 ENV MUJOCO_GL=egl \
     PYOPENGL_PLATFORM=egl \
-    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
@@ -59,31 +62,60 @@ WORKDIR /app
 # The context is an allow-list (docker/Dockerfile.dockerignore): code, configs and setup.sh only.
 COPY . /app
 
-# The install is the README's: ./setup.sh (one source of truth), with a CUDA torch build, as
+# The install is the README's: ./setup.sh (one source of truth), with the target's torch build, as
 # root into /app/.venv, without the test extras (EXTRAS= empty). mlflow[auth] adds the basic-auth
-# server app (Flask-WTF) for the MLflow service of compose.yaml.
-# torch==2.13.0 from PyPI's default index is the CUDA build on Linux x86_64 (the development
-# machine's pip is configured for the CPU build; this image uses plain PyPI). To pin another
-# CUDA variant pass e.g. --build-arg TORCH_SPEC=torch==2.13.0+cu128 together with the extra index
-# as a build secret (a private index URL may hold a token; a build ARG would stay in the image
-# history, a secret mount never enters a layer):
-#   PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cu128 docker buildx build \
-#     --secret id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL -f docker/Dockerfile -t asyncwm .
-# (PIP_INDEX_URL likewise replaces PyPI.)
+# server app (Flask-WTF) for the MLflow service of compose.yaml. The torch build comes from
+# PyTorch's public wheel index for TORCH_CHANNEL (cpu, cu128, ...); a private index is a build
+# secret (its URL may hold a token; a build ARG would stay in the image history, a secret mount
+# never enters a layer), used beside PyTorch's:
+#   PIP_EXTRA_INDEX_URL=https://pypi.example.internal/simple docker buildx build \
+#     --secret id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL -f docker/Dockerfile --target cuda .
+# (PIP_INDEX_URL likewise replaces PyPI.) Another CUDA build: --build-arg TORCH_CHANNEL=cu126
+# --build-arg TORCH_SPEC=torch==2.13.0+cu126 --build-arg TORCH_CUDA=12.6.
 # `rm -rf .venv`: a build context copied without the ignore file must not reuse a host venv.
-ARG TORCH_SPEC=torch==2.13.0
+
+# ---- cpu: head, MLflow, driver, CPU workers -------------------------------------------------------
+FROM base AS cpu
+ARG TORCH_SPEC=torch==2.13.0+cpu
+ARG TORCH_CHANNEL=cpu
+ARG TORCH_CUDA=none
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
     --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
     rm -rf .venv asyncwm-runs \
+ && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${TORCH_CHANNEL}" \
  && TORCH_SPEC="${TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
  && .venv/bin/python -m pip install -q "mlflow[auth]==$(.venv/bin/python -c 'import mlflow; print(mlflow.__version__)')" \
+ && .venv/bin/python -m jobs.hardware --expect-cuda "${TORCH_CUDA}" \
  && ! .venv/bin/python -c "import pytest" 2>/dev/null
-
 ENV PATH=/app/.venv/bin:${PATH} \
     PYTHONDONTWRITEBYTECODE=1
 USER app
-
 # `docker run asyncwm plan --profile paper`; compose overrides the entrypoint for ray / mlflow.
+ENTRYPOINT ["asyncwm"]
+CMD ["--help"]
+
+# ---- cuda: GPU workers -----------------------------------------------------------------------------
+FROM base AS cuda
+ARG TORCH_SPEC=torch==2.13.0+cu128
+ARG TORCH_CHANNEL=cu128
+ARG TORCH_CUDA=12.8
+# NVIDIA_DRIVER_CAPABILITIES: besides compute and utility (nvidia-smi, NVML for Ray's GPU detection)
+# mount the driver's graphics (EGL) libraries. Which GPUs a container sees is left to the GPU
+# reservation (compose.yaml deploy.resources.reservations.devices / `docker run --gpus`).
+# ASYNCWM_TORCH_CUDA: the CUDA build the worker's start-up check expects (compose.yaml).
+ENV NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
+    ASYNCWM_TORCH_CUDA=${TORCH_CUDA}
+RUN --mount=type=cache,target=/root/.cache/pip \
+    --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
+    --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
+    rm -rf .venv asyncwm-runs \
+ && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${TORCH_CHANNEL}" \
+ && TORCH_SPEC="${TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
+ && .venv/bin/python -m jobs.hardware --expect-cuda "${TORCH_CUDA}" \
+ && ! .venv/bin/python -c "import pytest" 2>/dev/null
+ENV PATH=/app/.venv/bin:${PATH} \
+    PYTHONDONTWRITEBYTECODE=1
+USER app
 ENTRYPOINT ["asyncwm"]
 CMD ["--help"]

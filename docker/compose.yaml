@@ -1,5 +1,6 @@
 # asyncwm on one Docker host: a Ray head, N GPU Ray workers, an MLflow tracking server, and a
-# driver you start on demand. Every published port is bound to 127.0.0.1 (services
+# driver you start on demand. Two images (docker/Dockerfile targets): asyncwm (CPU-only torch) for
+# the head, MLflow, the driver and CPU workers; asyncwm-cuda (torch +cu128) for GPU workers only. Every published port is bound to 127.0.0.1 (services
 # listen on 127.0.0.1 unless the user asks otherwise); inside the compose network the services
 # listen on 0.0.0.0 so that they can reach each other by service name. The GCS port 6379 is not
 # published at all (only the workers in the compose network use it).
@@ -38,7 +39,7 @@
 # GPUs: Docker's count-based GPU reservation is not an allocator; every replica that asks for
 # `count: N` gets the host's first N GPUs, and Ray would count those GPUs once per replica. On
 # one host keep one GPU worker with all GPUs (RAY_WORKER_GPUS=all, the default): Ray packs the
-# profile's fractional GPU tasks (paper: train 0.25 GPU, probe 0.1 GPU) onto them. Scale
+# profile's fractional GPU tasks (paper: train, finetune, control 0.125 GPU; probes on CPU) onto them. Scale
 # ray-worker across hosts (Swarm: one replica per GPU host; see the warning above), and add CPU
 # capacity with the GPU-less `ray-worker-cpu` (profile "cpu"), which is also the worker of a host
 # without GPUs:
@@ -54,6 +55,7 @@ x-asyncwm: &asyncwm
   build:
     context: ..
     dockerfile: docker/Dockerfile
+    target: cpu
   init: true             # reap Ray's child processes, forward SIGTERM
   restart: unless-stopped
   environment: &asyncwm-env
@@ -104,8 +106,15 @@ services:
 
   ray-worker:
     <<: *asyncwm
+    image: asyncwm-cuda:${ASYNCWM_TAG:-latest}
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      target: cuda
     # No hostname, container_name or published port: replicas must be interchangeable.
-    entrypoint: ["ray"]
+    # Start-up check: torch is the image's CUDA build and can use the reserved GPU with this host's
+    # driver (else the container exits with the reason instead of joining with GPUs torch cannot use).
+    entrypoint: ["/bin/sh", "-c", "python -m jobs.hardware --require-cuda --expect-cuda \"$${ASYNCWM_TORCH_CUDA}\" && exec ray \"$$@\"", "ray"]
     command:
       - start
       - --address=ray-head:6379

@@ -11,7 +11,17 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
-from jobs.names import ARMS, CONTEXT_MODES, ENVS, PRECISIONS, PROBE_SCHEDULES, RUNGS, SCHEDULES, VELOCITY_MODES, WORLDS
+from jobs.names import (
+    ARMS,
+    CONTEXT_MODES,
+    ENVS,
+    PRECISION_SETTINGS,
+    PROBE_SCHEDULES,
+    RUNGS,
+    SCHEDULES,
+    VELOCITY_MODES,
+    WORLDS,
+)
 
 # Upper bounds: far above the paper's budgets, low enough that a typo cannot exhaust the machine.
 MAX_SEEDS = 100
@@ -194,6 +204,15 @@ class Act3Spec(Section):
     probe: ProbeSpec
 
 
+class VerdictSpec(Section):
+    """The bounds the report's verdicts test against (analysis.verdicts); bounds are printed beside each verdict."""
+
+    alpha: Annotated[float, Field(gt=0.0, le=0.25)]            # level of every one-sided test (TOST: 1 - 2 alpha)
+    act3_bound_frac: Annotated[float, Field(gt=0.0, le=1.0)]   # Act 3 bound: this fraction of the causal target
+    act1_bound: Annotated[float, Field(gt=0.0, le=1.0)]        # Act 1 / fine-tuning bound on slow-tier ZOH skill
+    act2_bound_frac: Annotated[float, Field(gt=0.0, le=1.0)]   # Act 2 bound: this fraction of the reference return
+
+
 class Resources(Section):
     num_cpus: Annotated[int | float, Field(ge=0, le=MAX_CPUS)]     # ints stay ints (as written in the profile)
     num_gpus: Annotated[int | float, Field(ge=0, le=MAX_GPUS)]
@@ -227,7 +246,7 @@ class RaySpec(Section):
 
 class Profile(Section):
     name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
-    precision: Literal[PRECISIONS]  # type: ignore[valid-type]
+    precision: Literal[PRECISION_SETTINGS]  # type: ignore[valid-type]
     device: Literal["auto", "cpu", "cuda"]
     max_jobs: Annotated[int, Field(gt=0, le=10_000_000)]
     seeds: Annotated[list[NonNegInt], Field(min_length=1, max_length=MAX_SEEDS)]
@@ -239,6 +258,7 @@ class Profile(Section):
     act2: Act2Spec
     finetune: FinetuneSpec
     act3: Act3Spec
+    verdicts: VerdictSpec
     resources: StageResources
     ray: RaySpec
 
@@ -252,3 +272,87 @@ class Profile(Section):
                 if self.act2.horizon[env] > self.model.context:
                     raise ValueError(f"act2.horizon.{env} must be <= model.context with context_mode growing")
         return self
+
+
+# ---- what one job computes from: the slice of the profile its key hashes, as typed objects ----
+
+class Cell(Section):
+    env: Env | None = None
+    world: World | None = None
+    schedule: Schedule | None = None
+    rung: Rung | None = None
+    seed: NonNegInt | None = None
+    eval_seed: NonNegInt | None = None
+    arm: Arm | None = None
+
+
+class JobSpec(Section):
+    cell: Cell
+
+
+class PolicyJob(JobSpec):
+    policy: PolicySpec
+
+
+class CollectJob(JobSpec):
+    collect: CollectSpec
+
+
+class ToyDataJob(JobSpec):
+    toy: ToySpec
+
+
+class TrainJob(JobSpec):
+    model: ModelSpec                  # Act 1 jobs carry the profile's model with Act 1's overrides
+    train: TrainSpec
+    precision: Literal[PRECISION_SETTINGS]  # type: ignore[valid-type]
+
+
+class EvaluateJob(JobSpec):
+    eval: EvalSpec
+    precision: Literal[PRECISION_SETTINGS]  # type: ignore[valid-type]
+
+
+class ProbeJob(JobSpec):
+    probe: ProbeSpec
+    toy: ToySpec
+    precision: Literal[PRECISION_SETTINGS]  # type: ignore[valid-type]
+    construction: Literal["shared_history"]   # the paired worlds' construction (jobs.probe.CONSTRUCTION)
+
+
+class FinetuneRun(Section):
+    epochs: Epochs
+    lr: PosFloat
+    rollout_batch: Width
+    steps_per_epoch: Annotated[int, Field(gt=0, le=MAX_COUNT)] | None
+
+
+class FinetuneJob(JobSpec):
+    finetune: FinetuneRun
+    train: TrainSpec
+    precision: Literal[PRECISION_SETTINGS]  # type: ignore[valid-type]
+
+
+class CEMRun(CEMSpec):
+    horizon: Annotated[int, Field(gt=0, le=1_000)]     # the env's horizon, resolved by the planner
+
+
+class ControlRun(Section):
+    cem: CEMRun
+    episodes: Annotated[int, Field(gt=0, le=1_000)]
+    max_steps: EpisodeSteps
+    velocity: Literal[VELOCITY_MODES]  # type: ignore[valid-type]
+    terminate_when_unhealthy: bool
+    context_mode: Literal[CONTEXT_MODES] | None = None  # type: ignore[valid-type]  # None: the simulator planner
+
+
+class ControlJob(JobSpec):
+    control: ControlRun
+    precision: Literal[PRECISION_SETTINGS] = "fp32"  # type: ignore[valid-type]  # the simulator planner has none
+
+
+JOB_SPECS: dict[str, type[JobSpec]] = {
+    "train_policy": PolicyJob, "collect": CollectJob, "toy_data": ToyDataJob, "train": TrainJob,
+    "evaluate": EvaluateJob, "probe": ProbeJob, "finetune": FinetuneJob, "control": ControlJob,
+    "reference_control": ControlJob,
+}

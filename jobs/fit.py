@@ -1,7 +1,8 @@
 """The one optimizer step and the one fit loop every world-model training run goes through.
 
 `fit` owns the epochs, the resume point (`epoch.safetensors`/`epoch.json` after every epoch: model,
-optimizer, progress), the kept checkpoint (`best.safetensors`/`best.json`: the best validation
+optimizer, progress, and the device kind and precision it was computed on: one written on another
+device kind or precision starts the run over, logged as `restarted_other_device`), the kept checkpoint (`best.safetensors`/`best.json`: the best validation
 score so far, ties keep the earlier) and the history. A caller hands it its batches and its
 loss. The optimizer is AdamW (fused) with weight decay on >= 2-D weights only (nanoGPT); each
 step guards against a non-finite loss, clips the global gradient norm and steps.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -118,12 +120,28 @@ def optimizer_step(model: nn.Module, optimizer: torch.optim.Optimizer, loss: tor
     return value
 
 
-def resume(workdir: Path, fingerprint: dict, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict | None:
-    """Load `workdir/epoch.safetensors` into model and optimizer; its progress record, or None if absent."""
+def written_on(model: nn.Module, precision: str) -> dict:
+    """What a resume point records of where it was computed: the device kind and the precision."""
+    return {"device": next(model.parameters()).device.type, "precision": precision}
+
+
+def resume(workdir: Path, fingerprint: dict, model: nn.Module, optimizer: torch.optim.Optimizer,
+           where: dict | None = None) -> dict | None:
+    """Load `workdir/epoch.safetensors` into model and optimizer; its progress record, or None if absent.
+
+    A resume point written on another device kind or precision than `where` (CPU and CUDA draw
+    different random streams and round differently) is not resumed: None, and the run starts over
+    (said on stderr, i.e. in the job's log). One of another run raises ValueError.
+    """
     path = Path(workdir) / "epoch.safetensors"
     if not path.is_file():
         return None
     tensors, meta = load_tensors(path)
+    before = meta.get("written_on")
+    if where is not None and before is not None and before != where:
+        print(f"asyncwm: {path} was written on {before}, this run computes on {where}: not resuming it, "
+              f"starting over from epoch 0 (its epoch {meta.get('epoch')} is discarded)", file=sys.stderr, flush=True)
+        return None
     if meta["fingerprint"] != fingerprint:
         diff = sorted(k for k in fingerprint if meta["fingerprint"].get(k) != fingerprint[k])
         raise ValueError(f"{workdir} holds a checkpoint of a different run (differs in: {', '.join(diff)})")
@@ -171,6 +189,7 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
     workdir.mkdir(parents=True, exist_ok=True)
     fingerprint = json.loads(json.dumps(fingerprint))  # the form it takes in epoch.json
     best_key = f"best_{objective.select}"
+    where = written_on(model, cfg.precision)
     t_start = time.perf_counter()
 
     def save_best(epoch: int, step: int, scores: dict) -> None:
@@ -180,12 +199,15 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
     def save_epoch(progress: dict) -> None:
         opt_tensors, groups = optimizer_tensors(optimizer)
         save_tensors(workdir / "epoch.safetensors", {**model_tensors(model), **opt_tensors},
-                     {"fingerprint": fingerprint, **progress, "param_groups": groups})
+                     {"fingerprint": fingerprint, "written_on": where, **progress, "param_groups": groups})
 
     def is_better(score: float, best: float) -> bool:
         return score > best if objective.maximize else score < best
 
-    progress = resume(workdir, fingerprint, model, optimizer)
+    had_resume_point = (workdir / "epoch.safetensors").is_file()
+    progress = resume(workdir, fingerprint, model, optimizer, where)
+    if progress is None and had_resume_point:
+        log("restarted_other_device", 1.0, 0)   # the MLflow run says the resume point was discarded
     resumed_from = 0 if progress is None else int(progress["epoch"])
     if progress is None:
         progress = {"epoch": 0, "step": 0, best_key: -math.inf if objective.maximize else math.inf,

@@ -13,10 +13,11 @@ SCHEDULES: tuple[str, ...] = ("periodic", "jitter10", "jitter50")
 PROBE_SCHEDULES: tuple[str, ...] = ("periodic", "jitter50")      # the schedules the Act 3 probe supports
 PROTOCOLS: tuple[str, ...] = ("cutoff", "sensor_faithful")        # rollout protocols
 TIERS: tuple[str, ...] = ("fast", "medium", "slow")
-ARMS: tuple[str, ...] = ("aligned", "teacher_forced")             # fine-tuning arms
+ARMS: tuple[str, ...] = ("aligned", "teacher_forced", "aligned_cutoff")   # fine-tuning arms
 CONTEXT_MODES: tuple[str, ...] = ("sliding", "growing", "recompute")   # Act 2 planner context handling
 VELOCITY_MODES: tuple[str, ...] = ("mean", "next")                    # Act 2 forward-velocity reading
-PRECISIONS: tuple[str, ...] = ("bf16", "fp32")                         # world-model autocast precision
+PRECISIONS: tuple[str, ...] = ("bf16", "fp32")                         # world-model computing precision
+PRECISION_SETTINGS: tuple[str, ...] = ("auto", *PRECISIONS)            # a profile's choice; "auto": by the hardware
 STUDIES: tuple[str, ...] = ("act1", "act2", "act3", "finetune")
 STAGES: tuple[str, ...] = ("train_policy", "collect", "toy_data", "train", "evaluate", "probe", "finetune",
                            "control", "reference_control")

@@ -48,9 +48,11 @@ _TS = pa.timestamp("us", tz="UTC")
 CELL_COLUMNS: tuple[str, ...] = (
     "env", "world", "schedule", "rung", "seed", "eval_seed", "arm", "protocol", "tier", "horizon",
 )  # fmt: skip
-#: Provenance: added to every row of a job by :func:`write_result`.
+#: Provenance: added to every row of a job by :func:`write_result` (files of older roots lack the last three:
+#: they read as null).
 PROVENANCE_COLUMNS: tuple[str, ...] = (
     "profile", "config_hash", "code_version", "started_at", "finished_at", "wall_s", "host",
+    "device", "precision", "hardware",
 )  # fmt: skip
 
 RESULT_SCHEMA: pa.Schema = pa.schema(
@@ -77,6 +79,11 @@ RESULT_SCHEMA: pa.Schema = pa.schema(
         pa.field("finished_at", _TS),
         pa.field("wall_s", pa.float64()),
         pa.field("host", pa.string()),
+        # where it computed: device kind ("cpu"/"cuda"), computing precision, CPU or GPU model (with CUDA and
+        # driver); null in result files written before they were recorded
+        pa.field("device", pa.string()),
+        pa.field("precision", pa.string()),
+        pa.field("hardware", pa.string()),
     ]
 )
 COLUMNS: tuple[str, ...] = tuple(RESULT_SCHEMA.names)

@@ -43,7 +43,7 @@ def test_schema_columns_and_nullability() -> None:
     assert required == {"key", "study", "stage", "metric", "value"}
     assert RESULT_SCHEMA.field("started_at").type == pa.timestamp("us", tz="UTC")
     assert RESULT_SCHEMA.field("horizon").type == pa.int64()
-    assert len(COLUMNS) == 22
+    assert len(COLUMNS) == 25
 
 
 def test_round_trip_with_nulls(tmp_path: Path) -> None:

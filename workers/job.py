@@ -35,6 +35,11 @@ class Job:
         parts = [self.stage] + [f"{k}={self.cell[k]}" for k in CELL_FIELDS if k in self.cell]
         return " ".join(parts)
 
+    def typed_spec(self):
+        """The spec as the stage's typed object (`jobs.config.JOB_SPECS[stage]`), parsed from its JSON form."""
+        from jobs.config import JOB_SPECS
+        return JOB_SPECS[self.stage].model_validate(self.spec)
+
     def dep_keys(self) -> list[str]:
         return [d.key for d in self.deps.values()]
 

@@ -10,9 +10,10 @@ from workers.stages.common import StageContext, StageOutput, dep_dir
 def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.policy import train_policy
 
-    p = job.spec["policy"]
-    out = train_policy(job.cell["env"], p["steps"], p["seed"], layout.artifacts_dir(job.stage, job.key),
-                       p["checkpoint_every"], p["eval_every"], p["eval_episodes"], log=ctx.log_metric)
+    spec = job.typed_spec()
+    p = spec.policy
+    out = train_policy(spec.cell.env, p.steps, p.seed, layout.artifacts_dir(job.stage, job.key),
+                       p.checkpoint_every, p.eval_every, p.eval_episodes, log=ctx.log_metric)
     metrics = {"final_eval_return": out.final_eval_return, "timesteps": out.timesteps}
     rows = [{"metric": k, "value": float(v)} for k, v in metrics.items()]
     return StageOutput(rows, {**metrics, "policy_wall_s": out.wall_s, "resumed_from_step": out.resumed_from_step})
@@ -21,10 +22,10 @@ def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutp
 def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     from jobs.collect import collect, dataset_stats
 
-    c = job.spec["collect"]
-    ds = collect(job.cell["env"], dep_dir(job, layout, "policy"),
-                 c["episodes"], c["max_steps"], c["seed"], deterministic=c["deterministic"],
-                 terminate_when_unhealthy=c["terminate_when_unhealthy"])
+    spec = job.typed_spec()
+    c = spec.collect
+    ds = collect(spec.cell.env, dep_dir(job, layout, "policy"), c.episodes, c.max_steps, c.seed,
+                 deterministic=c.deterministic, terminate_when_unhealthy=c.terminate_when_unhealthy)
     ds.save(layout.artifacts_dir(job.stage, job.key))
     stats = dataset_stats(ds)
     return StageOutput([{"metric": k, "value": float(v)} for k, v in stats.items()], stats)

@@ -5,7 +5,7 @@ members, the paper model (d_model 128, 4 layers, 4 heads, context 32), Ant dims 
 rung F, SAC actor [256, 256]. Weights are random (timing does not depend on them); the decision
 is taken at a steady-state step (t = 100: a full 32-token real context).
 
-Measured in one run, per context mode (`jobs.planning.dynamics`):
+Measured in one run, per context mode (`jobs.planning.ensemble`):
 - `begin` (per-decision caches) + `cem_plan` = one decision; the share of it spent in model
   calls (`StackedGPT.forward`, timed by wrapping it, CUDA-synchronized);
 - the naive loop (`EnsembleDynamics.naive_rollout`: each member and candidate separately, the
@@ -29,6 +29,7 @@ import math
 import statistics
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +38,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jobs.models.gpt import WorldModel, WorldModelConfig  # noqa: E402
+from jobs.models.stacked import StackedGPT  # noqa: E402
+from jobs.names import CONTEXT_MODES  # noqa: E402
 from jobs.planning.cem import CEMConfig, cem_plan  # noqa: E402
-from jobs.planning.dynamics import CONTEXT_MODES, AsyncContext, StackedGPT  # noqa: E402
+from jobs.planning.dynamics import AsyncContext  # noqa: E402
+from jobs.planning.ensemble import EnsembleDynamics  # noqa: E402
 from jobs.policy import ActorNet, Policy  # noqa: E402
 from jobs.sensing.rungs import token_dim  # noqa: E402
 
@@ -141,11 +145,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def run(args: argparse.Namespace, dynamics=None) -> dict:
-    """Time the decisions and print one line per (mode, precision). `dynamics`: the module that
-    provides `EnsembleDynamics` and `StackedGPT` (default `jobs.planning.dynamics`)."""
-    if dynamics is None:
-        import jobs.planning.dynamics as dynamics
+def run(args: argparse.Namespace) -> dict:
+    """Time the decisions and print one line per (mode, precision)."""
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     models, policy, ctx = build(args)
@@ -162,13 +163,13 @@ def run(args: argparse.Namespace, dynamics=None) -> dict:
     # naive per-candidate loop: one iteration on a subset of candidates, extrapolated
     naive_decision = float("nan")
     if args.naive_candidates:
-        dyn = dynamics.EnsembleDynamics(env, models, policy, H, "sliding", "fp32", device=device)
-        dyn.begin(ctx)
+        dyn = EnsembleDynamics(env, models, policy, H, "sliding", "fp32", device=device)
+        decision = dyn.begin(ctx)
         r = torch.zeros(H, N, args.act, device=device)
         n_naive = min(args.naive_candidates, N)
-        dyn.naive_rollout(r, list(range(1)))  # warm-up
+        dyn.naive_rollout(decision, r, list(range(1)))  # warm-up
         t0 = time.perf_counter()
-        dyn.naive_rollout(r, list(range(n_naive)))
+        dyn.naive_rollout(decision, r, list(range(n_naive)))
         per_cand = (time.perf_counter() - t0) / n_naive
         naive_decision = per_cand * N * I
         print(f"naive loop: {per_cand * 1e3:.1f} ms per candidate-iteration ({M} members x {H} steps, "
@@ -177,15 +178,15 @@ def run(args: argparse.Namespace, dynamics=None) -> dict:
 
     for mode in args.modes.split(","):
         for precision in args.precision.split(","):
-            dyn = dynamics.EnsembleDynamics(env, models, policy, H, mode, precision, device=device)
+            dyn = EnsembleDynamics(env, models, policy, H, mode, precision, device=device)
             times, shares = [], []
             for rep in range(args.repeats + 1):
                 gen = torch.Generator(device=device).manual_seed(rep)
-                with ModelTimer(device, dynamics.StackedGPT) as timer:
+                with ModelTimer(device) as timer:
                     timer.sync()
                     t0 = time.perf_counter()
-                    dyn.begin(ctx)
-                    cem_plan(dyn, torch.zeros(H, args.act, device=device), cem, gen)
+                    decision = dyn.begin(ctx)
+                    cem_plan(partial(dyn.score, decision), torch.zeros(H, args.act, device=device), cem, gen)
                     timer.sync()
                     dt = time.perf_counter() - t0
                 if rep:  # rep 0 is the warm-up

@@ -1,35 +1,38 @@
-"""Act 2: closed-loop CEM control with learned ensembles and with the simulator (SPEC §6).
+"""Act 2: closed-loop CEM control with learned ensembles and with the simulator, one episode a call.
 
 The real env runs at full rate; the agent sees only the asynchronous buffer of its rung: held
 observations (zero-order hold of the last refresh of each channel) and the rung's staleness/ttr,
 under the cell's schedule realized from the evaluation seed. Every step the CEM planner
 (`jobs.planning.cem`) replans over residuals around the SAC policy, warm-started from the shifted
-previous plan, scoring candidates with the pessimistic ensemble (`jobs.planning.dynamics`); the
+previous plan, scoring candidates with the pessimistic ensemble (`jobs.planning.ensemble`); the
 executed action is clip(pi(s_hat_t) + r_0, -1, 1) with s_hat_t the ensemble's state estimate.
+`reference_episode` runs the same controller on the simulator (`jobs.planning.simulator`).
 
-Seeding (ours), all from (eval_seed, episode) alone, distinct streams:
-- schedule: `episode_refresh_mask(schedule, periods, max_steps + H, [eval_seed, 3, schedule index],
-  episode)`. Tag 3 because Act 1 views use tag 0 and Act 3 datasets tags 1 and 2 (1 + world).
-- env reset: `SeedSequence([eval_seed, 4, episode])`, shared with `reference_control`, so the
-  learned and the reference planner start from the same initial states.
-- CEM noise: a torch.Generator seeded by `SeedSequence([eval_seed, 5, episode])`.
+Streams (`jobs.seeds`), all from (eval_seed, episode) alone: the schedule
+`control_schedule(eval_seed, schedule)`, the env reset `[eval_seed, CONTROL_RESET, episode]`
+(shared by both episodes, so the learned and the reference planner start from the same initial
+states) and the CEM noise `[eval_seed, CONTROL_CEM, episode]`.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
 
-from jobs.envs.mujoco import check_env, check_schedule, make_env, periods
-from jobs.envs.rewards import VELOCITY_MODES
+from jobs.envs.mujoco import check_env, make_env, periods
 from jobs.models.gpt import WorldModel
-from jobs.planning.cem import PAPER_HORIZON, CEMConfig, cem_plan
-from jobs.planning.dynamics import CONTEXT_MODES, PRECISIONS, AsyncContext, EnsembleDynamics, SimulatorDynamics
+from jobs.names import CONTEXT_MODES, PRECISIONS, SCHEDULES, VELOCITY_MODES, check
+from jobs.planning.cem import CEMConfig, cem_plan
+from jobs.planning.dynamics import AsyncContext
+from jobs.planning.ensemble import EnsembleDynamics
+from jobs.planning.simulator import SimulatorDynamics
+from jobs.seeds import CONTROL_CEM, CONTROL_RESET, control_schedule, seed_int
 from jobs.sensing.features import schedule_features
 from jobs.sensing.rungs import check_rung
-from jobs.sensing.schedules import SCHEDULES, episode_refresh_mask
+from jobs.sensing.schedules import episode_refresh_mask
 
 Models = list[tuple[WorldModel, dict]]
 
@@ -56,32 +59,6 @@ class ControlConfig:
         if self.sim_threads < 0:
             raise ValueError(f"ControlConfig.sim_threads must be >= 0, got {self.sim_threads}")
 
-    @staticmethod
-    def paper(env: str, **overrides) -> ControlConfig:
-        """Paper settings for `env` (horizon 12 Ant/Walker2d, 25 HalfCheetah); `overrides` replace fields."""
-        cfg = ControlConfig(cem=CEMConfig(horizon=PAPER_HORIZON[check_env(env)]))
-        return replace(cfg, **overrides)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def _seed(*keys: int) -> int:
-    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
-
-
-def schedule_entropy(eval_seed: int, schedule: str) -> list[int]:
-    """Schedule stream of a control episode: `[eval_seed, 3, schedule index]` (see module docstring)."""
-    return [int(eval_seed), 3, SCHEDULES.index(check_schedule(schedule))]
-
-
-def reset_seed(eval_seed: int, episode: int) -> int:
-    return _seed(eval_seed, 4, episode)
-
-
-def _generator(eval_seed: int, episode: int, device: str) -> torch.Generator:
-    return torch.Generator(device=device).manual_seed(_seed(eval_seed, 5, episode))
-
 
 def _check_policy(policy, env_name: str) -> None:
     trained_on = getattr(policy, "meta", {}).get("env")
@@ -89,12 +66,16 @@ def _check_policy(policy, env_name: str) -> None:
         raise ValueError(f"policy was trained on {trained_on}, not {env_name}")
 
 
+def _cem_generator(eval_seed: int, episode: int, device: str) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed_int(eval_seed, CONTROL_CEM, episode))
+
+
 def control_episode(env_name: str, rung: str, models: Models, policy, schedule: str, eval_seed: int, episode: int,
                     cfg: ControlConfig) -> dict:
     """One closed-loop episode with the learned ensemble as planner dynamics -> {return, length}."""
     check_env(env_name)
     check_rung(rung)
-    check_schedule(schedule)
+    check("schedule", schedule, SCHEDULES)
     _check_policy(policy, env_name)
     if any(meta["rung"] != rung for _, meta in models):
         raise ValueError(f"models are not all of rung {rung!r}: {[meta['rung'] for _, meta in models]}")
@@ -103,14 +84,14 @@ def control_episode(env_name: str, rung: str, models: Models, policy, schedule: 
         if "periods" in meta and list(meta["periods"]) != per.tolist():
             raise ValueError(f"model periods {meta['periods']} differ from {env_name}'s {per.tolist()}")
     H, n = cfg.cem.horizon, cfg.max_steps
-    mask = episode_refresh_mask(schedule, per, n + H, schedule_entropy(eval_seed, schedule), episode)
+    mask = episode_refresh_mask(schedule, per, n + H, control_schedule(eval_seed, schedule), episode)
     _, stale, ttr = schedule_features(mask, per, n + H + 1)  # (n+H+1, D): the schedule is known ahead
     dyn = EnsembleDynamics(env_name, models, policy, H, cfg.context_mode, cfg.precision, cfg.velocity, cfg.device)
     context = models[0][0].cfg.context
-    seed = reset_seed(eval_seed, episode)
+    seed = seed_int(eval_seed, CONTROL_RESET, episode)
     env = make_env(env_name, seed, max_episode_steps=n, terminate_when_unhealthy=cfg.terminate_when_unhealthy)
     obs, _ = env.reset(seed=seed)
-    gen = _generator(eval_seed, episode, cfg.device)
+    gen = _cem_generator(eval_seed, episode, cfg.device)
     D, A = len(per), env.action_space.shape[0]
     held = np.zeros((n + 1, D), np.float32)
     actions = np.zeros((n, A), np.float32)
@@ -118,9 +99,9 @@ def control_episode(env_name: str, rung: str, models: Models, policy, schedule: 
     mean = torch.zeros(H, A, device=cfg.device)
     total, length = 0.0, 0
     for t in range(n):
-        dyn.begin(AsyncContext.from_episode(t, held, actions, mask, stale, ttr, context, H))
-        r0, mean = cem_plan(dyn, mean, cfg.cem, gen)
-        a = dyn.actor.clip(dyn.base_action + r0).cpu().numpy()
+        decision = dyn.begin(AsyncContext.from_episode(t, held, actions, mask, stale, ttr, context, H))
+        r0, mean = cem_plan(partial(dyn.score, decision), mean, cfg.cem, gen)
+        a = dyn.actor.clip(decision.base_action + r0).cpu().numpy()
         obs, reward, terminated, truncated, _ = env.step(a)
         actions[t] = a
         held[t + 1] = np.where(mask[t + 1], obs, held[t])  # zero-order hold of the refreshed channels
@@ -131,31 +112,23 @@ def control_episode(env_name: str, rung: str, models: Models, policy, schedule: 
     return {"return": total, "length": length}
 
 
-def control(env_name: str, rung: str, models: Models, policy, schedule: str, eval_seed: int,
-            cfg: ControlConfig) -> list[dict]:
-    """`cfg.episodes` episodes of one evaluation seed: rows {metric "return", value, eval_seed, episode}."""
-    return [{"metric": "return", "value": control_episode(env_name, rung, models, policy, schedule, eval_seed, e,
-                                                          cfg)["return"],
-             "eval_seed": int(eval_seed), "episode": e} for e in range(cfg.episodes)]
-
-
 def reference_episode(env_name: str, policy, eval_seed: int, episode: int, cfg: ControlConfig) -> dict:
     """One episode of the same controller with the MuJoCo simulator (cloned full state) as dynamics."""
     check_env(env_name)
     _check_policy(policy, env_name)
     H, n = cfg.cem.horizon, cfg.max_steps
-    seed = reset_seed(eval_seed, episode)
+    seed = seed_int(eval_seed, CONTROL_RESET, episode)
     env = make_env(env_name, seed, max_episode_steps=n, terminate_when_unhealthy=cfg.terminate_when_unhealthy)
     env.reset(seed=seed)
     sim = SimulatorDynamics(env_name, env, policy, cfg.sim_threads, cfg.velocity)
-    gen = _generator(eval_seed, episode, "cpu")
+    gen = _cem_generator(eval_seed, episode, "cpu")
     mean = torch.zeros(H, env.action_space.shape[0])
     total, length = 0.0, 0
     try:
         for t in range(n):
-            sim.begin()
-            r0, mean = cem_plan(sim, mean, cfg.cem, gen)
-            a = sim.actor.clip(sim.base_action + r0).numpy()
+            decision = sim.begin()
+            r0, mean = cem_plan(partial(sim.score, decision), mean, cfg.cem, gen)
+            a = sim.actor.clip(decision.base_action + r0).numpy()
             _, reward, terminated, truncated, _ = env.step(a)
             total, length = total + float(reward), t + 1
             if terminated or truncated:
@@ -164,9 +137,3 @@ def reference_episode(env_name: str, policy, eval_seed: int, episode: int, cfg: 
         sim.close()
         env.close()
     return {"return": total, "length": length}
-
-
-def reference_control(env_name: str, policy, eval_seed: int, cfg: ControlConfig) -> list[dict]:
-    """`cfg.episodes` reference episodes of one evaluation seed, rows as in `control`."""
-    return [{"metric": "return", "value": reference_episode(env_name, policy, eval_seed, e, cfg)["return"],
-             "eval_seed": int(eval_seed), "episode": e} for e in range(cfg.episodes)]

@@ -11,11 +11,12 @@ import torch
 from safetensors.torch import save_file
 
 from jobs import control as control_mod
-from jobs.control import ControlConfig, control, control_episode, reference_control, reset_seed, schedule_entropy
+from jobs.control import ControlConfig, control_episode, reference_episode
 from jobs.envs.mujoco import make_env, periods
 from jobs.models.gpt import WorldModel, WorldModelConfig
 from jobs.planning.cem import CEMConfig
 from jobs.policy import ActorNet, Policy, load_policy
+from jobs.seeds import CONTROL_RESET, control_schedule, seed_int
 from jobs.sensing.features import hold, schedule_features
 from jobs.sensing.rungs import token_dim
 from jobs.sensing.schedules import episode_refresh_mask
@@ -70,21 +71,21 @@ def test_agent_sees_only_the_async_buffer_under_the_eval_seeded_schedule(monkeyp
     class Recording(control_mod.EnsembleDynamics):
         def begin(self, ctx):
             seen.append(ctx)
-            super().begin(ctx)
+            return super().begin(ctx)
 
     monkeypatch.setattr(control_mod, "EnsembleDynamics", Recording)
     cfg = replace(TINY, max_steps=12)
     models, policy = tiny_models(), tiny_policy()
     control_episode(ENV, "F", models, policy, "jitter50", 7, 2, cfg)
     # replay the executed actions in a fresh env from the same reset seed: the true full-rate states
-    env = make_env(ENV, reset_seed(7, 2))
-    states = [env.reset(seed=reset_seed(7, 2))[0]]
+    env = make_env(ENV, seed_int(7, CONTROL_RESET, 2))
+    states = [env.reset(seed=seed_int(7, CONTROL_RESET, 2))[0]]
     actions = np.stack([ctx.actions[-1] for ctx in seen[1:]] + [np.zeros(A)])
     for a in actions[:-1]:
         states.append(env.step(a)[0])
     states = np.asarray(states, np.float32)  # (12, D): steps 0..11
     H = cfg.cem.horizon
-    mask = episode_refresh_mask("jitter50", periods(ENV), 12 + H, schedule_entropy(7, "jitter50"), 2)
+    mask = episode_refresh_mask("jitter50", periods(ENV), 12 + H, control_schedule(7, "jitter50"), 2)
     tau, stale, ttr = schedule_features(mask, periods(ENV), 12 + H + 1)
     held = hold(states, tau[:12])
     assert not np.array_equal(held, states)  # the slow channels really are stale
@@ -96,18 +97,18 @@ def test_agent_sees_only_the_async_buffer_under_the_eval_seeded_schedule(monkeyp
         assert np.array_equal(ctx.actions, actions[lo:t])
 
 
-def test_control_rows_one_per_episode():
-    cfg = replace(TINY, max_steps=5, episodes=2)
-    rows = control(ENV, "F-blind", tiny_models("F-blind"), tiny_policy(), "periodic", 3, cfg)
-    assert [(r["metric"], r["eval_seed"], r["episode"]) for r in rows] == [("return", 3, 0), ("return", 3, 1)]
-    assert all(np.isfinite(r["value"]) for r in rows)
+def test_control_episodes_of_one_eval_seed():
+    cfg = replace(TINY, max_steps=5)
+    outs = [control_episode(ENV, "F-blind", tiny_models("F-blind"), tiny_policy(), "periodic", 3, e, cfg)
+            for e in range(2)]
+    assert all(o["length"] == 5 and np.isfinite(o["return"]) for o in outs)
 
 
-def test_reference_control_short_episode_and_determinism():
-    cfg = replace(TINY, max_steps=8, episodes=1)
-    rows = reference_control(ENV, tiny_policy(), 0, cfg)
-    assert len(rows) == 1 and rows[0]["metric"] == "return" and np.isfinite(rows[0]["value"])
-    assert reference_control(ENV, tiny_policy(), 0, cfg) == rows
+def test_reference_episode_short_and_deterministic():
+    cfg = replace(TINY, max_steps=8)
+    out = reference_episode(ENV, tiny_policy(), 0, 0, cfg)
+    assert out["length"] == 8 and np.isfinite(out["return"])
+    assert reference_episode(ENV, tiny_policy(), 0, 0, cfg) == out
 
 
 def test_bad_inputs_fail_early():
@@ -117,4 +118,3 @@ def test_bad_inputs_fail_early():
         control_episode("Walker2d-v4", "F", tiny_models(), tiny_policy(), "periodic", 0, 0, TINY)
     with pytest.raises(ValueError, match="context_mode"):
         ControlConfig(context_mode="kv")
-    assert ControlConfig.paper("HalfCheetah-v4").cem.horizon == 25 and ControlConfig.paper("Ant-v4").cem.horizon == 12

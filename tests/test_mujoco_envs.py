@@ -1,11 +1,12 @@
-"""MuJoCo adapters (jobs.envs.mujoco): tier maps against the real envs, async views (SPEC §1, §5)."""
+"""MuJoCo adapters (jobs.envs.mujoco): tier maps against the real envs, async views."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from jobs.envs.mujoco import ENVS, OBS_DIM, async_view, check_env, make_env, periods, schedule_entropy, tiers
+from jobs.envs.mujoco import ENVS, OBS_DIM, async_view, check_env, make_env, obs_from_state, periods, tiers
+from jobs.seeds import act1_schedule
 from jobs.sensing.dataset import Dataset
 from jobs.sensing.schedules import SCHEDULES, TIER_PERIODS, episode_refresh_mask, extra_steps
 
@@ -56,11 +57,17 @@ def test_index_semantics_against_simulator_state():
     np.testing.assert_allclose(obs[8:11], np.clip(data.qvel[0:3], -10, 10))
 
 
+@pytest.mark.parametrize("env", ENVS)
+def test_obs_from_state_is_the_env_observation(env):
+    obs, data = _stepped(env, 5)
+    np.testing.assert_array_equal(obs_from_state(env, data.qpos[None], data.qvel[None])[0], obs)
+
+
 def test_schedule_entropy():
-    assert schedule_entropy(2, "jitter50") == [2, 0, 2]
-    assert schedule_entropy(0, "periodic") == [0, 0, 0]
+    assert act1_schedule(2, "jitter50") == [2, 0, 2]
+    assert act1_schedule(0, "periodic") == [0, 0, 0]
     with pytest.raises(ValueError, match="allowed: periodic, jitter10, jitter50"):
-        schedule_entropy(0, "jitter20")
+        async_view(_raw(), "jitter20", 0)
 
 
 def _raw(env: str = "Ant-v4", n: int = 4, T: int = 40) -> Dataset:
@@ -88,11 +95,11 @@ def _features_by_hand(states: np.ndarray, mask: np.ndarray, per: np.ndarray):
 def test_schedule_reconstructed_from_seed_and_episode(schedule):
     raw = _raw()
     view = async_view(raw, schedule, 2)
-    assert view.meta["schedule"] == schedule and view.meta["schedule_entropy"] == schedule_entropy(2, schedule)
+    assert view.meta["schedule"] == schedule and view.meta["schedule_entropy"] == act1_schedule(2, schedule)
     assert view.states is raw.states and view.meta["env"] == "Ant-v4"
     held, stale, ttr = view.features()
     for e in range(raw.n_episodes):
-        mask = episode_refresh_mask(schedule, raw.periods, raw.n_steps, schedule_entropy(2, schedule), e)
+        mask = episode_refresh_mask(schedule, raw.periods, raw.n_steps, act1_schedule(2, schedule), e)
         np.testing.assert_array_equal(view.refresh[e], mask)
         h, s, r = _features_by_hand(raw.states[e], mask, raw.periods)
         np.testing.assert_array_equal(held[e], h)

@@ -1,4 +1,4 @@
-"""CEM planner (jobs.planning.cem) and imagined rollouts (jobs.planning.dynamics)."""
+"""CEM planner (jobs.planning.cem) and imagined rollouts (jobs.planning.ensemble, jobs.planning.simulator)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,11 @@ from scipy.optimize import minimize
 from jobs.envs.mujoco import make_env
 from jobs.envs.rewards import trajectory_return
 from jobs.models.gpt import WorldModel, WorldModelConfig
+from jobs.models.stacked import StackedGPT
 from jobs.planning.cem import CEMConfig, cem_optimize, cem_plan, sample_residuals, shift
-from jobs.planning.dynamics import AsyncContext, EnsembleDynamics, SimulatorDynamics, StackedGPT, TorchActor
+from jobs.planning.dynamics import AsyncContext, TorchActor
+from jobs.planning.ensemble import EnsembleDynamics
+from jobs.planning.simulator import SimulatorDynamics
 from jobs.policy import ActorNet, Policy
 from jobs.sensing.rungs import token_dim
 
@@ -179,25 +182,25 @@ def test_stacked_forward_matches_each_model_with_and_without_prefix_cache(precis
 def test_batched_rollout_equals_naive_per_candidate_loop(rung, mode, t):
     horizon, context = 5, 8
     dyn = EnsembleDynamics(ENV, tiny_models(rung, context), tiny_policy(), horizon, context_mode=mode)
-    dyn.begin(random_context(t, horizon, context, seed=t))
+    decision = dyn.begin(random_context(t, horizon, context, seed=t))
     r = 0.3 * (2 * torch.rand(horizon, 6, A, generator=torch.Generator().manual_seed(t)) - 1)
-    states, actions, returns = dyn.rollout(r)
+    states, actions, returns = dyn.rollout(decision, r)
     assert states.shape == (horizon + 1, 3, 6, D) and actions.shape == (horizon, 3, 6, A)
-    assert torch.allclose(returns, dyn.naive_rollout(r), atol=1e-4, rtol=1e-5)
-    assert torch.equal(dyn(r), returns.min(dim=0).values)  # pessimistic aggregation
+    assert torch.allclose(returns, dyn.naive_rollout(decision, r), atol=1e-4, rtol=1e-5)
+    assert torch.equal(dyn.score(decision, r), returns.min(dim=0).values)  # pessimistic aggregation
     assert torch.equal(returns, trajectory_return(ENV, states, actions))
     # reused buffers (KV cache, normed inputs) leave nothing behind: fewer candidates, then the same again
-    assert torch.allclose(dyn.rollout(r[:, :2])[2], returns[:, :2], atol=1e-6)
-    assert torch.equal(dyn.rollout(r)[2], returns)
+    assert torch.allclose(dyn.rollout(decision, r[:, :2])[2], returns[:, :2], atol=1e-6)
+    assert torch.equal(dyn.rollout(decision, r)[2], returns)
 
 
 @pytest.mark.parametrize("mode", ["sliding", "growing", "recompute"])
 def test_bf16_rollout_is_close_to_the_naive_fp32_loop(mode):
     horizon, context = 5, 8
     dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, context_mode=mode, precision="bf16")
-    dyn.begin(random_context(20, horizon, context, seed=20))  # a full window that slides
+    decision = dyn.begin(random_context(20, horizon, context, seed=20))  # a full window that slides
     r = 0.3 * (2 * torch.rand(horizon, 6, A, generator=torch.Generator().manual_seed(20)) - 1)
-    returns, ref = dyn.rollout(r)[2], dyn.naive_rollout(r)
+    returns, ref = dyn.rollout(decision, r)[2], dyn.naive_rollout(decision, r)
     assert float((returns - ref).abs().max()) < 0.05 * float(ref.abs().mean()) + 0.05
 
 
@@ -208,8 +211,7 @@ def test_sliding_and_growing_agree_while_the_window_has_room():
     out = []
     for mode in ("sliding", "growing"):
         dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, context_mode=mode)
-        dyn.begin(ctx)
-        out.append(dyn(r))
+        out.append(dyn.score(dyn.begin(ctx), r))
     assert torch.allclose(out[0], out[1], atol=1e-5)
 
 
@@ -219,7 +221,7 @@ def test_state_estimate_uses_fresh_readings_and_ensemble_mean_elsewhere():
     models = tiny_models("F", context)
     dyn = EnsembleDynamics(ENV, models, tiny_policy(), horizon)
     ctx = random_context(10, horizon, context)
-    dyn.begin(ctx)
+    decision = dyn.begin(ctx)
     fresh = ctx.refresh[0]
     assert fresh.any() and (~fresh).any()
     preds = []
@@ -228,10 +230,10 @@ def test_state_estimate_uses_fresh_readings_and_ensemble_mean_elsewhere():
         pred_n = m(real[None])[0, -1]
         preds.append(pred_n * torch.tensor(meta["norm"]["std"]) + torch.tensor(meta["norm"]["mean"]))
     expected = torch.where(torch.as_tensor(fresh), torch.as_tensor(ctx.now_held), torch.stack(preds).mean(0))
-    assert torch.allclose(dyn.state_estimate, expected, atol=1e-5)
-    assert torch.allclose(dyn.base_action, torch.as_tensor(tiny_policy()(expected[None].numpy())[0]), atol=1e-6)
-    dyn.begin(random_context(0, horizon, context))  # t=0: the first observation is complete
-    assert torch.equal(dyn.state_estimate, torch.as_tensor(random_context(0, horizon, context).now_held))
+    assert torch.allclose(decision.state_estimate, expected, atol=1e-5)
+    assert torch.allclose(decision.base_action, torch.as_tensor(tiny_policy()(expected[None].numpy())[0]), atol=1e-6)
+    decision = dyn.begin(random_context(0, horizon, context))  # t=0: the first observation is complete
+    assert torch.equal(decision.state_estimate, torch.as_tensor(random_context(0, horizon, context).now_held))
 
 
 @pytest.mark.parametrize("mode", ["sliding", "growing", "recompute"])
@@ -243,8 +245,7 @@ def test_bf16_is_close_to_fp32(mode):
     for precision in ("fp32", "bf16"):
         dyn = EnsembleDynamics(ENV, tiny_models("F", context), tiny_policy(), horizon, context_mode=mode,
                                precision=precision)
-        dyn.begin(ctx)
-        out.append(dyn.rollout(r)[0])
+        out.append(dyn.rollout(dyn.begin(ctx), r)[0])
     scale = float(out[0].abs().mean())
     assert float((out[0] - out[1]).abs().mean()) < 0.05 * scale
     assert float((out[0][1] - out[1][1]).abs().max()) < 0.1 * scale  # the first prediction: rounding only
@@ -256,15 +257,25 @@ def test_torch_actor_matches_the_numpy_policy():
     assert np.allclose(TorchActor(policy)(torch.as_tensor(obs)).numpy(), policy(obs), atol=1e-6)
 
 
+def test_torch_actor_leaves_the_callers_policy_alone():
+    policy = tiny_policy()
+    assert TorchActor(policy).net is policy.net  # already on the device, in eval mode: used as is
+    policy.net.train()
+    actor = TorchActor(policy)  # a move (or a mode change) works on a copy
+    assert actor.net is not policy.net and policy.net.training and not actor.net.training
+    obs = torch.randn(3, D)
+    assert torch.equal(actor(obs), TorchActor(tiny_policy())(obs))
+
+
 def test_simulator_dynamics_reproduce_the_real_env():
     policy = tiny_policy()
     env = make_env(ENV, 0)
     for a in np.random.default_rng(0).uniform(-1, 1, (5, A)):
         env.step(a)
     sim = SimulatorDynamics(ENV, env, policy, nthread=0)
-    sim.begin()
+    decision = sim.begin()
     r = 0.3 * (2 * torch.rand(6, 3, A, generator=torch.Generator().manual_seed(0)) - 1)
-    states, actions, returns = sim.rollout(r)
+    states, actions, returns = sim.rollout(decision, r)
     for k in range(6):  # the real env, driven by the same feedback law on candidate 1
         obs = env.unwrapped._get_obs()
         assert np.allclose(states[k, 1].numpy(), obs, atol=1e-5)

@@ -1,4 +1,4 @@
-"""The latched-actuator system of Act 3 (SPEC §7).
+"""The latched-actuator system of Act 3.
 
 v_{t+1} = alpha v_t + u_{t+1},  p_{t+1} = p_t + dt v_{t+1}.
 reveal: u_{t+1} = a_t (the command of the transition t -> t+1, the paper's a_{t+1}).
@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jobs.names import WORLDS, check
+from jobs.seeds import TOY_DYNAMICS, act3_schedule, rng
 from jobs.sensing.dataset import Dataset
-from jobs.sensing.schedules import SCHEDULES, TIER_PERIODS, refresh_mask
-
-WORLDS: tuple[str, ...] = ("reveal", "causal")
+from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
 
 
 @dataclass(frozen=True)
@@ -33,9 +33,7 @@ class LatchedConfig:
 
 
 def check_world(world: str) -> str:
-    if world not in WORLDS:
-        raise ValueError(f"unknown world {world!r}; allowed: {', '.join(WORLDS)}")
-    return world
+    return check("world", world, WORLDS)
 
 
 def tiers(cfg: LatchedConfig) -> tuple[str, ...]:
@@ -72,26 +70,21 @@ def simulate(world: str, cfg: LatchedConfig, actions: np.ndarray, gate_refresh: 
     return s
 
 
-def schedule_entropy(seed: int, world: str, schedule: str) -> list[int]:
-    """Schedule stream of a toy dataset: each (world, schedule, seed) has its own realization."""
-    return [int(seed), 1 + WORLDS.index(world), SCHEDULES.index(schedule)]
-
-
 def toy_dataset(world: str, schedule: str, seed: int, n_episodes: int, cfg: LatchedConfig) -> Dataset:
     """Dataset of one (world, schedule, seed): commands i.i.d. U[-1, 1]^m, v0, p0 ~ N(0, 1), u0 = 0."""
     check_world(world)
     if n_episodes < 3:
         raise ValueError(f"toy.episodes must be >= 3, got {n_episodes}")
     per = periods(cfg)
-    entropy = schedule_entropy(seed, world, schedule)
+    entropy = act3_schedule(seed, world, schedule)
     refresh = refresh_mask(schedule, per, cfg.n_steps, entropy, n_episodes)
-    rng = np.random.default_rng(np.random.SeedSequence([*entropy, 7]))
+    draws = rng(*entropy, TOY_DYNAMICS)
     states = np.zeros((n_episodes, cfg.n_steps + 1, 3 * cfg.m), np.float32)
-    actions = rng.uniform(-1.0, 1.0, size=(n_episodes, cfg.n_steps, cfg.m)).astype(np.float32)
-    init = rng.standard_normal(size=(n_episodes, 2, cfg.m))
-    g = gate_channel(cfg)
+    actions = draws.uniform(-1.0, 1.0, size=(n_episodes, cfg.n_steps, cfg.m)).astype(np.float32)
+    init = draws.standard_normal(size=(n_episodes, 2, cfg.m))
+    gate = gate_channel(cfg)
     for e in range(n_episodes):
-        states[e] = simulate(world, cfg, actions[e].astype(np.float64), refresh[e, :, g], init[e, 0], init[e, 1])
+        states[e] = simulate(world, cfg, actions[e].astype(np.float64), refresh[e, :, gate], init[e, 0], init[e, 1])
     lengths = np.full(n_episodes, cfg.n_steps, dtype=np.int64)
     meta = {"system": "latched", "world": world, "schedule": schedule, "seed": int(seed),
             "schedule_entropy": entropy, "m": cfg.m, "alpha": cfg.alpha, "dt": cfg.dt}

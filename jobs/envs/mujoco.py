@@ -1,6 +1,6 @@
-"""MuJoCo adapters of Act 1 (SPEC §5): env construction, tier maps and asynchronous views.
+"""MuJoCo adapters of Act 1: env construction, observation layout, tier maps and async views.
 
-Tier maps by sensor semantics (our choice, SPEC §5). Index semantics, verified against the
+Tier maps by sensor semantics (our choice). Index semantics, verified against the
 gymnasium 1.4 sources (`gymnasium/envs/mujoco/*_v4.py`, `_get_obs`) with the default
 `exclude_current_positions_from_observation=True` (and `use_contact_forces=False` for Ant):
 
@@ -23,10 +23,10 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from jobs.names import ENVS, SCHEDULES, check
+from jobs.seeds import act1_schedule
 from jobs.sensing.dataset import Dataset
-from jobs.sensing.schedules import SCHEDULES, TIER_PERIODS, refresh_mask
-
-ENVS: tuple[str, ...] = ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4")
+from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
 
 OBS_DIM: dict[str, int] = {"Ant-v4": 27, "HalfCheetah-v4": 17, "Walker2d-v4": 17}
 ACT_DIM: dict[str, int] = {"Ant-v4": 8, "HalfCheetah-v4": 6, "Walker2d-v4": 6}
@@ -41,15 +41,18 @@ TIER_RANGES: dict[str, dict[str, tuple[int, int]]] = {
 
 def check_env(name: str) -> str:
     """Return `name` if it is a supported env, else raise ValueError naming the allowed values."""
-    if name not in ENVS:
-        raise ValueError(f"unknown env {name!r}; allowed: {', '.join(ENVS)}")
-    return name
+    return check("env", name, ENVS)
 
 
-def check_schedule(schedule: str) -> str:
-    if schedule not in SCHEDULES:
-        raise ValueError(f"unknown schedule {schedule!r}; allowed: {', '.join(SCHEDULES)}")
-    return schedule
+def obs_from_state(env: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """The observation (the layout above, gymnasium v4 `_get_obs` with default flags) of batched
+    qpos (N, nq) and qvel (N, nv) -> (N, obs_dim)."""
+    check_env(env)
+    if env == "Ant-v4":
+        return np.concatenate([qpos[:, 2:], qvel], axis=1)
+    if env == "Walker2d-v4":
+        return np.concatenate([qpos[:, 1:], np.clip(qvel, -10, 10)], axis=1)
+    return np.concatenate([qpos[:, 1:], qvel], axis=1)
 
 
 def _mujoco_warning(message: str) -> None:
@@ -108,20 +111,12 @@ def periods(env: str) -> np.ndarray:
     return np.asarray([TIER_PERIODS[t] for t in tiers(env)], dtype=np.int64)
 
 
-def schedule_entropy(seed: int, schedule: str) -> list[int]:
-    """Schedule stream of an Act 1 dataset view: `[seed, 0, schedule index]`.
-
-    Act 3 uses `[seed, 1 + world, schedule index]`, so the streams never collide.
-    """
-    return [int(seed), 0, SCHEDULES.index(check_schedule(schedule))]
-
-
 def async_view(raw: Dataset, schedule: str, seed: int) -> Dataset:
     """The full-rate dataset seen through `schedule`, seeded by `seed`.
 
     Episode e's refresh mask is `episode_refresh_mask(schedule, periods, T, entropy, e)` with
-    `entropy = schedule_entropy(seed, schedule)`: reproducible from (seed, episode index) alone.
+    `entropy = jobs.seeds.act1_schedule(seed, schedule)`: reproducible from (seed, episode) alone.
     """
-    entropy = schedule_entropy(seed, schedule)
+    entropy = act1_schedule(seed, check("schedule", schedule, SCHEDULES))
     mask = refresh_mask(schedule, raw.periods, raw.n_steps, entropy, raw.n_episodes)
     return raw.with_refresh(mask, schedule=schedule, schedule_seed=int(seed), schedule_entropy=entropy)

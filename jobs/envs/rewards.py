@@ -1,4 +1,4 @@
-"""Each MuJoCo env's own reward and termination from observations (SPEC §6), batched in torch.
+"""Each MuJoCo env's own reward and termination from observations, batched in torch.
 
 `reward_terminated(env, state, action, next_state)` takes observation vectors before and after a
 transition, `(..., obs)`, and the applied action `(..., act)`, and returns the reward and the
@@ -39,8 +39,7 @@ from dataclasses import dataclass
 import torch
 
 from jobs.envs.mujoco import check_env
-
-VELOCITY_MODES: tuple[str, ...] = ("mean", "next")
+from jobs.names import VELOCITY_MODES, check
 
 
 @dataclass(frozen=True)
@@ -93,8 +92,7 @@ def reward_terminated(env: str, state: torch.Tensor, action: torch.Tensor, next_
     while healthy, never terminated).
     """
     spec = SPECS[check_env(env)]
-    if velocity not in VELOCITY_MODES:
-        raise ValueError(f"unknown velocity mode {velocity!r}; allowed: {', '.join(VELOCITY_MODES)}")
+    check("velocity mode", velocity, VELOCITY_MODES)
     v = next_state[..., spec.velocity_index]
     if velocity == "mean":
         v = 0.5 * (v + state[..., spec.velocity_index])

@@ -1,1 +1,2 @@
-"""Act 2 planning (SPEC §6): CEM over bounded residuals (`cem`), imagined rollouts (`dynamics`)."""
+"""Act 2 planning: CEM over bounded residuals (`cem`), the learned ensemble's and the simulator's
+imagined rollouts (`ensemble`, `simulator`) and what they share (`dynamics`)."""

@@ -1,4 +1,4 @@
-"""Cross-entropy-method planner over bounded residual sequences (SPEC §6), TD-MPC2 style.
+"""Cross-entropy-method planner over bounded residual sequences, TD-MPC2 style.
 
 A candidate is a residual sequence r in [-beta, beta]^{H x A}; candidates are time-major tensors
 (H, N, A). `rollout_fn(residuals (H, N, A)) -> returns (N,)` scores all N at once (the dynamics
@@ -22,13 +22,11 @@ Choices where the paper is silent (ours):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 
 RolloutFn = Callable[[torch.Tensor], torch.Tensor]  # residuals (H, N, A) -> returns (N,)
-
-PAPER_HORIZON: dict[str, int] = {"Ant-v4": 12, "Walker2d-v4": 12, "HalfCheetah-v4": 25}  # paper appendix
 
 
 @dataclass(frozen=True)
@@ -36,7 +34,7 @@ class CEMConfig:
     candidates: int = 256  # paper: 256 sequences per iteration
     elites: int = 50  # paper: 50 elites
     iterations: int = 5  # paper: 5 refinement iterations
-    horizon: int = 12  # paper: 12 for Ant and Walker2d, 25 for HalfCheetah (PAPER_HORIZON)
+    horizon: int = 12  # paper: 12 for Ant and Walker2d, 25 for HalfCheetah (configs/paper.yaml)
     beta: float = 0.3  # residual bound (ours, see module docstring)
     warm_start: bool = True  # shift last decision's mean by one step
     init_std: float = 1.0  # initial std, in units of beta
@@ -54,9 +52,6 @@ class CEMConfig:
                 raise ValueError(f"CEMConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.min_std <= self.init_std:
             raise ValueError(f"CEMConfig.min_std must be in [0, init_std], got {self.min_std}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Zero-order-hold features: held value, staleness and time-to-refresh (SPEC §1)."""
+"""Zero-order-hold features: held value, staleness and time-to-refresh."""
 
 from __future__ import annotations
 
@@ -41,9 +41,9 @@ def schedule_features(refresh: np.ndarray, periods: np.ndarray, n_states: int) -
     if (nu >= refresh.shape[-2]).any():
         raise ValueError("refresh mask too short: a next refresh is undefined")
     t = np.arange(n_states).reshape((n_states, 1))
-    p = np.asarray(periods, dtype=np.float32)
-    stale = ((t - tau) / p).astype(np.float32)
-    ttr = ((nu - t) / p).astype(np.float32)
+    period = np.asarray(periods, dtype=np.float32)
+    stale = ((t - tau) / period).astype(np.float32)
+    ttr = ((nu - t) / period).astype(np.float32)
     return tau, stale, ttr
 
 

@@ -1,16 +1,14 @@
-"""The capacity-matched ladder (SPEC §2): which schedule features a rung's token carries."""
+"""The capacity-matched ladder of rungs: which schedule features a rung's token carries."""
 
 from __future__ import annotations
 
 import torch
 
-RUNGS: tuple[str, ...] = ("A-ZOH", "F-blind", "F")
+from jobs.names import RUNGS, check
 
 
 def check_rung(rung: str) -> str:
-    if rung not in RUNGS:
-        raise ValueError(f"unknown rung {rung!r}; allowed: {', '.join(RUNGS)}")
-    return rung
+    return check("rung", rung, RUNGS)
 
 
 def token_dim(rung: str, n_channels: int, n_actions: int) -> int:

@@ -1,4 +1,4 @@
-"""Per-channel refresh schedules (SPEC §1).
+"""Per-channel refresh schedules.
 
 Every channel refreshes at t=0. The first interval after t=0 is a random phase uniform in [1, P];
 later intervals follow the schedule kind. Draws come from a `numpy.random.SeedSequence` keyed by
@@ -13,8 +13,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from jobs import seeds
+from jobs.names import SCHEDULES, check
+
 TIER_PERIODS: dict[str, int] = {"fast": 1, "medium": 5, "slow": 10}  # the paper's `moderate` setting
-SCHEDULES: tuple[str, ...] = ("periodic", "jitter10", "jitter50")
 
 
 def interval_bounds(kind: str, period: int) -> tuple[int, int]:
@@ -23,8 +25,7 @@ def interval_bounds(kind: str, period: int) -> tuple[int, int]:
     periodic: [P, P]; jitter10: [ceil(0.9P), floor(1.1P)]; jitter50: [ceil(P/2), floor(3P/2)].
     Fast channels (P=1) are never jittered.
     """
-    if kind not in SCHEDULES:
-        raise ValueError(f"unknown schedule {kind!r}; allowed: {', '.join(SCHEDULES)}")
+    check("schedule", kind, SCHEDULES)
     if period < 1:
         raise ValueError(f"period must be >= 1, got {period}")
     if period == 1 or kind == "periodic":
@@ -37,7 +38,7 @@ def interval_bounds(kind: str, period: int) -> tuple[int, int]:
 
 def channel_rng(entropy: Sequence[int], episode: int, channel: int) -> np.random.Generator:
     """The generator of one channel's schedule in one episode."""
-    return np.random.default_rng(np.random.SeedSequence([*map(int, entropy), int(episode), int(channel)]))
+    return seeds.rng(*entropy, episode, channel)
 
 
 def refresh_times(kind: str, period: int, horizon: int, rng: np.random.Generator) -> np.ndarray:

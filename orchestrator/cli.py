@@ -1,111 +1,169 @@
-"""`asyncwm` command line: plan | run | status | report | query."""
+"""`asyncwm` command line: plan | run | status | report | logs | query.
+
+Which root and which jobs a command works on is `orchestrator.selection`'s rule (the flags
+given, else what the root's manifest recorded). Subcommands that live in their own module
+register themselves with `add_parser(subparsers)` and `set_defaults(func=cmd_…)`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shlex
 import sys
 from collections import Counter
-from pathlib import Path
 
 from configs import PROFILES
-from orchestrator.config import ConfigError, load_profile, profile_label
-from orchestrator.grid import STUDY_CHOICES, plan
-from orchestrator.states import job_states
+from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection
 
-DEFAULT_PROFILE = "local"
+EXAMPLES = argparse.RawDescriptionHelpFormatter
 
 
-def _common(p: argparse.ArgumentParser, study: bool = True) -> None:
-    p.add_argument("--profile", default=DEFAULT_PROFILE,
-                   help=f"one of {', '.join(PROFILES)}, or a FILE.yaml naming `base: <profile>` and the fields it "
-                        f"changes (default {DEFAULT_PROFILE})")
-    if study:
-        p.add_argument("--study", default="all", help=f"one of {', '.join(STUDY_CHOICES)} (default all)")
-    p.add_argument("--root", default=None, help="store root (default ./asyncwm-runs/<profile>)")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a profile field, e.g. --set train.epochs=3 (repeatable)")
+class VersionAction(argparse.Action):
+    """`--version`: the package version and the code version (git sha), computed only when asked."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from importlib.metadata import version
+
+        from orchestrator.driver import code_version
+        print(f"asyncwm {version('asyncwm')} (code {code_version()})")
+        parser.exit()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _sub(sub, name: str, help: str, examples: str) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=help, description=help, formatter_class=EXAMPLES,
+                          epilog="examples:\n" + examples)
+
+
+#: subcommand -> (its module, its one-line help); each module has add_parser(subparsers) (query:
+#: add_query_parser) setting `func`; one line here registers a new one.
+MODULE_COMMANDS: dict[str, tuple[str, str]] = {
+    "logs": ("orchestrator.logs", "one job's cell, state, attempts, failure reason and traceback, and its log"),
+    "invalidate": ("orchestrator.invalidate",
+                   "remove the committed results of a stage (and their dependents) so `run` recomputes them"),
+    "verify": ("orchestrator.verify", "check every committed job of a root: readable results, artifact checksums"),
+    "query": ("orchestrator.query", "MLflow runs of a sweep as a table, CSV or JSON"),
+}
+
+
+def add_module_parser(sub, name: str, module: str) -> argparse.ArgumentParser:
+    import importlib
+    mod = importlib.import_module(module)
+    if name != "query":
+        return mod.add_parser(sub)
+    q = mod.add_query_parser(sub)
+    q.set_defaults(profile=None)
+    q.formatter_class = EXAMPLES
+    q.epilog = ("examples:\n  asyncwm query --study act3 --filter rung=F --metric peak_separation --format csv\n"
+                "  asyncwm query --study act2 --stage control --filter env=Ant-v4 --metric mean_return\n"
+                "  asyncwm query --status FAILED")
+    return q
+
+
+def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
+    """The parser; of the MODULE_COMMANDS only `chosen` (None: all) gets its real parser, the others a stub."""
     ap = argparse.ArgumentParser(prog="asyncwm", description="Sweep service for 'World Models Under Asynchronous "
-                                 "Sensor Observations': plan, run, inspect and report the study grids.")
+                                 "Sensor Observations': plan, run, inspect and report the study grids.",
+                                 formatter_class=EXAMPLES,
+                                 epilog="examples:\n  asyncwm run --profile smoke --study act3\n  asyncwm status\n"
+                                        "  asyncwm report")
+    ap.add_argument("--version", action=VersionAction, help="print the version and exit")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("plan", help="expand the grid: jobs, keys, dependencies, state; runs nothing")
-    _common(p)
+    p = _sub(sub, "plan", "expand the grid: jobs, keys, dependencies, state; runs nothing",
+             "  asyncwm plan --profile paper --study act3 --json\n  asyncwm plan --profile smoke --set train.epochs=3\n"
+             "  asyncwm plan                      # what the last root recorded")
+    add_selection_args(p)
     p.add_argument("--json", action="store_true", help="machine-readable output")
-    p = sub.add_parser("run", help="run every job that is not committed yet (re-running resumes)")
-    _common(p)
+    p = _sub(sub, "run", "run every job that is not committed yet (re-running resumes)",
+             "  asyncwm run --profile smoke --study act3\n  asyncwm run --profile smoke --set train.epochs=3\n"
+             "  asyncwm run --retry-failed        # resume the root's last run, re-running failed jobs")
+    add_selection_args(p)
     p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: start a local one)")
     p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default sqlite:///<root>/mlflow.db)")
     p.add_argument("--retry-failed", action="store_true", help="re-run jobs recorded as failed")
-    p = sub.add_parser("status", help="coverage per study/stage, durations, failures with reasons")
-    _common(p)
-    p.add_argument("--json", action="store_true")
-    p = sub.add_parser("report", help="write tables, figures and report.md from the store")
-    _common(p)
-    from orchestrator.query import add_query_parser
-    add_query_parser(sub)
+    p = _sub(sub, "status", "coverage per study/stage, durations, running and interrupted jobs, failures",
+             "  asyncwm status\n  asyncwm status --root asyncwm-runs/smoke --json\n"
+             "  asyncwm status --profile smoke --study act3")
+    add_selection_args(p)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p = _sub(sub, "report", "write tables, figures and report.md from the store",
+             "  asyncwm report\n  asyncwm report --root asyncwm-runs/smoke\n  asyncwm report --profile local --study act1")
+    add_selection_args(p)
+    p.add_argument("--reference", action="append", default=[], metavar="FILE.csv",
+                   help="published numbers to show beside the report table keyed like it (repeatable)")
+    # subcommands in their own modules, imported only when chosen (they may import pandas/pyarrow)
+    for name, (module, summary) in MODULE_COMMANDS.items():
+        if chosen is None or name == chosen:
+            add_module_parser(sub, name, module)
+        else:
+            sub.add_parser(name, help=summary, add_help=False)
     return ap
 
 
-def root_of(args) -> Path | str:
-    """--root as an absolute path, or a filesystem URI (s3://…) kept as given."""
-    from store.remote import is_remote_uri
-    if args.root and is_remote_uri(args.root):
-        return args.root
-    return Path(args.root or os.path.join("asyncwm-runs", profile_label(args.profile))).resolve()
+def _subcommand(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.cmd == "query":
-        from orchestrator.query import cmd_query
-        return cmd_query(args)
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        cfg = load_profile(args.profile, args.sets)
-        jobs = plan(cfg, args.study)
-    except ConfigError as exc:
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
-        return 2
-    from store.layout import Layout
-    try:
-        layout = Layout(root_of(args))
-    except ValueError as exc:   # an unreadable filesystem URI
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
-        return 2
-    if args.cmd == "run" and layout.remote is not None and not args.tracking_uri:
-        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
-              "the default sqlite file lives under a local root)", file=sys.stderr)
-        return 2
-    if args.cmd == "plan":
-        return cmd_plan(args, cfg, jobs, layout)
-    if args.cmd == "run":
-        return cmd_run(args, cfg, jobs, layout)
-    if args.cmd == "status":
-        from orchestrator.status import cmd_status
-        return cmd_status(args, cfg, jobs, layout)
-    if args.cmd == "report":
-        from orchestrator.reports import write_reports
-        out = write_reports(layout, jobs, cfg)
-        for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
-            print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
-        print(f"report: {out['paths']['md']}")
-        if layout.remote is not None:
-            print(f"uploaded to {layout.display}/report/")
+        args = build_parser(_subcommand(argv) or "").parse_args(argv)
+        if args.cmd == "query":
+            return cmd_query(args)
+        if getattr(args, "func", None) is not None:
+            return args.func(args)
+        sel, status = open_selection(args, args.cmd, must_exist=args.cmd in ("status", "report"))
+        if sel is None:
+            return status
+        if args.cmd == "plan":
+            return cmd_plan(args, sel)
+        if args.cmd == "run":
+            return cmd_run(args, sel)
+        if args.cmd == "status":
+            from orchestrator.status import cmd_status
+            return cmd_status(args, sel)
+        if args.cmd == "report":
+            return cmd_report(args, sel)
+    except KeyboardInterrupt:
+        print("\nasyncwm: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:   # `asyncwm logs KEY | head`: the reader left
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     return 2
 
 
-def cmd_plan(args, cfg, jobs, layout) -> int:
+def cmd_query(args) -> int:
+    """`query` on the same root as every other command (the manifest rule picks it)."""
+    from orchestrator.query import cmd_query as run_query
+    from orchestrator.selection import root_arg
+    from store.redact import CredentialError
+    if not args.tracking_uri:
+        try:
+            args.root = str(root_arg(args))
+        except (CredentialError, ValueError) as exc:
+            print(f"asyncwm query: error: {exc}", file=sys.stderr)
+            return 2
+    if args.profile is None or args.profile not in PROFILES:
+        args.profile = "local"     # the root is resolved: the profile only named the default root
+    return run_query(args)
+
+
+def cmd_plan(args, sel: Selection) -> int:
+    from orchestrator.states import job_states
+    jobs, layout = sel.jobs, sel.layout
     states = job_states(jobs, layout)
     counts = Counter((j.study, j.stage) for j in jobs)
     if args.json:
         by_study: dict = {}
         for (st, sg), n in counts.items():
             by_study.setdefault(st, {})[sg] = n
-        json.dump({"profile": cfg.name, "study": args.study, "root": layout.display, "counts": by_study,
+        json.dump({"profile": sel.cfg.name, "study": sel.study, "root": layout.display, "counts": by_study,
+                   "runs": [{"profile": p, "sets": s, "study": st} for p, s, st in sel.runs],
                    "states": dict(Counter(states.values())),
                    "jobs": [{**{k: v for k, v in j.to_json().items() if k != "spec"}, "state": states[j.key]}
                             for j in jobs]}, sys.stdout, indent=1)
@@ -113,7 +171,7 @@ def cmd_plan(args, cfg, jobs, layout) -> int:
         return 0
     for j in jobs:
         deps = ",".join(f"{r}={d.key[:8]}" for r, d in j.deps.items())
-        print(f"{j.key[:12]}  {states[j.key]:<8} {j.name}" + (f"  <- {deps}" if deps else ""))
+        print(f"{j.key[:12]}  {states[j.key]:<11} {j.name}" + (f"  <- {deps}" if deps else ""))
     print()
     for (st, sg), n in sorted(counts.items()):
         nd = sum(1 for j in jobs if j.study == st and j.stage == sg and states[j.key] == "done")
@@ -122,19 +180,97 @@ def cmd_plan(args, cfg, jobs, layout) -> int:
     return 0
 
 
-def cmd_run(args, cfg, jobs, layout) -> int:
-    from orchestrator.driver import run_grid
-    layout.ensure()
-    summary = run_grid(cfg, jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
-                       retry_failed=args.retry_failed)
+def resume_command(args, sel: Selection) -> str:
+    """The command that resumes this run: a plain run on the root resumes its last recorded run."""
+    words = ["asyncwm", "run", "--root", sel.layout.display]
+    for flag, value in (("--address", args.address), ("--tracking-uri", args.tracking_uri)):
+        if value:
+            words += [flag, value]
+    return shlex.join(words)
+
+
+class StoreUnavailable(RuntimeError):
+    """The root cannot be created (one line for the user)."""
+
+
+def cmd_run(args, sel: Selection) -> int:
+    from orchestrator.driver import code_version, run_grid
+    from store import ledger, manifest
+    from store.lock import DriverLock, LockHeld
+    from store.redact import check_uri, redact
+    layout, jobs = sel.layout, sel.jobs
+    try:
+        if args.tracking_uri:
+            check_uri(args.tracking_uri, "--tracking-uri")
+    except ValueError as exc:
+        print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
+        return 2
+    if layout.remote is not None and not args.tracking_uri:
+        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
+              "the default sqlite file lives under a local root)", file=sys.stderr)
+        return 2
+    lock, started = DriverLock(layout.root), {}
+
+    def begin() -> None:
+        """Before the first job (a run with nothing to do writes nothing): take the root, record the run."""
+        try:
+            layout.ensure()
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot create the store at {layout.display}: {exc.strerror or exc}") from None
+        lock.acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
+        for record in ledger.running(layout):   # we hold the root: their drivers are gone
+            if layout.remote is None or record.get("alive") is not None:
+                ledger.clear_running(layout, record["key"])
+        started["id"] = manifest.start_run(layout, manifest_profile(sel.profile), sel.sets, sel.study,
+                                           sel.cfg.model_dump(mode="json"), code_version())
+
+    outcome, summary = "crashed", None
+    try:
+        summary = run_grid(sel.cfg, jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
+                           retry_failed=args.retry_failed, before_work=begin)
+        outcome = "cancelled" if summary.cancelled else "finished" if summary.ok else "failed"
+    except (LockHeld, StoreUnavailable) as exc:
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        outcome = "cancelled"
+        raise
+    finally:
+        if "id" in started:
+            counts = None if summary is None else {
+                "planned": summary.planned, "done": summary.skipped + len(summary.done), "ran": len(summary.done),
+                "failed": len(summary.failed), "blocked": len(summary.blocked)}
+            manifest.end_run(layout, started["id"], outcome, counts)
+        lock.release()
+    if summary.cancelled:
+        print(f"cancelled by {summary.cancelled}: {summary.skipped + len(summary.done)} of {summary.planned} jobs "
+              f"done ({len(summary.done)} this run); resume with: {resume_command(args, sel)}", file=sys.stderr)
+        return 130
     if summary.failed:
         print("failed jobs (re-run them with --retry-failed):", file=sys.stderr)
         names = {j.key: j.name for j in jobs}
         for key, reason in summary.failed.items():
-            print(f"  {key[:12]} {names.get(key, '?')}: {reason}", file=sys.stderr)
+            print(f"  {key[:12]} {names.get(key, '?')}: {redact(reason)}", file=sys.stderr)
     if summary.blocked:
         print(f"{len(summary.blocked)} jobs blocked by failed dependencies", file=sys.stderr)
     return 0 if summary.ok else 1
+
+
+def cmd_report(args, sel: Selection) -> int:
+    from analysis.reference import ReferenceError
+    from orchestrator.reports import write_reports
+    try:
+        out = write_reports(sel.layout, sel.jobs, sel.cfg, references=args.reference)
+    except ReferenceError as exc:
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 2
+    for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
+        print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
+    print(f"report: {out['paths']['html']}")
+    print(f"markdown: {out['paths']['md']}")
+    if sel.layout.remote is not None:
+        print(f"uploaded to {sel.layout.display}/report/")
+    return 0
 
 
 if __name__ == "__main__":

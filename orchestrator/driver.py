@@ -2,22 +2,31 @@
 
 Committed result files are the ledger of "done" (tasks die with the driver); re-running the same
 command resumes. Application failures are recorded by the worker and re-run only with
---retry-failed; their dependents are reported as blocked.
+--retry-failed; their dependents are reported as blocked. The first SIGINT/SIGTERM stops
+submitting, cancels the submitted tasks (stragglers die with the cluster's shutdown) and marks
+their MLflow runs KILLED (the summary says
+`cancelled`); a second one exits the process at once with status 130. Workers' output goes to
+each job's log, not to this terminal.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.progress import Progress
+from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
+from orchestrator.verify import trusted_done
 from store import ledger
 from store.layout import Layout
 from store.results import committed_keys
@@ -32,10 +41,38 @@ class RunSummary:
     failed: dict[str, str] = field(default_factory=dict)
     blocked: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    cancelled: str | None = None   # the signal's name when a SIGINT/SIGTERM stopped the run
 
     @property
     def ok(self) -> bool:
-        return not self.failed and not self.blocked
+        return not self.failed and not self.blocked and not self.cancelled
+
+
+class StopSignal:
+    """SIGINT/SIGTERM handler: the first sets `name` (the loop winds down), a second exits now."""
+
+    def __init__(self) -> None:
+        self.name: str | None = None
+        self.saved: dict[int, object] = {}
+
+    def __call__(self, signum: int, frame: object) -> None:
+        if self.name is not None:
+            os.write(2, b"\nasyncwm: second interrupt: exiting now\n")
+            os._exit(130)
+        self.name = signal.Signals(signum).name
+        os.write(2, f"\nasyncwm: {self.name}: stopping (cancelling running jobs; again to exit at once)\n".encode())
+
+    def install(self) -> StopSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.saved.setdefault(sig, signal.getsignal(sig))
+                signal.signal(sig, self)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+        self.saved = {}
 
 
 def code_version() -> str:
@@ -62,19 +99,20 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
     if ray.is_initialized():
         return False
     if address:
-        ray.init(address=address, logging_level="WARNING", log_to_driver=True)
+        ray.init(address=address, logging_level="WARNING", log_to_driver=False)   # job output: job.log
         return True
     n = cfg.ray.num_cpus or os.cpu_count() or 1
     # address="local": always a fresh local cluster, never one some other process started here
-    ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=True)
+    ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
     return True
 
 
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
-             retry_failed: bool = False, out=sys.stderr) -> RunSummary:
+             retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None) -> RunSummary:
+    """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root)."""
     t_start = time.perf_counter()
     by_key = {j.key: j for j in jobs}
-    done = committed_keys(layout) & set(by_key)
+    done = trusted_done(layout, jobs, committed_keys(layout) & set(by_key), out=out)
     failed_before = {f["key"]: f for f in ledger.failures(layout) if f["key"] in by_key and f["key"] not in done}
     summary = RunSummary(planned=len(jobs), skipped=len(done))
     if retry_failed:
@@ -85,6 +123,22 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     if not todo:
         print(f"nothing to do: all {len(jobs)} jobs are committed under {layout.display}", file=out)
         return summary
+    if before_work is not None:
+        before_work()
+    warn_if_short(layout, jobs, todo, out)
+    stop = StopSignal().install()
+    try:
+        return _run(cfg, jobs, layout, address, tracking_uri, out, t_start, done, failed_before, todo, summary, stop)
+    except Exception as exc:
+        stop_if_store_error(exc, layout, jobs, out)
+        raise
+    finally:
+        stop.restore()
+
+
+def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tracking_uri: str | None, out,
+         t_start: float, done: set[str], failed_before: dict, todo: list[Job], summary: RunSummary,
+         stop: StopSignal) -> RunSummary:
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
@@ -98,11 +152,18 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
                   "device": cfg.device, "driver_host": socket.gethostname()}
+    if stop.name:
+        summary.cancelled = stop.name
+        return summary
     started_ray = start_ray(cfg, address)
+    stop.install()   # after ray.init, which may install its own handlers
     import ray
 
     from workers.runner import execute
     remote = ray.remote(execute)
+    # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
+    # max_calls, so GPU tasks go through their own remote function
+    remote_gpu = ray.remote(max_calls=1)(execute)
     cpus = float(ray.cluster_resources().get("CPU", 1.0))
     per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
     progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
@@ -110,24 +171,27 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     waiting = {j.key: j for j in runnable}
     blocked: set[str] = set()
     try:
-        while waiting or pending:
+        while (waiting or pending) and not stop.name:
             for key in list(waiting):
                 j = waiting[key]
                 if any(d in summary.failed or d in blocked for d in j.dep_keys()):
                     blocked.add(key)
                     del waiting[key]
                 elif all(d in done for d in j.dep_keys()):
-                    ref = remote.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
-                                         max_retries=cfg.ray.max_retries, retry_exceptions=False,
-                                         name=j.name).remote(j.to_json(), layout.location, tracking_uri,
-                                                             exp_ids[j.study], provenance)
+                    task = remote_gpu if j.resources["num_gpus"] else remote
+                    ref = task.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
+                                       max_retries=cfg.ray.max_retries, retry_exceptions=False,
+                                       name=j.name).remote(j.to_json(), layout.location, tracking_uri,
+                                                           exp_ids[j.study], provenance)
                     pending[ref] = j
                     progress.started(j)
                     del waiting[key]
             if not pending:
                 break
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
             for ref in ready:
+                if stop.name:
+                    break   # a task that died of the same signal is no failure: cancel below
                 j = pending.pop(ref)
                 try:
                     res = ray.get(ref)
@@ -136,6 +200,7 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
                     ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
                                           reason, str(exc))
                     res = {"status": "failed", "reason": reason, "wall_s": 0.0}
+                raise_store_error(res)
                 if res["status"] == "done":
                     done.add(j.key)
                     summary.done.append(j.key)
@@ -143,10 +208,52 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
                     summary.failed[j.key] = res["reason"]
                 progress.finished(j, res)
             progress.tick(running=len(pending))
+        if stop.name:
+            summary.cancelled = stop.name
+            started = cancel_pending(ray, pending, layout)
     finally:
         if started_ray:
-            ray.shutdown()
+            ray.shutdown()   # a local cluster's workers die with it; a remote one's with their owner
+    if summary.cancelled:
+        late = close_cancelled(pending, started, layout, tracking_uri, list(exp_ids.values()), out)
+        summary.done += [j.key for j in pending.values() if j.key in late]
     summary.blocked = sorted(blocked)
     summary.wall_s = time.perf_counter() - t_start
     progress.close(summary)
     return summary
+
+
+def cancel_pending(ray, pending: dict, layout: Layout, wait_s: float = 10.0) -> set[str]:
+    """Cancel the submitted tasks (a running one gets KeyboardInterrupt; `force=True` races Ray's own
+    completion bookkeeping and can abort the driver) and wait up to `wait_s` for them to end; those
+    still running die with the cluster's shutdown. Returns the keys that had started."""
+    refs = list(pending)
+    started = {r["key"] for r in ledger.running(layout)} & {j.key for j in pending.values()}
+    for ref in refs:
+        try:
+            ray.cancel(ref, force=False)
+        except Exception:  # noqa: BLE001 - already finished, or the cluster is going down
+            pass
+    if refs:
+        try:
+            ray.wait(refs, num_returns=len(refs), timeout=wait_s)
+        except Exception:  # noqa: BLE001
+            pass
+    return started
+
+
+def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_uri: str, experiment_ids: list[str],
+                    out) -> set[str]:
+    """After the cluster is gone: clear the cancelled jobs' running records and close their MLflow runs
+    KILLED. Returns the submitted keys that committed all the same (before their cancel landed)."""
+    from store.reconcile import reconcile_runs
+    refs = list(pending)
+    committed = committed_keys(layout)
+    for job in pending.values():
+        if job.key not in committed:
+            ledger.clear_running(layout, job.key)
+    counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed)
+    late = {j.key for j in pending.values()} & committed
+    print(f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started); MLflow runs "
+          f"closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out, flush=True)
+    return late

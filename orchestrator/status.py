@@ -1,4 +1,8 @@
-"""`asyncwm status`: coverage per study/stage, per-stage durations, running jobs and failures."""
+"""`asyncwm status`: coverage per study/stage, per-stage durations, running and interrupted jobs, failures.
+
+A job whose running record outlived its owner (the worker's pid is gone, or its driver is) is
+`interrupted`, never `running`; the output then says which command resumes.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,7 @@ import sys
 from collections import Counter
 
 from orchestrator.progress import fmt_s
-from orchestrator.states import job_states
+from orchestrator.states import job_states, live_running
 from store import ledger
 from store.results import read_results
 
@@ -29,7 +33,14 @@ def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
     return out
 
 
-def cmd_status(args, cfg, jobs, layout) -> int:
+def cmd_status(args, sel) -> int:
+    from orchestrator.invalidate import stale_code_lines
+    from orchestrator.selection import describe
+    from orchestrator.verify import trusted_done
+    from store.lock import holder
+    from store.results import committed_keys
+    cfg, jobs, layout = sel.cfg, sel.jobs, sel.layout
+    trusted_done(layout, jobs, committed_keys(layout) & {j.key for j in jobs}, full_inputs=False, out=sys.stderr)
     states = job_states(jobs, layout)
     names = {j.key: j.name for j in jobs}
     cov: dict = {}
@@ -37,30 +48,49 @@ def cmd_status(args, cfg, jobs, layout) -> int:
         cov.setdefault((j.study, j.stage), Counter())[states[j.key]] += 1
     durations = stage_durations(layout, jobs)
     fails = [f for f in ledger.failures(layout) if f["key"] in names]
-    runs = [r for r in ledger.running(layout) if r["key"] in names]
+    live, gone = live_running(layout)
+    runs = [r for r in live if r["key"] in names]
+    interrupted = [r for r in gone if r["key"] in names and states[r["key"]] == "interrupted"]
+    driver = holder(layout.root)
+    resume = f"asyncwm run --root {layout.display}"
     if args.json:
-        json.dump({"profile": cfg.name, "root": layout.display,
+        json.dump({"profile": cfg.name, "root": layout.display, "driver": driver,
+                   "runs": [{"profile": p, "sets": s, "study": st} for p, s, st in sel.runs],
                    "coverage": [{"study": st, "stage": sg, **c, "total": sum(c.values()),
                                  **{f"{k}": v for k, v in durations.get((st, sg), {}).items()}}
                                 for (st, sg), c in sorted(cov.items())],
-                   "running": runs, "failures": fails}, sys.stdout, indent=1, default=str)
+                   "running": runs, "interrupted": interrupted, "failures": fails}, sys.stdout, indent=1,
+                  default=str)
         print()
         return 0
-    print(f"profile {cfg.name}  root {layout.display}")
-    print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'pend':>5} {'total':>6}  "
+    print(f"root {layout.display}")
+    for run in sel.runs:
+        print(f"  runs of {describe(*run)}")
+    if driver:
+        print(f"driver running: host {driver.get('host', '?')} pid {driver.get('pid', '?')} since "
+              f"{driver.get('since', '?')}")
+    print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'intr':>5} {'pend':>5} {'total':>6}  "
           f"{'mean':>8} {'max':>8} {'sum':>8}")
     for (st, sg), c in sorted(cov.items()):
         d = durations.get((st, sg))
         dur = f"{d['mean_s']:>7.1f}s {d['max_s']:>7.1f}s {fmt_s(d['total_s']):>8}" if d else ""
-        print(f"{st:<9} {sg:<18} {c['done']:>5} {c['failed']:>5} {c['running']:>5} {c['pending']:>5} "
+        print(f"{st:<9} {sg:<18} {c['done']:>5} {c['failed']:>5} {c['running']:>5} {c['interrupted']:>5} "
+              f"{c['pending']:>5} "
               f"{sum(c.values()):>6}  {dur}")
+    for line in stale_code_lines(layout, jobs):
+        print(line)
     if runs:
         print("\nrunning:")
         for r in runs:
             print(f"  {r['key'][:12]} {names[r['key']]} on {r.get('host', '?')} pid {r.get('pid', '?')} since "
                   f"{r.get('started_at', '?')}")
+    if interrupted:
+        print(f"\ninterrupted (their driver or worker is gone; resume with `{resume}`):")
+        for r in interrupted:
+            print(f"  {r['key'][:12]} {names[r['key']]} on {r.get('host', '?')} pid {r.get('pid', '?')} since "
+                  f"{r.get('started_at', '?')}")
     if fails:
-        print("\nfailures (re-run with `asyncwm run --retry-failed`):")
+        print(f"\nfailures (re-run with `{resume} --retry-failed`; `asyncwm logs KEY` shows one):")
         for f in fails:
             print(f"  {f['key'][:12]} {names[f['key']]}: {f.get('reason', '?')}")
     return 0

@@ -2,8 +2,12 @@
 
 The function never raises for an application error: it records the failure (reason and
 traceback) in the ledger and in MLflow and returns a failed status, so Ray does not retry it.
+A failure before the job starts (the store or MLflow unreachable) is recorded in the ledger
+when the store opened. Reasons are scrubbed of credentials (the ledger and MLflow scrub too).
 A worker killed mid-job is re-run by Ray (at-least-once); the job is idempotent because the
-committed result file is checked first and long stages resume from their checkpoints.
+committed result file is checked first and long stages resume from their checkpoints. A job
+computes where it says (`workers.stages.common.place`); its device, precision and hardware go
+into its MLflow tags and every result row.
 """
 
 from __future__ import annotations
@@ -15,12 +19,17 @@ import traceback
 from datetime import UTC, datetime
 
 from store import ledger
+from store.integrity import artifact_folder, checksum_folder
+from store.joblog import LOG_NAME, capture
 from store.layout import Layout
+from store.redact import redact
 from store.results import is_committed, write_result
+from store.space import store_error
 from store.tracking import JobRun
 from workers.job import Job
 
 CURVE_FLUSH = 500  # buffered step metrics per MLflow batch
+SMALL_ARTIFACT = 256 * 1024   # JSON files of a job's folder up to this size are copied into its MLflow run
 
 
 class CurveLogger:
@@ -47,30 +56,53 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
     """Run one job to a committed result. Returns {key, status, wall_s, reason?}."""
     import torch
 
-    from workers.stages import STAGES, StageContext, resolve_device
+    from workers.stages import STAGES, StageContext
+    from workers.stages.common import place
 
     job = Job.from_json(job_json)
-    layout = Layout(root)   # a path or a filesystem URI (store.remote)
-    if is_committed(layout, job.study, job.stage, job.key):
-        # a retry of an attempt killed between its commit and its MLflow finish: close that run
-        from store.reconcile import reconcile_runs
-        reconcile_runs(tracking_uri, [experiment_id], committed={job.key}, key=job.key)
-        return {"key": job.key, "status": "done", "skipped": True, "wall_s": 0.0}
-    threads = max(1, int(round(job.resources.get("num_cpus", 1) or 1)))
-    torch.set_num_threads(threads)
     host = socket.gethostname()
-    started = datetime.now(UTC)
     t0 = time.perf_counter()
-    ledger.mark_running(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
-                                          "pid": os.getpid(), "host": host})
-    tags = {"asyncwm.key": job.key, "study": job.study, "stage": job.stage, "profile": provenance.get("profile", ""),
-            **{k: str(v) for k, v in job.cell.items()}}
-    run = JobRun.start(tracking_uri, experiment_id, job.key, job.name, tags, {"spec": job.spec, "deps": {r: d.key for r, d in job.deps.items()}})
-    curves = CurveLogger(run)
+    layout: Layout | None = None
     try:
-        device = resolve_device(provenance.get("device", "cpu"))
-        out = STAGES[job.stage](job, layout, StageContext(log_metric=curves, device=device))
+        layout = Layout(root)   # a path or a filesystem URI (store.remote)
+        if is_committed(layout, job.study, job.stage, job.key):
+            # a retry of an attempt killed between its commit and its MLflow finish: close that run
+            from store.reconcile import reconcile_runs
+            reconcile_runs(tracking_uri, [experiment_id], committed={job.key}, key=job.key)
+            return {"key": job.key, "status": "done", "skipped": True, "wall_s": 0.0}
+        threads = max(1, int(round(job.resources.get("num_cpus", 1) or 1)))
+        torch.set_num_threads(threads)
+        started = datetime.now(UTC)
+        ledger.mark_running(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
+                                              "pid": os.getpid(), "host": host})
+        tags = {"asyncwm.key": job.key, "study": job.study, "stage": job.stage,
+                "profile": provenance.get("profile", ""), **{k: str(v) for k, v in job.cell.items()}}
+        run = JobRun.start(tracking_uri, experiment_id, job.key, job.name, tags,
+                           {"spec": job.spec, "deps": {r: d.key for r, d in job.deps.items()}})
+    except Exception as exc:  # noqa: BLE001 - the store or MLflow is unreachable: report, never raise raw text
+        if layout is not None and (full := store_error(exc, layout.root)) is not None:
+            return _store_ran_out(job, None, full, t0)
+        reason = redact(f"{type(exc).__name__}: {exc}")
+        if layout is not None:
+            ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
+                                                    "host": host}, reason, traceback.format_exc())
+        return {"key": job.key, "status": "failed", "reason": reason, "wall_s": time.perf_counter() - t0}
+    curves = CurveLogger(run)
+    log_path = None
+    try:
+        log_path = layout.artifacts_dir(job.stage, job.key) / LOG_NAME
+        # the job's device (CUDA when it reserves a GPU, else the CPU; CudaUnavailableError with its
+        # reason) and precision ("auto" resolved into the spec the stage sees; the key is unchanged)
+        job, where = place(job, provenance.get("device", "cpu"))
+        run.set_tags(where.tags())
+        with capture(log_path, job.name):   # fds 1/2 -> job.log (closed before the commit)
+            try:
+                out = STAGES[job.stage](job, layout, StageContext(log_metric=curves, device=where.device))
+            except Exception:
+                traceback.print_exc()
+                raise
         curves.flush()
+        _log_artifact(run, log_path)
         if out.metrics:
             run.log_metrics(out.metrics)
         wall = time.perf_counter() - t0
@@ -78,22 +110,49 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
         layout.push_artifacts(job.stage, job.key)   # remote root: artifacts land before the result commits
         write_result(layout, job.study, job.stage, job.key, rows,
                      {**_prov(provenance), "started_at": started, "finished_at": datetime.now(UTC), "wall_s": wall,
-                      "host": host})
+                      "host": host, **where.provenance()}, artifacts=checksum_folder(artifact_folder(layout, job.stage, job.key)))
         run.finish("FINISHED")
         ledger.clear_failure(layout, job.key)
         return {"key": job.key, "status": "done", "wall_s": wall}
     except Exception as exc:  # noqa: BLE001 - every application error is recorded, none retried
-        reason = f"{type(exc).__name__}: {exc}"
+        if (full := store_error(exc, layout.root)) is not None:
+            return _store_ran_out(job, run, full, t0)
+        reason = redact(f"{type(exc).__name__}: {exc}")
         tb = traceback.format_exc()
         ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
                                                 "host": host}, reason, tb)
         try:
             curves.flush()
+            _log_artifact(run, log_path)
         finally:
             run.finish("FAILED", error=f"{reason}\n{tb}")
         return {"key": job.key, "status": "failed", "reason": reason, "wall_s": time.perf_counter() - t0}
     finally:
         ledger.clear_running(layout, job.key)
+
+
+def _store_ran_out(job: Job, run: JobRun | None, what: str, t0: float) -> dict:
+    """The store is full or unwritable: no failure record (the job is not at fault); the driver stops."""
+    if run is not None:
+        try:
+            run.finish("KILLED")
+        except Exception:  # noqa: BLE001 - MLflow's database may live on the same full disk
+            pass
+    return {"key": job.key, "status": "failed", "reason": what, "store_error": what, "wall_s": time.perf_counter() - t0}
+
+
+def _log_artifact(run: JobRun, path) -> None:
+    """The job's log and the small JSON files of its artifact folder (best.json, ...) into its MLflow run (best
+    effort: they also stay in the store)."""
+    if path is None:
+        return
+    small = sorted(p for p in path.parent.glob("*.json") if p.is_file() and p.stat().st_size <= SMALL_ARTIFACT)
+    for file in [path, *small]:
+        if file.is_file():
+            try:
+                run.log_artifact(file)
+            except Exception:  # noqa: BLE001 - a missing log artifact must not fail the job
+                pass
 
 
 def _prov(p: dict) -> dict:

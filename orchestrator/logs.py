@@ -1,0 +1,104 @@
+"""`asyncwm logs KEY-OR-PREFIX [--tail N]`: one job's cell, state, attempts, failure and log.
+
+The key may be any unique prefix of a job key found on the root (planned, committed, failed,
+running, or with an artifacts folder). No match exits 1; an ambiguous prefix lists the
+matching jobs and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from orchestrator.selection import add_selection_args
+    p = subparsers.add_parser(
+        "logs", help="one job's cell, state, attempts, failure reason and traceback, and its log",
+        description="Show one job by its key or a unique key prefix: cell, state, attempts, the failure reason "
+                    "and traceback, and its log (artifacts/<stage>/<key>/job.log).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="examples:\n  asyncwm logs 3f9a2c\n  asyncwm logs 3f9a2c --tail 50\n"
+               "  asyncwm logs 3f9a2c --root asyncwm-runs/smoke")
+    p.add_argument("key", metavar="KEY-OR-PREFIX", help="a job key or a unique prefix of one")
+    p.add_argument("--tail", type=int, default=None, metavar="N", help="only the last N lines of the log")
+    add_selection_args(p)
+    p.set_defaults(func=cmd_logs)
+    return p
+
+
+def _stages_on_disk(root: Path) -> dict[str, str]:
+    """key -> stage of every artifacts/<stage>/<key>/ folder."""
+    out: dict[str, str] = {}
+    base = root / "artifacts"
+    try:
+        stages = [d for d in base.iterdir() if d.is_dir()]
+    except OSError:
+        return out
+    for stage_dir in stages:
+        for key_dir in stage_dir.iterdir():
+            if key_dir.is_dir():
+                out.setdefault(key_dir.name, stage_dir.name)
+    return out
+
+
+def cmd_logs(args) -> int:
+    from orchestrator.selection import open_selection
+    from orchestrator.states import job_states
+    from store import ledger
+    from store.joblog import LOG_NAME, attempts, read_log
+    from store.results import committed_index
+    if args.tail is not None and args.tail < 0:
+        print("asyncwm: error: --tail must be a non-negative number of lines", file=sys.stderr)
+        return 2
+    sel, status = open_selection(args, "logs", must_exist=True)
+    if sel is None:
+        return status
+    layout, prefix = sel.layout, args.key.strip()
+    planned = {j.key: j for j in sel.jobs}
+    failures = {f["key"]: f for f in ledger.failures(layout)}
+    running = {r["key"]: r for r in ledger.running(layout)}
+    committed = committed_index(layout)
+    on_disk = _stages_on_disk(layout.root)
+    known = set(planned) | set(failures) | set(running) | set(committed) | set(on_disk)
+    matches = sorted(k for k in known if k.startswith(prefix)) if prefix else []
+    if not matches:
+        print(f"asyncwm: error: no job on {layout.display} has a key starting with {prefix!r}", file=sys.stderr)
+        return 1
+    if len(matches) > 1 and prefix not in matches:
+        print(f"asyncwm: {len(matches)} jobs match {prefix!r}; give more of the key:", file=sys.stderr)
+        for key in matches[:50]:
+            job = planned.get(key)
+            name = job.name if job else failures.get(key, running.get(key, {})).get("name", "?")
+            print(f"  {key[:16]}  {name}", file=sys.stderr)
+        if len(matches) > 50:
+            print(f"  ... and {len(matches) - 50} more", file=sys.stderr)
+        return 2
+    key = prefix if prefix in matches else matches[0]
+    job, fail, run = planned.get(key), failures.get(key), running.get(key)
+    stage = (job.stage if job else None) or (committed.get(key, (None, None))[1]) or \
+        (fail or run or {}).get("stage") or on_disk.get(key)
+    study = (job.study if job else None) or (committed.get(key, (None, None))[0]) or (fail or run or {}).get("study")
+    if job is not None:
+        state = job_states([job], layout)[key]
+    else:
+        state = "done" if key in committed else "failed" if fail else "running" if run else "unplanned"
+    log_path = layout.root / "artifacts" / str(stage) / key / LOG_NAME
+    print(f"key      {key}")
+    print(f"job      {job.name if job else (fail or run or {}).get('name', '?')}  ({study}/{stage})")
+    if job is not None:
+        print("cell     " + " ".join(f"{k}={v}" for k, v in job.cell.items()))
+    print(f"state    {state}")
+    print(f"attempts {attempts(log_path)}" + (f" ({fail.get('attempts')} failed)" if fail else ""))
+    if fail:
+        print(f"failed   {fail.get('failed_at', '?')} on {fail.get('host', '?')}: {fail.get('reason', '?')}")
+        if fail.get("traceback"):
+            print("\ntraceback:\n" + str(fail["traceback"]).rstrip())
+    text = read_log(log_path, args.tail)
+    if text is None:
+        print(f"\nno log at {log_path}")
+    else:
+        shown = f"last {args.tail} lines of " if args.tail is not None else ""
+        print(f"\n{shown}{log_path}:\n{text.rstrip()}")
+    return 0

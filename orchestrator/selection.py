@@ -1,0 +1,193 @@
+"""Which root a command works on, and which jobs: the flags given, else what the root recorded.
+
+Root: ``--root``, else ``$ASYNCWM_ROOT``, else ``./asyncwm-runs/<profile>`` when ``--profile``
+is given, else the root under ``./asyncwm-runs/`` whose manifest records the latest run start,
+else ``./asyncwm-runs/local``.
+
+Jobs: with none of ``--profile``/``--set``/``--study`` given, a root with a manifest plans every
+recorded (profile, sets, study) from its recorded config and takes the union by key (``run``:
+the last recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
+profile is the last recorded one; on a root with no manifest, the root's folder name when it is a
+built-in profile, else local), with a one-line warning when that differs from the record.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from configs import PROFILES
+from jobs.config import Profile
+from orchestrator.config import ConfigError, is_profile_file, load_profile, profile_label, validate
+from orchestrator.grid import STUDY_CHOICES, plan
+from workers.job import Job
+
+DEFAULT_PROFILE = "local"
+RUNS_DIR = "asyncwm-runs"
+ROOT_ENV = "ASYNCWM_ROOT"
+
+
+@dataclass
+class Selection:
+    layout: object                      # store.layout.Layout
+    cfg: Profile                        # the config of the latest planned run
+    jobs: list[Job]
+    runs: list[tuple[str, list[str], str]] = field(default_factory=list)   # (profile, sets, study) planned
+    recorded: list[dict] = field(default_factory=list)                    # the manifest's entries
+
+    @property
+    def profile(self) -> str:
+        return self.runs[-1][0]
+
+    @property
+    def sets(self) -> list[str]:
+        return self.runs[-1][1]
+
+    @property
+    def study(self) -> str:
+        return self.runs[-1][2]
+
+
+def choice(kind: str, allowed: tuple[str, ...]):
+    """An argparse `type` for an option that also has `choices=allowed`: the error names the allowed values."""
+    def check(value: str) -> str:
+        if value not in allowed:
+            import argparse
+            raise argparse.ArgumentTypeError(f"unknown {kind} {value!r}; allowed: {', '.join(allowed)}")
+        return value
+    check.__name__ = kind
+    return check
+
+
+def add_selection_args(p, study: bool = True) -> None:
+    """--profile, --study, --root, --set: omitted, they come from what the root recorded."""
+    p.add_argument("--profile", default=None,
+                   help=f"one of {', '.join(PROFILES)}, or a FILE.yaml naming `base: <profile>` and the fields it "
+                        "changes (default: what the root recorded, else local)")
+    if study:
+        p.add_argument("--study", default=None, choices=STUDY_CHOICES, type=choice("study", STUDY_CHOICES),
+                       help="which study's grid (default: what the root recorded, else all)")
+    p.add_argument("--root", default=None,
+                   help=f"store root (default $ASYNCWM_ROOT, else ./{RUNS_DIR}/<profile>, else the root under "
+                        f"./{RUNS_DIR}/ that ran last)")
+    p.add_argument("--set", dest="sets", action="append", default=None, metavar="KEY=VALUE",
+                   help="override a profile field, e.g. --set train.epochs=3 (repeatable)")
+
+
+def describe(profile: str, sets: list[str], study: str) -> str:
+    """The flags of one run, as a user would type them."""
+    words = ["--profile", profile, "--study", study] + [w for s in sets for w in ("--set", s)]
+    return shlex.join(words)
+
+
+def root_arg(args) -> str | Path:
+    """The root the flags name (a URI kept as given, credentials refused), absolute."""
+    from store.redact import check_uri
+    from store.remote import is_remote_uri
+    given = getattr(args, "root", None) or os.environ.get(ROOT_ENV) or None
+    if given and is_remote_uri(given):
+        return check_uri(given, "--root")
+    if given:
+        return Path(given).expanduser().resolve()
+    if getattr(args, "profile", None):
+        return Path(RUNS_DIR, profile_label(args.profile)).resolve()
+    from store.manifest import latest_root
+    return (latest_root(Path(RUNS_DIR)) or Path(RUNS_DIR, DEFAULT_PROFILE)).resolve()
+
+
+def _entry_plan(entry: dict) -> tuple[Profile, list[Job]]:
+    """A recorded run's jobs from its recorded config (else its profile and sets, reloaded)."""
+    try:
+        cfg = validate(entry["config"])
+    except (ConfigError, KeyError, TypeError):
+        cfg = load_profile(entry["profile"], entry.get("sets") or [])
+    return cfg, plan(cfg, entry.get("study", "all"))
+
+
+def _record_of(entry: dict) -> tuple[str, list[str], str]:
+    return str(entry.get("profile", "?")), list(entry.get("sets") or []), str(entry.get("study", "all"))
+
+
+def select(args, command: str, layout, warn=None) -> Selection:
+    """The jobs `command` works on for parsed `args` on `layout` (ConfigError on bad flags)."""
+    warn = warn or sys.stderr
+    from store.manifest import read_runs
+    recorded = read_runs(layout)
+    explicit = any(getattr(args, name, None) is not None for name in ("profile", "sets", "study"))
+    if recorded and not explicit:
+        entries = recorded[-1:] if command == "run" else recorded
+        distinct: dict[tuple, dict] = {}
+        for entry in entries:          # the latest entry of each distinct (profile, sets, study)
+            profile, sets, study = _record_of(entry)
+            distinct.pop((profile, tuple(sets), study), None)
+            distinct[(profile, tuple(sets), study)] = entry
+        jobs: dict[str, Job] = {}
+        cfg, runs = None, []
+        for entry in distinct.values():
+            try:
+                cfg, planned = _entry_plan(entry)
+            except ConfigError as exc:
+                print(f"asyncwm: warning: skipping a recorded run ({describe(*_record_of(entry))}): {exc}",
+                      file=warn)
+                continue
+            for job in planned:
+                jobs.setdefault(job.key, job)
+            runs.append(_record_of(entry))
+        if cfg is not None:
+            if command == "run":
+                print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",
+                      file=warn)
+            return Selection(layout, cfg, list(jobs.values()), runs, recorded)
+    legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
+    profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
+    sets, study = list(args.sets or []), args.study or "all"
+    cfg = load_profile(profile, sets)
+    jobs_list = plan(cfg, study)
+    if recorded:
+        records = [_record_of(e) for e in recorded]
+        labels = {profile_label(p) for p, _, _ in records}
+        differs = (profile_label(profile) not in labels) if command == "run" else \
+            (manifest_profile(profile), sets, study) not in records
+        if differs:
+            shown = "; ".join(dict.fromkeys(describe(*r) for r in records))
+            print(f"asyncwm: warning: {layout.display} records runs of [{shown}]; using the flags given "
+                  f"({describe(profile, sets, study)})", file=warn)
+    return Selection(layout, cfg, jobs_list, [(profile, sets, study)], recorded)
+
+
+def manifest_profile(profile: str) -> str:
+    """How a run's profile is recorded: a built-in name, or a profile file's absolute path."""
+    return str(Path(profile).resolve()) if is_profile_file(profile) else profile
+
+
+def open_selection(args, command: str, must_exist: bool = False, err=None):
+    """(Selection, None), or (None, exit status) after printing one error line.
+
+    `must_exist`: a local root that does not exist is an error (status, report, logs).
+    """
+    err = err or sys.stderr
+    if getattr(args, "profile", None) is not None:   # bad flags answer before the store (pyarrow) loads
+        try:
+            load_profile(args.profile, args.sets or [])
+        except ConfigError as exc:
+            print(f"asyncwm: error: {exc}", file=err)
+            return None, 2
+    from store.layout import Layout
+    from store.redact import redact
+    try:
+        layout = Layout(root_arg(args))
+    except ValueError as exc:   # credentials in a URI, an unreadable filesystem URI, a bad umask
+        print(f"asyncwm: error: {redact(str(exc))}", file=err)
+        return None, 2
+    if must_exist and layout.remote is None and not layout.root.is_dir():
+        print(f"asyncwm: error: no store at {layout.display}: nothing has run there (start one with "
+              f"`asyncwm run --root {layout.display} --profile …`, or pass --root / set {ROOT_ENV})", file=err)
+        return None, 1
+    try:
+        return select(args, command, layout, warn=err), None
+    except ConfigError as exc:
+        print(f"asyncwm: error: {exc}", file=err)
+        return None, 2

@@ -1,0 +1,314 @@
+"""Operating a sweep: the manifest, logs, true live state, clean cancel, one driver per root, CLI polish.
+
+The Ray tests run tiny smoke act3 grids through the real CLI, Ray, MLflow and Parquet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+from orchestrator.cli import build_parser, main
+from orchestrator.config import load_profile
+from orchestrator.grid import plan
+from orchestrator.selection import select
+from orchestrator.states import is_interrupted
+from store import manifest
+from store.joblog import attempts, capture, read_log
+from store.layout import Layout
+from store.lock import DriverLock, LockHeld, holder
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {k: v for k, v in os.environ.items() if k != "ASYNCWM_ROOT"} | {
+    "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "PYTHONPATH": str(REPO)}
+TINY = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12", "--set", "act3.schedules=[periodic]"]
+GRID28 = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12"]   # 4 toy_data + 12 train + 12 probe
+
+
+def cli(*args, cwd=None, env=None, check=True, timeout=600):
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
+                       timeout=timeout, env=env or ENV, cwd=cwd)
+    if check and p.returncode != 0:
+        raise AssertionError(f"asyncwm {' '.join(args)} -> {p.returncode}\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+def start(*args, log: Path, cwd=None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=ENV, cwd=cwd,
+                            stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def result_files(root: Path) -> dict[str, int]:
+    return {p.stem: p.stat().st_mtime_ns for p in (root / "results").rglob("*.parquet")}
+
+
+def wait_for(cond, proc: subprocess.Popen | None = None, limit_s: float = 400.0) -> bool:
+    deadline = time.time() + limit_s
+    while time.time() < deadline:
+        if cond():
+            return True
+        if proc is not None and proc.poll() is not None:
+            return cond()
+        time.sleep(0.1)
+    return False
+
+
+def mlflow_runs(root: Path) -> dict[str, list[str]]:
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    out: dict[str, list[str]] = {}
+    for exp in client.search_experiments():
+        for r in client.search_runs([exp.experiment_id], max_results=5000):
+            out.setdefault(r.data.tags["asyncwm.key"], []).append(r.info.status)
+    return out
+
+
+def kill_session(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+
+
+def planned_keys(root: Path, *sets: str) -> set[str]:
+    out = cli("plan", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, "--json").stdout
+    return {j["key"] for j in json.loads(out)["jobs"]}
+
+
+# -- no Ray -------------------------------------------------------------------------------------------------
+def test_lock_second_holder_refused_dead_holder_taken_over(tmp_path):
+    with DriverLock(tmp_path) as mine:
+        with pytest.raises(LockHeld) as exc:
+            DriverLock(tmp_path).acquire()
+        assert f"pid {os.getpid()}" in str(exc.value) and holder(tmp_path)["pid"] == os.getpid()
+        assert mine.body["since"]
+    assert holder(tmp_path) is None
+    code = f"import time; from store.lock import DriverLock; DriverLock({str(tmp_path)!r}).acquire(); " \
+           "print('held', flush=True); time.sleep(600)"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(LockHeld) as exc:
+            DriverLock(tmp_path).acquire()
+        assert exc.value.holder["pid"] == proc.pid
+    finally:
+        proc.kill()
+        proc.wait()
+    lock = DriverLock(tmp_path).acquire()           # the OS released the dead holder's lock
+    assert holder(tmp_path)["pid"] == os.getpid()
+    lock.release()
+
+
+def test_capture_takes_fd_level_output_and_restores(tmp_path, capfd):
+    log = tmp_path / "a" / "job.log"
+    before = os.fstat(1).st_ino, os.fstat(2).st_ino
+    for _ in range(2):
+        with capture(log, "train x"):
+            print("python print")
+            os.write(1, b"raw fd 1\n")
+            os.write(2, b"raw fd 2\n")
+            subprocess.run(["sh", "-c", "echo from a child; echo child err >&2"], check=True)
+            print("python stderr", file=sys.stderr)
+            subprocess.run([sys.executable, "-c", "import warnings; warnings.warn('a warning')"], check=True)
+    assert (os.fstat(1).st_ino, os.fstat(2).st_ino) == before
+    print("after")
+    assert "after" in capfd.readouterr().out
+    text = read_log(log)
+    for line in ("python print", "python stderr", "raw fd 1", "raw fd 2", "from a child", "child err", "a warning"):
+        assert text.count(line) == 2, line
+    assert attempts(log) == 2 and read_log(log, tail=1).strip().endswith("a warning")
+
+
+def test_interrupted_rule():
+    driver = {"host": "h", "pid": 1, "since": "2030-01-01T00:00:10+00:00"}
+    live = {"alive": True, "started_at": "2030-01-01T00:00:11+00:00"}
+    assert not is_interrupted(live, driver)
+    assert is_interrupted({**live, "alive": False}, driver)                      # its pid is gone
+    assert is_interrupted(live, None)                                            # no driver holds the root
+    assert is_interrupted({**live, "alive": None, "started_at": "2030-01-01T00:00:09+00:00"}, driver)  # older
+
+
+def test_manifest_replans_recorded_runs_by_key(tmp_path, capsys):
+    layout = Layout(tmp_path)
+    sets_a = ["seeds=[0]", "act3.worlds=[reveal]", "train.epochs=1"]
+    cfg_a = load_profile("smoke", sets_a)
+    rid = manifest.start_run(layout, "smoke", sets_a, "act3", cfg_a.model_dump(mode="json"), "v1")
+    manifest.end_run(layout, rid, "finished", {"done": 1})
+    cfg_b = load_profile("smoke", ["seeds=[1]"])
+    manifest.start_run(layout, "smoke", ["seeds=[1]"], "act1", cfg_b.model_dump(mode="json"), "v1")
+    (entry_a, entry_b) = manifest.read_runs(layout)
+    assert entry_a["outcome"] == "finished" and "ended_at" in entry_a and "ended_at" not in entry_b
+    assert {"profile", "sets", "study", "config", "code_version", "host", "started_at"} <= set(entry_b)
+    none = argparse.Namespace(profile=None, sets=None, study=None, root=str(tmp_path))
+    sel = select(none, "status", layout)
+    want = [j.key for j in plan(cfg_a, "act3")] + [j.key for j in plan(cfg_b, "act1")]
+    assert sorted(j.key for j in sel.jobs) == sorted(dict.fromkeys(want))
+    assert [j.key for j in select(none, "run", layout).jobs] == [j.key for j in plan(cfg_b, "act1")]  # resumes
+    capsys.readouterr()
+    explicit = argparse.Namespace(profile="smoke", sets=None, study="act3", root=str(tmp_path))
+    assert {j.key for j in select(explicit, "status", layout).jobs} == {j.key for j in plan(load_profile("smoke"),
+                                                                                               "act3")}
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "warning" in err and "act3.worlds=[reveal]" in err
+
+
+def test_cli_polish_and_missing_root(tmp_path, capsys, monkeypatch):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("asyncwm ")
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name in ("plan", "run", "status", "report", "logs", "query"):
+        assert "examples:\n" in sub.choices[name].format_help(), name
+    with pytest.raises(SystemExit) as exc:
+        main(["status", "--study", "act0"])
+    assert exc.value.code == 2
+    missing = tmp_path / "nope"
+    for cmd in ("status", "report", "logs"):
+        argv = [cmd, "--root", str(missing)] + (["abc"] if cmd == "logs" else [])
+        assert main(argv) == 1
+        assert "no store at" in capsys.readouterr().err
+    monkeypatch.setenv("ASYNCWM_ROOT", str(missing))
+    assert main(["status"]) == 1 and str(missing) in capsys.readouterr().err
+    assert not missing.exists()
+
+
+# -- Ray ----------------------------------------------------------------------------------------------------
+def test_manifest_defaults_logs_and_union(tmp_path):
+    """Two runs with different --set, then plain status/plan/report/query/logs see both as they ran."""
+    a = [*TINY, "--set", "act3.worlds=[reveal]"]
+    b = [*TINY, "--set", "act3.worlds=[causal]", "--set", "train.epochs=1"]
+    p = cli("run", "--profile", "smoke", "--study", "act3", *a, cwd=tmp_path)
+    assert "(execute pid=" not in p.stdout + p.stderr          # worker output goes to job logs
+    cli("run", "--profile", "smoke", "--study", "act3", *b, cwd=tmp_path)
+    root = tmp_path / "asyncwm-runs" / "smoke"
+    runs = manifest.read_runs(Layout(root))
+    assert [r["sets"] for r in runs] == [a[1::2], b[1::2]] and all(r["outcome"] == "finished" for r in runs)
+    st = cli("status", cwd=tmp_path)
+    assert str(root) in st.stdout and st.stdout.count("runs of") == 2 and not st.stderr
+    plan_json = json.loads(cli("plan", "--json", cwd=tmp_path).stdout)
+    assert plan_json["states"] == {"done": 14}                                  # 2 x (1 + 3 + 3)
+    rep = cli("report", cwd=tmp_path).stdout
+    assert "act3_probe: 4 rows, 0 missing cells" in rep                        # both worlds, 2 protocols
+    q = cli("query", "--study", "act3", "--stage", "probe", "--filter", "rung=F", "--metric", "peak_separation",
+            "--format", "csv", cwd=tmp_path).stdout
+    assert len(q.strip().splitlines()) == 3                                     # header + one per world
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    st = json.loads(cli("status", "--json", cwd=other, env={**ENV, "ASYNCWM_ROOT": str(root)}).stdout)
+    assert st["root"] == str(root) and sum(c["done"] for c in st["coverage"]) == 14
+    warned = cli("status", "--profile", "smoke", "--study", "act3", cwd=tmp_path)
+    assert warned.stderr.count("warning") == 1 and "records runs of" in warned.stderr
+    keys = [j["key"] for j in plan_json["jobs"]]
+    toy = next(j["key"] for j in plan_json["jobs"] if j["stage"] == "toy_data")
+    out = cli("logs", toy[:8], cwd=tmp_path).stdout
+    assert "state    done" in out and "attempts 1" in out and "job.log" in out and "=== asyncwm attempt" in out
+    shared = max(((x, y) for x in keys for y in keys if x < y), key=lambda xy: len(os.path.commonprefix(xy)))
+    prefix = os.path.commonprefix(shared)
+    if prefix:
+        amb = cli("logs", prefix, cwd=tmp_path, check=False)
+        assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
+
+
+def test_logs_of_a_failed_nan_job(tmp_path):
+    root = tmp_path / "nan"
+    sets = [*TINY, "--set", "act3.worlds=[reveal]", "--set", "rungs=[F]", "--set", "train.lr=1e6"]
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
+    assert p.returncode == 1
+    failed = json.loads(cli("plan", "--root", str(root), "--json").stdout)
+    train = next(j["key"] for j in failed["jobs"] if j["stage"] == "train")
+    out = cli("logs", train[:10], "--root", str(root)).stdout
+    assert "state    failed" in out and "NonFiniteLossError" in out and "traceback:" in out
+    assert "Traceback (most recent call last)" in read_log(root / "artifacts" / "train" / train / "job.log")
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act3")
+    (run,) = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["asyncwm.key"] == train]
+    assert run.info.status == "FAILED" and [a.path for a in client.list_artifacts(run.info.run_id)] == ["job.log"]
+    tail = cli("logs", train, "--root", str(root), "--tail", "2").stdout
+    assert "last 2 lines of" in tail
+
+
+def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
+    root = tmp_path / "cancel"
+    keys = planned_keys(root, *GRID28)
+    assert len(keys) == 28
+    log = tmp_path / "driver.log"
+    proc = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log)
+    try:
+        assert wait_for(lambda: len(result_files(root)) >= 6, proc), log.read_text()
+        os.kill(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=300)
+    finally:
+        kill_session(proc)
+    out = log.read_text()
+    assert rc == 130, out
+    assert "Traceback" not in out and "KeyboardInterrupt" not in out
+    assert f"resume with: asyncwm run --root {root}" in out and "jobs done" in out
+    committed = result_files(root)
+    assert 0 < len(committed) < 28
+    assert not list((root / "ledger" / "running").glob("*.json"))
+    assert all("RUNNING" not in v for v in mlflow_runs(root).values())
+    assert manifest.read_runs(Layout(root))[-1]["outcome"] == "cancelled"
+    resume = shlex.split(out.split("resume with: ", 1)[1].splitlines()[0])
+    assert resume[:2] == ["asyncwm", "run"]
+    p = cli(*resume[1:])
+    assert "resuming the last run recorded" in p.stderr
+    after = result_files(root)
+    assert set(after) == keys                                             # the grid completes
+    assert all(after[k] == t for k, t in committed.items())               # no key committed twice
+    runs = mlflow_runs(root)
+    assert set(runs) == keys
+    for statuses in runs.values():
+        assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
+
+
+def test_second_sigint_exits_at_once(tmp_path):
+    root = tmp_path / "twice"
+    log = tmp_path / "driver.log"
+    proc = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log)
+    try:
+        assert wait_for(lambda: len(result_files(root)) >= 1, proc), log.read_text()
+        os.kill(proc.pid, signal.SIGINT)
+        assert wait_for(lambda: "stopping" in log.read_text(), proc)
+        os.kill(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=120)
+    finally:
+        kill_session(proc)
+    out = log.read_text()
+    assert rc == 130 and "exiting now" in out and "Traceback" not in out, out
+
+
+def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
+    root = tmp_path / "two"
+    log = tmp_path / "first.log"
+    first = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log)
+    try:
+        running = root / "ledger" / "running"
+        assert wait_for(lambda: len(result_files(root)) >= 2 and any(running.glob("*.json")), first), log.read_text()
+        second = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, check=False)
+        assert second.returncode == 1
+        assert f"pid {first.pid}" in second.stderr and "since" in second.stderr and "host" in second.stderr
+        os.killpg(first.pid, signal.SIGKILL)                   # the driver and its cluster die at once
+        first.wait(timeout=60)
+    finally:
+        kill_session(first)
+    left = {p.stem for p in running.glob("*.json")}
+    st = cli("status", "--root", str(root))
+    assert " running:" not in st.stdout and "\nrunning:" not in st.stdout
+    if left:
+        assert "interrupted" in st.stdout and f"resume with `asyncwm run --root {root}`" in st.stdout
+        status_json = json.loads(cli("status", "--root", str(root), "--json").stdout)
+        assert {r["key"] for r in status_json["interrupted"]} == left and status_json["running"] == []
+    p = cli("run", "--root", str(root))                         # takes the dead driver's lock over
+    assert "0 failed, 0 blocked" in p.stderr
+    assert set(result_files(root)) == planned_keys(root, *GRID28)
+    assert not list(running.glob("*.json"))
+    assert all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in mlflow_runs(root).values())

@@ -31,11 +31,14 @@ def load(root: Path) -> pd.DataFrame:
     cols = [c for c in ID if c in df.columns]
     for c in cols:
         df[c] = df[c].astype("string").fillna("<null>")
-    return df[[*cols, "value"]]
+    # a job may write several rows of one identity (one `return` per control episode): number them in file order
+    df = df.sort_values(["key", *cols], kind="stable")
+    df["occurrence"] = df.groupby(cols, dropna=False).cumcount().astype("string")
+    return df[[*cols, "occurrence", "value"]]
 
 
 def compare(a: pd.DataFrame, b: pd.DataFrame, rtol: float) -> tuple[pd.DataFrame, int]:
-    cols = [c for c in ID if c in a.columns and c in b.columns]
+    cols = [c for c in [*ID, "occurrence"] if c in a.columns and c in b.columns]
     dup_a, dup_b = a.duplicated(cols).sum(), b.duplicated(cols).sum()
     if dup_a or dup_b:
         print(f"warning: duplicated row identities (before {dup_a}, after {dup_b}); comparing first occurrences")

@@ -54,6 +54,18 @@ def _present(values: Any, order: tuple[str, ...]) -> list[str]:
     return [v for v in order if v in seen]
 
 
+def schedule_axis(ax, schedules, title: str) -> None:
+    """Schedules along x, in the given order, under `title`."""
+    ax.set_xticks(range(len(schedules)), schedules)
+    ax.set(title=title, xlabel="schedule")
+
+
+def finish(axes: np.ndarray, ylabel: str) -> None:
+    """The first panel's y label and the figure's one legend."""
+    axes[0, 0].set_ylabel(ylabel)
+    legend_once(axes)
+
+
 # -- Act 1 -----------------------------------------------------------------------------------------------------
 def dose_response_figure(table: pd.DataFrame, path: Path) -> Path:
     """Δ(ttr) ± half-width against schedule (periodic → jitter10 → jitter50), per env and protocol."""
@@ -67,10 +79,8 @@ def dose_response_figure(table: pd.DataFrame, path: Path) -> Path:
                 ax.errorbar(x, g["delta"], yerr=g["half_width"].fillna(0), marker="o", capsize=3, label=env,
                             color=ENV_COLORS.get(env))
             ax.axhline(0, color="grey", lw=0.8)
-            ax.set_xticks(range(len(SCHEDULES)), SCHEDULES)
-            ax.set(title=prot, xlabel="schedule")
-        axes[0, 0].set_ylabel("Δ(ttr) slow-tier ZOH skill, k=50")
-        legend_once(axes)
+            schedule_axis(ax, SCHEDULES, prot)
+        finish(axes, "Δ(ttr) slow-tier ZOH skill, k=50")
     return path
 
 
@@ -142,10 +152,8 @@ def control_figure(control: pd.DataFrame, reference: pd.DataFrame, path: Path) -
                 ax.axhline(m, color=REFERENCE_COLOR, lw=1.2, ls="--", label="simulator reference")
                 if not math.isnan(h):
                     ax.axhspan(m - h, m + h, color=REFERENCE_COLOR, alpha=0.12, lw=0)
-            ax.set_xticks(range(len(schedules)), schedules)
-            ax.set(title=env, xlabel="schedule")
-        axes[0, 0].set_ylabel("mean episode return")
-        legend_once(axes)
+            schedule_axis(ax, schedules, env)
+        finish(axes, "mean episode return")
     return path
 
 

@@ -69,19 +69,6 @@ class Section(BaseModel):
         return self
 
 
-class ModelSpec(Section):
-    d_model: Width
-    n_layer: Depth
-    n_head: Depth
-    context: Literal[32]       # rollouts and the probe use 32 context steps
-
-    @model_validator(mode="after")
-    def _heads(self):
-        if self.d_model % self.n_head:
-            raise ValueError("d_model must be divisible by n_head")
-        return self
-
-
 class ModelOverride(Section):
     d_model: Width
     n_layer: Depth
@@ -92,6 +79,10 @@ class ModelOverride(Section):
         if self.d_model % self.n_head:
             raise ValueError("d_model must be divisible by n_head")
         return self
+
+
+class ModelSpec(ModelOverride):
+    context: Literal[32]       # rollouts and the probe use 32 context steps
 
 
 class TrainSpec(Section):

@@ -15,7 +15,7 @@ import sys
 from collections import Counter
 
 from configs import PROFILES
-from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection
+from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection, subcommand
 
 EXAMPLES = argparse.RawDescriptionHelpFormatter
 
@@ -34,10 +34,21 @@ class VersionAction(argparse.Action):
         parser.exit()
 
 
-def _sub(sub, name: str, help: str, examples: str) -> argparse.ArgumentParser:
-    return sub.add_parser(name, help=help, description=help, formatter_class=EXAMPLES,
-                          epilog="examples:\n" + examples)
-
+#: the commands cli.py itself runs: name -> (one-line help, examples)
+CORE_COMMANDS: dict[str, tuple[str, list[str]]] = {
+    "plan": ("expand the grid: jobs, keys, dependencies, state; runs nothing",
+             ["asyncwm plan --profile paper --study act3 --json", "asyncwm plan --profile smoke --set train.epochs=3",
+              "asyncwm plan                      # what the last root recorded"]),
+    "run": ("run every job that is not committed yet (re-running resumes)",
+            ["asyncwm run --profile smoke --study act3", "asyncwm run --profile smoke --set train.epochs=3",
+             "asyncwm run --retry-failed        # resume the root's last run, re-running failed jobs"]),
+    "status": ("coverage per study/stage, durations, running and interrupted jobs, failures",
+               ["asyncwm status", "asyncwm status --root asyncwm-runs/smoke --json",
+                "asyncwm status --profile smoke --study act3"]),
+    "report": ("write tables, figures and report.md / report.html from the store",
+               ["asyncwm report", "asyncwm report --root asyncwm-runs/smoke",
+                "asyncwm report --profile local --study act1"]),
+}
 
 #: subcommand -> (its module, its one-line help); each module has add_parser(subparsers) (query:
 #: add_query_parser) setting `func`; one line here registers a new one.
@@ -73,28 +84,24 @@ def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
                                         "  asyncwm report")
     ap.add_argument("--version", action=VersionAction, help="print the version and exit")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = _sub(sub, "plan", "expand the grid: jobs, keys, dependencies, state; runs nothing",
-             "  asyncwm plan --profile paper --study act3 --json\n  asyncwm plan --profile smoke --set train.epochs=3\n"
-             "  asyncwm plan                      # what the last root recorded")
-    add_selection_args(p)
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-    p = _sub(sub, "run", "run every job that is not committed yet (re-running resumes)",
-             "  asyncwm run --profile smoke --study act3\n  asyncwm run --profile smoke --set train.epochs=3\n"
-             "  asyncwm run --retry-failed        # resume the root's last run, re-running failed jobs")
-    add_selection_args(p)
-    p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: start a local one)")
-    p.add_argument("--tracking-uri", default=None, help="MLflow tracking URI (default sqlite:///<root>/mlflow.db)")
-    p.add_argument("--retry-failed", action="store_true", help="re-run jobs recorded as failed")
-    p = _sub(sub, "status", "coverage per study/stage, durations, running and interrupted jobs, failures",
-             "  asyncwm status\n  asyncwm status --root asyncwm-runs/smoke --json\n"
-             "  asyncwm status --profile smoke --study act3")
-    add_selection_args(p)
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-    p = _sub(sub, "report", "write tables, figures and report.md from the store",
-             "  asyncwm report\n  asyncwm report --root asyncwm-runs/smoke\n  asyncwm report --profile local --study act1")
-    add_selection_args(p)
-    p.add_argument("--reference", action="append", default=[], metavar="FILE.csv",
-                   help="published numbers to show beside the report table keyed like it (repeatable)")
+    json_flag = (("--json",), {"action": "store_true", "help": "machine-readable output"})
+    options = {
+        "plan": [json_flag],
+        "run": [(("--address",), {"default": None, "help": "address of an existing Ray cluster (default: start a "
+                                  "local one)"}),
+                (("--tracking-uri",), {"default": None, "help": "MLflow tracking URI (default "
+                                       "sqlite:///<root>/mlflow.db)"}),
+                (("--retry-failed",), {"action": "store_true", "help": "re-run jobs recorded as failed"})],
+        "status": [json_flag],
+        "report": [(("--reference",), {"action": "append", "default": [], "metavar": "FILE.csv",
+                                       "help": "published numbers to show beside the report table keyed like it "
+                                               "(repeatable)"})],
+    }
+    for name, (summary, examples) in CORE_COMMANDS.items():
+        p = subcommand(sub, name, summary, examples)
+        add_selection_args(p)
+        for flags, kwargs in options[name]:
+            p.add_argument(*flags, **kwargs)
     # subcommands in their own modules, imported only when chosen (they may import pandas/pyarrow)
     for name, (module, summary) in MODULE_COMMANDS.items():
         if chosen is None or name == chosen:

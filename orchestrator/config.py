@@ -153,7 +153,10 @@ def validate(tree: dict) -> Profile:
         raise ConfigError(_describe(exc.errors()[0])) from None
 
 
-_WHAT = {"int": "integer", "float": "number"}
+# pydantic error type -> what the field must be
+_SIMPLE = {"finite_number": "a finite number", "int_type": "an integer", "int_parsing": "an integer",
+           "int_from_float": "an integer", "float_type": "a number", "float_parsing": "a number",
+           "string_type": "a string", "bool_type": "true or false"}
 
 
 def _describe(err: dict) -> str:
@@ -176,16 +179,8 @@ def _describe(err: dict) -> str:
         return f"{loc} must be {'>' if kind == 'greater_than' else '>='} {bound}, got {shown}"
     if kind in ("less_than_equal", "less_than"):
         return f"{loc} must be <= {ctx.get('le', ctx.get('lt'))}, got {shown}"
-    if kind == "finite_number":
-        return f"{loc} must be a finite number, got {shown}"
-    if kind in ("int_type", "int_parsing", "int_from_float"):
-        return f"{loc} must be an integer, got {shown}"
-    if kind in ("float_type", "float_parsing"):
-        return f"{loc} must be a number, got {shown}"
-    if kind == "string_type":
-        return f"{loc} must be a string, got {shown}"
-    if kind == "bool_type":
-        return f"{loc} must be true or false, got {shown}"
+    if kind in _SIMPLE:
+        return f"{loc} must be {_SIMPLE[kind]}, got {shown}"
     if kind in ("too_short", "too_long"):
         return f"{loc} must be a list of 1 to {ctx.get('max_length', '?')} values, got {shown}"
     if kind in ("list_type", "dict_type", "model_type", "model_attributes_type"):

@@ -23,14 +23,14 @@ from workers.job import Job
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "invalidate", help="remove the committed results of a stage (and their dependents) so `run` recomputes them",
-        description="List the committed jobs of --study/--stage matching every --filter, and their committed "
-                    "dependents, then delete their results, checkpoints and resume points after confirmation.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  asyncwm invalidate --study act3 --stage train\n"
-               "  asyncwm invalidate --study act3 --stage probe --filter world=causal --filter seed=0 --yes\n"
-               "  asyncwm invalidate --root asyncwm-runs/smoke --study act1 --stage collect --yes && asyncwm run")
+    from orchestrator.selection import subcommand
+    p = subcommand(subparsers, "invalidate",
+                   "remove the committed results of a stage (and their dependents) so `run` recomputes them",
+                   ["asyncwm invalidate --study act3 --stage train",
+                    "asyncwm invalidate --study act3 --stage probe --filter world=causal --filter seed=0 --yes",
+                    "asyncwm invalidate --root asyncwm-runs/smoke --study act1 --stage collect --yes && asyncwm run"],
+                   "List the committed jobs of --study/--stage matching every --filter, and their committed "
+                   "dependents, then delete their results, checkpoints and resume points after confirmation.")
     p.add_argument("--study", dest="target_study", required=True, choices=STUDIES, help="the study of the jobs")
     p.add_argument("--stage", required=True, choices=STAGES, help="the stage of the jobs")
     p.add_argument("--filter", dest="filters", action="append", default=[], metavar="FIELD=VALUE",

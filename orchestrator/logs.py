@@ -13,14 +13,11 @@ from pathlib import Path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from orchestrator.selection import add_selection_args
-    p = subparsers.add_parser(
-        "logs", help="one job's cell, state, attempts, failure reason and traceback, and its log",
-        description="Show one job by its key or a unique key prefix: cell, state, attempts, the failure reason "
-                    "and traceback, and its log (artifacts/<stage>/<key>/job.log).",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  asyncwm logs 3f9a2c\n  asyncwm logs 3f9a2c --tail 50\n"
-               "  asyncwm logs 3f9a2c --root asyncwm-runs/smoke")
+    from orchestrator.selection import add_selection_args, subcommand
+    p = subcommand(subparsers, "logs", "one job's cell, state, attempts, failure reason and traceback, and its log",
+                   ["asyncwm logs 3f9a2c", "asyncwm logs 3f9a2c --tail 50", "asyncwm logs 3f9a2c --root asyncwm-runs/smoke"],
+                   "Show one job by its key or a unique key prefix: cell, state, attempts, the failure reason "
+                   "and traceback, and its log (artifacts/<stage>/<key>/job.log).")
     p.add_argument("key", metavar="KEY-OR-PREFIX", help="a job key or a unique prefix of one")
     p.add_argument("--tail", type=int, default=None, metavar="N", help="only the last N lines of the log")
     add_selection_args(p)

@@ -13,6 +13,7 @@ built-in profile, else local), with a one-line warning when that differs from th
 
 from __future__ import annotations
 
+import argparse
 import os
 import shlex
 import sys
@@ -49,6 +50,13 @@ class Selection:
     @property
     def study(self) -> str:
         return self.runs[-1][2]
+
+
+def subcommand(subparsers, name: str, help: str, examples: list[str], description: str | None = None):
+    """A subcommand parser whose --help ends with `examples` (one command line each)."""
+    return subparsers.add_parser(name, help=help, description=description or help,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="examples:\n" + "\n".join("  " + e for e in examples))
 
 
 def choice(kind: str, allowed: tuple[str, ...]):

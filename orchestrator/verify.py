@@ -61,14 +61,13 @@ def trusted_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = Tr
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "verify", help="check every committed job of a root: readable results, artifact checksums",
-        description="Read every committed result file in full and compare each job's artifacts with the sha256 "
-                    "and size its commit recorded. Damaged jobs are moved to <root>/quarantine/<time>/ (never "
-                    "deleted) so that the next `run` recomputes them; exit status 1 when any was found.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  asyncwm verify\n  asyncwm verify --root asyncwm-runs/smoke --dry-run\n"
-               "  asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke")
+    from orchestrator.selection import subcommand
+    p = subcommand(subparsers, "verify", "check every committed job of a root: readable results, artifact checksums",
+                   ["asyncwm verify", "asyncwm verify --root asyncwm-runs/smoke --dry-run",
+                    "asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke"],
+                   "Read every committed result file in full and compare each job's artifacts with the sha256 "
+                   "and size its commit recorded. Damaged jobs are moved to <root>/quarantine/<time>/ (never "
+                   "deleted) so that the next `run` recomputes them; exit status 1 when any was found.")
     p.add_argument("--root", default=None, help="store root (default: as for `status`)")
     p.add_argument("--profile", default=None, help=argparse.SUPPRESS)   # names the default root only
     p.add_argument("--dry-run", action="store_true", help="report only; move nothing")

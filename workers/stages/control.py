@@ -17,11 +17,11 @@ def control_config(job: Job, device: str, sim_threads: int = 0):
     from jobs.control import ControlConfig
     from jobs.planning.cem import CEMConfig
 
-    c = job.spec["control"]
-    return ControlConfig(cem=CEMConfig(**c["cem"]), max_steps=c["max_steps"], episodes=c["episodes"],
-                         context_mode=c.get("context_mode", "sliding"), precision=job.spec.get("precision", "fp32"),
-                         velocity=c["velocity"], device=device, sim_threads=sim_threads,
-                         terminate_when_unhealthy=c["terminate_when_unhealthy"])
+    spec = job.typed_spec()
+    c = spec.control
+    return ControlConfig(cem=CEMConfig(**c.cem.model_dump()), max_steps=c.max_steps, episodes=c.episodes,
+                         context_mode=c.context_mode or "sliding", precision=spec.precision, velocity=c.velocity,
+                         device=device, sim_threads=sim_threads, terminate_when_unhealthy=c.terminate_when_unhealthy)
 
 
 def _episodes(job: Job, layout: Layout, ctx: StageContext, run_episode: Callable[[int], dict]) -> StageOutput:
@@ -34,7 +34,7 @@ def _episodes(job: Job, layout: Layout, ctx: StageContext, run_episode: Callable
     log_path = workdir / "episodes.json"
     done: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
     resumed_from = len(done)
-    for e in range(len(done), job.spec["control"]["episodes"]):
+    for e in range(len(done), job.typed_spec().control.episodes):
         out = run_episode(e)
         done.append({"episode": e, "return": float(out["return"]), "length": int(out["length"])})
         atomic_write_text(log_path, json.dumps(done))
@@ -51,15 +51,10 @@ def stage_control(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     """Act 2: CEM control with the cell's seed checkpoints as a pessimistic ensemble."""
     from jobs.control import control_episode
     from jobs.policy import load_policy
-    from jobs.train import load_checkpoint
+    from workers.stages.models import load_model
 
     c = job.cell
-    models = []
-    for role in sorted(r for r in job.deps if r.startswith("model.")):
-        model, meta = load_checkpoint(dep_dir(job, layout, role), ctx.device)
-        if meta["rung"] != c["rung"]:
-            raise RuntimeError(f"checkpoint {role} rung {meta['rung']} != job rung {c['rung']}")
-        models.append((model, meta))
+    models = [load_model(job, layout, ctx, role) for role in sorted(r for r in job.deps if r.startswith("model."))]
     policy = load_policy(dep_dir(job, layout, "policy"))
     cfg = control_config(job, ctx.device)
     return _episodes(job, layout, ctx, lambda e: control_episode(c["env"], c["rung"], models, policy, c["schedule"],

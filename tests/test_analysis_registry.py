@@ -26,7 +26,8 @@ def test_reported_by_first_read() -> None:
     assert [s.study for s in reported({("act1", "train"), ("act2", "control")})] == ["act2"]
     studies = reported({("finetune", "evaluate"), ("act1", "evaluate"), ("act3", "probe")})
     assert [s.study for s in studies] == ["act1", "act3", "finetune"]
-    assert reads_of(studies) == [("act1", "evaluate"), ("act3", "probe"), ("finetune", "evaluate")]
+    assert reads_of(studies) == [("act1", "evaluate"), ("act3", "probe"), ("finetune", "evaluate"),
+                                 ("finetune", "finetune")]   # the fine-tuning runs: base-kept counts
 
 
 def test_each_table_reads_only_its_declared_results(tmp_path: Path) -> None:

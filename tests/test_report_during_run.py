@@ -22,6 +22,9 @@ def test_report_and_status_while_a_run_writes(tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
     seen_rows, reports = [], 0
     try:
+        deadline = time.monotonic() + 120       # report/status on a root that does not exist yet exit 1 (by design)
+        while not (tmp_path / "r" / "results").exists() and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
         while run.poll() is None:
             rep = cli("report", *ARGS, "--root", root)
             assert rep.returncode == 0, rep.stdout + rep.stderr      # no read error on half-written state

@@ -134,8 +134,11 @@ def study_inputs(seeds: tuple[int, ...] = (0, 1, 2)) -> Inputs:
     def res(rows: pd.DataFrame) -> StageResults:
         return StageResults(rows, rows[[c for c in CELL_FIELDS if c in rows.columns]].drop_duplicates())
 
+    runs = pd.DataFrame([{"stage": "finetune", "env": e, "schedule": s, "rung": r, "seed": sd, "arm": a,
+                          "metric": "best_epoch", "value": float(sd % 2)}
+                         for e, s, r, sd, a in itertools.product(envs, schedules, RUNGS, seeds, ARMS)])
     results = {("act1", "evaluate"): res(ev), ("act2", "control"): res(ctl), ("act2", "reference_control"): res(ref),
-               ("act3", "probe"): res(probe), ("finetune", "evaluate"): res(ft)}
+               ("act3", "probe"): res(probe), ("finetune", "evaluate"): res(ft), ("finetune", "finetune"): res(runs)}
     return Inputs(results, curves={("act1", "train"): curves, ("act1", "train_policy"): sac},
                   saved={("act3", "probe", TRAJECTORIES): saved})
 

@@ -8,6 +8,7 @@ register themselves with `add_parser(subparsers)` and `set_defaults(func=cmd_…
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -236,9 +237,15 @@ def cmd_run(args, sel: Selection) -> int:
         summary = run_grid(sel.cfg, jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
                            retry_failed=args.retry_failed, before_work=begin)
         outcome = "cancelled" if summary.cancelled else "finished" if summary.ok else "failed"
-    except (LockHeld, StoreUnavailable) as exc:
+    except LockHeld as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 1
+    except StoreUnavailable as exc:     # a root that cannot be created: bad input, like a bad flag
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:           # orchestrator.resources.StoreUnwritable: a full or unwritable store
+        outcome = "stopped" if type(exc).__name__ == "StoreUnwritable" else outcome
+        raise
     except KeyboardInterrupt:
         outcome = "cancelled"
         raise
@@ -247,7 +254,8 @@ def cmd_run(args, sel: Selection) -> int:
             counts = None if summary is None else {
                 "planned": summary.planned, "done": summary.skipped + len(summary.done), "ran": len(summary.done),
                 "failed": len(summary.failed), "blocked": len(summary.blocked)}
-            manifest.end_run(layout, started["id"], outcome, counts)
+            with contextlib.suppress(OSError):      # a full disk must not turn a clean stop into a traceback
+                manifest.end_run(layout, started["id"], outcome, counts)
         lock.release()
     if summary.cancelled:
         print(f"cancelled by {summary.cancelled}: {summary.skipped + len(summary.done)} of {summary.planned} jobs "

@@ -29,6 +29,7 @@ from orchestrator.resources import raise_store_error, stop_if_store_error, warn_
 from orchestrator.verify import trusted_done
 from store import ledger
 from store.layout import Layout
+from store.redact import redact
 from store.results import committed_keys
 from workers.job import Job
 
@@ -205,7 +206,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                     done.add(j.key)
                     summary.done.append(j.key)
                 else:
-                    summary.failed[j.key] = res["reason"]
+                    summary.failed[j.key] = redact(res["reason"])
                 progress.finished(j, res)
             progress.tick(running=len(pending))
         if stop.name:

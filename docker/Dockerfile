@@ -1,5 +1,5 @@
 # syntax=docker/dockerfile:1
-# asyncwm images, two build targets of one Dockerfile:
+# asyncwm images, two kinds built from one Dockerfile (build argument KIND):
 #   cpu   the Ray head, the MLflow server, the driver and CPU-only Ray workers: torch's CPU build
 #         (no CUDA libraries), about a quarter of the CUDA image;
 #   cuda  GPU Ray workers only: torch's CUDA 12.8 build (+cu128), which runs on NVIDIA drivers >= 570
@@ -9,8 +9,8 @@
 # worker also checks at start that torch can use the GPU (compose.yaml).
 #
 # Build (from the repository root; compose.yaml does the same):
-#   docker build -f docker/Dockerfile --target cpu -t asyncwm:latest .
-#   docker build -f docker/Dockerfile --target cuda -t asyncwm-cuda:latest .
+#   docker build -f docker/Dockerfile -t asyncwm:latest .
+#   docker build -f docker/Dockerfile --build-arg KIND=cuda -t asyncwm-cuda:latest .
 #
 # Base image: python:3.11-slim-bookworm, not nvidia/cuda:*-runtime.
 #   * The CUDA user-space libraries come with the torch wheel: the +cu128 wheel pulls cuBLAS/cuDNN/
@@ -22,6 +22,7 @@
 #   * It is the same Debian release (bookworm) and Python minor as the development machine.
 #   * MuJoCo's EGL falls back to Mesa's software renderer where no NVIDIA GPU is attached.
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+ARG KIND=cpu
 FROM ${PYTHON_IMAGE} AS base
 
 # MuJoCo offscreen rendering through EGL (no X server):
@@ -62,60 +63,55 @@ WORKDIR /app
 # The context is an allow-list (docker/Dockerfile.dockerignore): code, configs and setup.sh only.
 COPY . /app
 
-# The install is the README's: ./setup.sh (one source of truth), with the target's torch build, as
+# The install is the README's: ./setup.sh (one source of truth), with the kind's torch build, as
 # root into /app/.venv, without the test extras (EXTRAS= empty). mlflow[auth] adds the basic-auth
 # server app (Flask-WTF) for the MLflow service of compose.yaml. The torch build comes from
 # PyTorch's public wheel index for TORCH_CHANNEL (cpu, cu128, ...); a private index is a build
 # secret (its URL may hold a token; a build ARG would stay in the image history, a secret mount
 # never enters a layer), used beside PyTorch's:
 #   PIP_EXTRA_INDEX_URL=https://pypi.example.internal/simple docker buildx build \
-#     --secret id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL -f docker/Dockerfile --target cuda .
+#     --secret id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL -f docker/Dockerfile --build-arg KIND=cuda .
 # (PIP_INDEX_URL likewise replaces PyPI.) Another CUDA build: --build-arg TORCH_CHANNEL=cu126
 # --build-arg TORCH_SPEC=torch==2.13.0+cu126 --build-arg TORCH_CUDA=12.6.
 # `rm -rf .venv`: a build context copied without the ignore file must not reuse a host venv.
 
-# ---- cpu: head, MLflow, driver, CPU workers -------------------------------------------------------
-FROM base AS cpu
-ARG TORCH_SPEC=torch==2.13.0+cpu
-ARG TORCH_CHANNEL=cpu
-ARG TORCH_CUDA=none
+# ---- the torch build of each kind: KIND=cpu (head, MLflow, driver, CPU workers) or KIND=cuda (GPU workers)
+FROM base AS kind-cpu
+ENV ASYNCWM_TORCH_SPEC=torch==2.13.0+cpu \
+    ASYNCWM_TORCH_CHANNEL=cpu \
+    ASYNCWM_TORCH_CUDA=none \
+    ASYNCWM_SERVER_PACKAGES=mlflow-auth
+
+# NVIDIA_DRIVER_CAPABILITIES: besides compute and utility (nvidia-smi, NVML for Ray's GPU detection)
+# mount the driver's graphics (EGL) libraries. Which GPUs a container sees is left to the GPU
+# reservation (compose.yaml deploy.resources.reservations.devices / `docker run --gpus`).
+# ASYNCWM_TORCH_CUDA: the CUDA build the worker's start-up check expects (compose.yaml).
+FROM base AS kind-cuda
+ENV ASYNCWM_TORCH_SPEC=torch==2.13.0+cu128 \
+    ASYNCWM_TORCH_CHANNEL=cu128 \
+    ASYNCWM_TORCH_CUDA=12.8 \
+    ASYNCWM_SERVER_PACKAGES= \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics
+
+# ---- the image: one install for both kinds (TORCH_SPEC / TORCH_CHANNEL / TORCH_CUDA override the kind's)
+FROM kind-${KIND} AS image
+ARG TORCH_SPEC
+ARG TORCH_CHANNEL
+ARG TORCH_CUDA
 RUN --mount=type=cache,target=/root/.cache/pip \
     --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
     --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
     rm -rf .venv asyncwm-runs \
- && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${TORCH_CHANNEL}" \
- && TORCH_SPEC="${TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
- && .venv/bin/python -m pip install -q "mlflow[auth]==$(.venv/bin/python -c 'import mlflow; print(mlflow.__version__)')" \
- && .venv/bin/python -m jobs.hardware --expect-cuda "${TORCH_CUDA}" \
+ && channel="${TORCH_CHANNEL:-$ASYNCWM_TORCH_CHANNEL}" cuda="${TORCH_CUDA:-$ASYNCWM_TORCH_CUDA}" \
+ && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${channel}" \
+ && TORCH_SPEC="${TORCH_SPEC:-$ASYNCWM_TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
+ && if [ -n "${ASYNCWM_SERVER_PACKAGES}" ]; then \
+      .venv/bin/python -m pip install -q "mlflow[auth]==$(.venv/bin/python -c 'import mlflow; print(mlflow.__version__)')"; fi \
+ && .venv/bin/python -m jobs.hardware --expect-cuda "${cuda}" \
  && ! .venv/bin/python -c "import pytest" 2>/dev/null
 ENV PATH=/app/.venv/bin:${PATH} \
     PYTHONDONTWRITEBYTECODE=1
 USER app
 # `docker run asyncwm plan --profile paper`; compose overrides the entrypoint for ray / mlflow.
-ENTRYPOINT ["asyncwm"]
-CMD ["--help"]
-
-# ---- cuda: GPU workers -----------------------------------------------------------------------------
-FROM base AS cuda
-ARG TORCH_SPEC=torch==2.13.0+cu128
-ARG TORCH_CHANNEL=cu128
-ARG TORCH_CUDA=12.8
-# NVIDIA_DRIVER_CAPABILITIES: besides compute and utility (nvidia-smi, NVML for Ray's GPU detection)
-# mount the driver's graphics (EGL) libraries. Which GPUs a container sees is left to the GPU
-# reservation (compose.yaml deploy.resources.reservations.devices / `docker run --gpus`).
-# ASYNCWM_TORCH_CUDA: the CUDA build the worker's start-up check expects (compose.yaml).
-ENV NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
-    ASYNCWM_TORCH_CUDA=${TORCH_CUDA}
-RUN --mount=type=cache,target=/root/.cache/pip \
-    --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
-    --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
-    rm -rf .venv asyncwm-runs \
- && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${TORCH_CHANNEL}" \
- && TORCH_SPEC="${TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \
- && .venv/bin/python -m jobs.hardware --expect-cuda "${TORCH_CUDA}" \
- && ! .venv/bin/python -c "import pytest" 2>/dev/null
-ENV PATH=/app/.venv/bin:${PATH} \
-    PYTHONDONTWRITEBYTECODE=1
-USER app
 ENTRYPOINT ["asyncwm"]
 CMD ["--help"]

@@ -1,5 +1,5 @@
 # asyncwm on one Docker host: a Ray head, N GPU Ray workers, an MLflow tracking server, and a
-# driver you start on demand. Two images (docker/Dockerfile targets): asyncwm (CPU-only torch) for
+# driver you start on demand. Two images (docker/Dockerfile, build argument KIND): asyncwm (CPU-only torch) for
 # the head, MLflow, the driver and CPU workers; asyncwm-cuda (torch +cu128) for GPU workers only. Every published port is bound to 127.0.0.1 (services
 # listen on 127.0.0.1 unless the user asks otherwise); inside the compose network the services
 # listen on 0.0.0.0 so that they can reach each other by service name. The GCS port 6379 is not
@@ -55,7 +55,7 @@ x-asyncwm: &asyncwm
   build:
     context: ..
     dockerfile: docker/Dockerfile
-    target: cpu
+    args: {KIND: cpu}
   init: true             # reap Ray's child processes, forward SIGTERM
   restart: unless-stopped
   environment: &asyncwm-env
@@ -110,7 +110,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-      target: cuda
+      args: {KIND: cuda}
     # No hostname, container_name or published port: replicas must be interchangeable.
     # Start-up check: torch is the image's CUDA build and can use the reserved GPU with this host's
     # driver (else the container exits with the reason instead of joining with GPUs torch cannot use).

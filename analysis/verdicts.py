@@ -40,8 +40,8 @@ from jobs.names import PROTOCOLS, RUNGS
 HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
 TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
 JITTER = {"periodic": 0.0, "jitter10": 0.2, "jitter50": 1.0}  # dose: jitter as a fraction of jitter50's ±50 %
-COLUMNS = ["prediction", "setting", "statistic", "estimate", "low", "high", "n", "bound", "bound_rule", "test",
-           "p_bound", "verdict", "reason"]
+COLUMNS = ["prediction", "setting", "verdict", "estimate", "low", "high", "n", "bound", "statistic", "bound_rule",
+           "test", "p_bound", "reason"]   # the verdict right after what it is about: readable without scrolling
 NO_INTERVAL = "fewer than 2 pairs: no interval"
 NOT_DONE = "no complete pairs (cell not planned, or not run yet)"
 EMPTY = PairedInterval(mean=math.nan, half_width=math.nan, low=math.nan, high=math.nan, n=0, sd=math.nan)

@@ -44,8 +44,9 @@ from jobs import hardware  # noqa: E402
 from jobs.device import job_device, resolve_precision  # noqa: E402
 from jobs.models.gpt import WorldModel, WorldModelConfig, param_count  # noqa: E402
 from jobs.train import TrainConfig, make_optimizer, train_step, windows_per_episode  # noqa: E402
+from orchestrator.config import load_profile  # noqa: E402
 
-PAPER_MODEL = {"d_model": 128, "n_layer": 4, "n_head": 4, "context": 32}
+PAPER_MODEL = load_profile("paper").model.model_dump()   # the paper's model (configs/paper.yaml)
 IN_DIM, OUT_DIM, BATCH = 57, 17, 128      # the throughput benchmark's token (HalfCheetah at rung F), paper batch
 SAC_STEPS_PER_S = 100.0                   # SB3 SAC, one core, an update every env step (not measured here)
 OVERHEAD = 1.10                           # validation, data build, checkpoints, MLflow on top of optimizer steps
@@ -60,7 +61,10 @@ def sync(device: str) -> None:
 def training_step(device: str, precision: str):
     cfg = WorldModelConfig(IN_DIM, OUT_DIM, **PAPER_MODEL)
     model = WorldModel(cfg, torch.Generator().manual_seed(0)).to(device)
-    tcfg = TrainConfig(precision=precision, device=device)
+    train = load_profile("paper").train
+    tcfg = TrainConfig(lr=train.lr, weight_decay=train.weight_decay, grad_clip=train.grad_clip,
+                       batch_size=train.batch_size, epochs=train.epochs, context=PAPER_MODEL["context"],
+                       precision=precision, device=device)
     opt = make_optimizer(model, tcfg)
     g = torch.Generator().manual_seed(0)
     batch = (torch.randn(BATCH, cfg.context, IN_DIM, generator=g).to(device),
@@ -122,7 +126,8 @@ def planner_decision(device: str, precision: str, repeats: int) -> tuple[float |
     from functools import partial
     args = bench.parse_args(["--device", device])
     models, policy, ctx = bench.build(args)
-    cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon)
+    cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon,
+                    beta=0.3)   # the paper profile's act2.cem.beta
     dyn = EnsembleDynamics("Ant-v4", models, policy, args.horizon, "sliding", precision, device=device)
     times = []
     for rep in range(repeats + 1):

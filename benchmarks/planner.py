@@ -151,7 +151,8 @@ def run(args: argparse.Namespace) -> dict:
     device = torch.device(args.device)
     models, policy, ctx = build(args)
     cfg_m = models[0][0].cfg
-    cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon)
+    cem = CEMConfig(candidates=args.candidates, elites=args.elites, iterations=args.iterations, horizon=args.horizon,
+                    beta=0.3)   # the paper profile's act2.cem.beta
     N, M, I, H = args.candidates, args.members, args.iterations, args.horizon
     env = "Ant-v4" if args.obs == 27 else "HalfCheetah-v4"
     print(f"device {device} threads {args.threads} | N={N} elites={args.elites} iters={I} H={H} members={M} "

@@ -28,6 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jobs.models.gpt import WorldModel, WorldModelConfig, param_count  # noqa: E402
 from jobs.train import TrainConfig, make_optimizer, train_step  # noqa: E402
+from orchestrator.config import load_profile  # noqa: E402
+
+PAPER = load_profile("paper")   # the paper's model and optimizer (configs/paper.yaml)
 
 
 class PlainModel(nn.Module):
@@ -59,7 +62,9 @@ def sync(device: torch.device) -> None:
 def project_step(cfg: WorldModelConfig, batch: tuple, precision: str, device: torch.device,
                  attention: str = "manual") -> Callable[[], None]:
     model = WorldModel(replace(cfg, attention=attention), torch.Generator().manual_seed(0)).to(device)
-    tcfg = TrainConfig(precision=precision)
+    train = PAPER.train
+    tcfg = TrainConfig(lr=train.lr, weight_decay=train.weight_decay, grad_clip=train.grad_clip,
+                       batch_size=train.batch_size, epochs=train.epochs, context=PAPER.model.context, precision=precision)
     opt = make_optimizer(model, tcfg)
     return lambda: train_step(model, opt, batch, tcfg.lr, tcfg.grad_clip, precision, 1)
 
@@ -111,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    cfg = WorldModelConfig(args.in_dim, args.out_dim, context=args.context)
+    cfg = WorldModelConfig(args.in_dim, args.out_dim, **{**PAPER.model.model_dump(), "context": args.context})
     g = torch.Generator().manual_seed(0)
     batch = (torch.randn(args.batch, args.context, args.in_dim, generator=g).to(device),
              torch.randn(args.batch, args.context, args.out_dim, generator=g).to(device),

@@ -16,7 +16,7 @@ states) and the CEM noise `[eval_seed, CONTROL_CEM, episode]`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -39,9 +39,9 @@ Models = list[tuple[WorldModel, dict]]
 
 @dataclass(frozen=True)
 class ControlConfig:
-    cem: CEMConfig = field(default_factory=CEMConfig)
-    max_steps: int = 500  # paper: episodes of up to 500 steps
-    episodes: int = 5  # paper: 5 episodes per evaluation seed
+    cem: CEMConfig
+    max_steps: int  # steps per episode at most
+    episodes: int  # episodes per evaluation seed
     context_mode: str = "sliding"  # exact 32-token sliding window; "growing" = KV-cached, shorter real context
     precision: str = "fp32"  # or "bf16" matmuls for the learned ensemble
     velocity: str = "mean"  # forward-velocity reading of the reward (jobs.envs.rewards)

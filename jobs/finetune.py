@@ -50,14 +50,14 @@ SELECTION_PROTOCOL = "sensor_faithful"
 ROLLOUT_ARMS: tuple[str, ...] = ("aligned", "aligned_cutoff")   # arms whose loss is the H-step rollout's
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FinetuneConfig(FitConfig):
     arm: str = "aligned"  # "aligned" / "aligned_cutoff" (loss on the H-step rollout) or "teacher_forced" (one-step)
-    epochs: int = 5  # ours (the paper gives none); the same for both arms
-    lr: float = 1e-4  # ours; peak of the cosine, or the constant rate; the same for both arms
+    epochs: int  # the same for both arms
+    lr: float  # peak of the cosine, or the constant rate; the same for both arms
     lr_schedule: str = "cosine"  # "cosine": lr -> 0 over all steps (as jobs.train); "constant"
-    batch_size: int = 128  # teacher-forced arm: windows per optimizer step (Act 1's batch)
-    rollout_batch: int = 32  # aligned arms: rollout start points per optimizer step (x horizon predictions)
+    batch_size: int  # teacher-forced arm: windows per optimizer step (Act 1's batch)
+    rollout_batch: int  # aligned arms: rollout start points per optimizer step (x horizon predictions)
     steps_per_epoch: int | None = None  # both arms; None = ceil(training windows / batch_size)
     horizon: int = 50  # rollout length H of the aligned loss and of the selection metric
     context: int = 32  # window length; must equal the base model's context

@@ -62,15 +62,15 @@ def check_int(cfg: object, name: str, minimum: int = 1, optional: bool = False) 
         raise invalid(cfg, name, f"{'None or ' if optional else ''}an integer >= {minimum}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FitConfig:
     """What every fit shares: AdamW and its step, precision, device. Training configs extend it."""
 
-    lr: float = 3e-4  # paper: AdamW 3e-4 (peak of the schedule)
-    weight_decay: float = 1e-2  # paper: 1e-2, applied to >= 2-D weights only
-    grad_clip: float = 1.0  # paper: global grad-norm clip 1.0
+    lr: float  # peak learning rate (a profile's train.lr; the profile holds the values)
+    weight_decay: float  # AdamW weight decay, applied to >= 2-D weights only
+    grad_clip: float  # global grad-norm clip
     betas: tuple[float, float] = (0.9, 0.999)  # torch's AdamW defaults (the paper gives none)
-    precision: str = "bf16"  # "bf16": autocast matmuls to bfloat16 (loss and head in fp32); "fp32": none
+    precision: str  # "bf16": autocast matmuls to bfloat16 (loss and head in fp32); "fp32": none
     device: str = "auto"  # "auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:N"
 
     def __post_init__(self) -> None:

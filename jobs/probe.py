@@ -36,8 +36,8 @@ TRAJECTORIES = "trajectories.json"  # the probe stage saves `probe`'s trajectori
 
 @dataclass(frozen=True)
 class ProbeConfig:
-    pairs: int = 8          # K probe pairs
-    probe_seed: int = 12345  # fixed: every cell sees the same K pairs
+    pairs: int          # K probe pairs
+    probe_seed: int     # fixed: every cell sees the same K pairs
 
     def __post_init__(self) -> None:
         if self.pairs < 1:

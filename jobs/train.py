@@ -48,11 +48,11 @@ __all__ = ["NonFiniteLossError", "TrainConfig", "TrainOutcome", "load_checkpoint
 EVAL_BATCH = 512  # windows per forward pass when scoring val/test (no gradients, so bigger is fine)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig(FitConfig):
-    batch_size: int = 128  # paper: 128 windows per optimizer step
-    epochs: int = 15  # paper: 15
-    context: int = 32  # paper: 32-step windows (= the model's context)
+    batch_size: int  # windows per optimizer step
+    epochs: int
+    context: int  # window length (= the model's context)
     split_seed: int = 0  # dataset-level split seed: the 80/10/10 split is fixed per dataset
     max_steps: int | None = None  # optional cap on optimizer steps (smoke budgets); None = epochs
 

@@ -22,7 +22,7 @@ from jobs.sensing.rungs import token_dim
 from jobs.sensing.schedules import episode_refresh_mask
 
 ENV, D, A = "HalfCheetah-v4", 17, 6  # never terminates: every episode runs max_steps
-TINY = ControlConfig(cem=CEMConfig(candidates=16, elites=4, iterations=2, horizon=4), max_steps=20, episodes=1)
+TINY = ControlConfig(cem=CEMConfig(candidates=16, elites=4, iterations=2, horizon=4, beta=0.3), max_steps=20, episodes=1)
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -117,4 +117,4 @@ def test_bad_inputs_fail_early():
     with pytest.raises(ValueError, match="trained on"):
         control_episode("Walker2d-v4", "F", tiny_models(), tiny_policy(), "periodic", 0, 0, TINY)
     with pytest.raises(ValueError, match="context_mode"):
-        ControlConfig(context_mode="kv")
+        ControlConfig(cem=TINY.cem, max_steps=20, episodes=1, context_mode="kv")

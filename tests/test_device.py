@@ -207,7 +207,8 @@ def dataset():
 
 
 TINY = {"d_model": 16, "n_layer": 1, "n_head": 2}
-FAST = TrainConfig(batch_size=8, context=16, precision="fp32", lr=3e-3, device="cpu", epochs=2)
+FAST = TrainConfig(batch_size=8, context=16, precision="fp32", lr=3e-3, weight_decay=0.01, grad_clip=1.0, device="cpu",
+                   epochs=2)
 
 
 def history(outcome) -> list[dict]:
@@ -247,11 +248,12 @@ def test_images_cpu_for_every_service_but_the_gpu_workers():
     import yaml
     repo = Path(__file__).resolve().parents[1]
     services = yaml.safe_load((repo / "docker" / "compose.yaml").read_text())["services"]
-    targets = {name: s["build"]["target"] for name, s in services.items()}
-    assert targets.pop("ray-worker") == "cuda" and set(targets.values()) == {"cpu"}
+    kinds = {name: s["build"]["args"]["KIND"] for name, s in services.items()}
+    assert kinds.pop("ray-worker") == "cuda" and set(kinds.values()) == {"cpu"}
     assert services["ray-worker"]["image"] != services["ray-head"]["image"]
     assert "--require-cuda" in " ".join(services["ray-worker"]["entrypoint"])
     dockerfile = (repo / "docker" / "Dockerfile").read_text()
-    assert "FROM base AS cpu" in dockerfile and "FROM base AS cuda" in dockerfile
-    assert "ARG TORCH_SPEC=torch==2.13.0+cu128" in dockerfile and "ARG TORCH_SPEC=torch==2.13.0+cpu" in dockerfile
-    assert dockerfile.count('-m jobs.hardware --expect-cuda "${TORCH_CUDA}"') == 2   # checked at build
+    assert "FROM base AS kind-cpu" in dockerfile and "FROM base AS kind-cuda" in dockerfile
+    assert "FROM kind-${KIND} AS image" in dockerfile
+    assert "ASYNCWM_TORCH_SPEC=torch==2.13.0+cu128" in dockerfile and "ASYNCWM_TORCH_SPEC=torch==2.13.0+cpu" in dockerfile
+    assert dockerfile.count('-m jobs.hardware --expect-cuda "${cuda}"') == 1   # checked at build, for either kind

@@ -10,7 +10,7 @@ from jobs.rollout import Episodes, rollout, start_points
 from jobs.sensing.dataset import Norm, split_episodes
 from jobs.sensing.rungs import token_dim
 
-CFG = LatchedConfig()
+CFG = LatchedConfig(m=2, alpha=0.9, dt=0.1, n_steps=100)   # the paper's latched system (configs/paper.yaml act3.toy)
 
 
 @pytest.fixture(scope="module")

@@ -28,8 +28,8 @@ from jobs.train import NonFiniteLossError, TrainConfig, train
 
 TINY = {"d_model": 16, "n_layer": 1, "n_head": 2}
 C, H = 16, 50
-FT = {"epochs": 2, "lr": 1e-3, "batch_size": 8, "rollout_batch": 4, "horizon": H, "context": C, "val_stride": 5,
-      "precision": "fp32", "device": "cpu"}
+FT = {"epochs": 2, "lr": 1e-3, "weight_decay": 0.01, "grad_clip": 1.0, "batch_size": 8, "rollout_batch": 4,
+      "horizon": H, "context": C, "val_stride": 5, "precision": "fp32", "device": "cpu"}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -56,7 +56,8 @@ def base(tmp_path_factory) -> tuple[Dataset, Path]:
     ds = linear_dataset()
     torch.set_num_threads(1)
     d = tmp_path_factory.mktemp("base")
-    train(ds, "F", TINY, TrainConfig(batch_size=8, context=C, precision="fp32", lr=3e-3, device="cpu", epochs=2), 0, d)
+    train(ds, "F", TINY, TrainConfig(batch_size=8, context=C, precision="fp32", lr=3e-3, weight_decay=0.01, grad_clip=1.0, device="cpu",
+                                           epochs=2), 0, d)
     return ds, d
 
 
@@ -99,7 +100,7 @@ def grad_rollout(model, ep, t0, protocol, episode, one_pass=True) -> torch.Tenso
                                          ("rollout_protocol", "oracle"), ("precision", "fp16"), ("device", "tpu")])
 def test_bad_setting_raises_naming_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"FinetuneConfig.{field}"):
-        FinetuneConfig(**{field: value})
+        FinetuneConfig(**{**FT, field: value})
 
 
 def test_rollout_with_gradients_equals_the_evaluation_rollout(base) -> None:

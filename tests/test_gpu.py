@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.gpu,
               pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (torch sees none)")]
 
 TINY = {"d_model": 32, "n_layer": 2, "n_head": 2}
-ON_GPU = {"batch_size": 16, "context": 16, "lr": 3e-3, "device": "cuda"}
+ON_GPU = {"batch_size": 16, "context": 16, "lr": 3e-3, "weight_decay": 0.01, "grad_clip": 1.0, "device": "cuda"}
 
 
 def dataset():
@@ -75,7 +75,7 @@ def test_a_twenty_step_control_episode_on_cuda():
     torch.manual_seed(0)
     policy = Policy(ActorNet(D, A, [16]).requires_grad_(False), -np.ones(A, np.float32), np.ones(A, np.float32),
                     {"env": env})
-    control = ControlConfig(cem=CEMConfig(candidates=64, elites=8, iterations=2, horizon=4), max_steps=20, episodes=1,
+    control = ControlConfig(cem=CEMConfig(candidates=64, elites=8, iterations=2, horizon=4, beta=0.3), max_steps=20, episodes=1,
                             device="cuda")
     out = control_episode(env, "F", models, policy, "jitter50", 0, 0, control)
     assert out["length"] == 20 and np.isfinite(out["return"])

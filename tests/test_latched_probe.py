@@ -9,11 +9,11 @@ from jobs.rollout import Episodes, rollout
 from jobs.sensing.dataset import Norm
 from jobs.sensing.features import hold, schedule_features
 
-CFG = LatchedConfig()
+CFG = LatchedConfig(m=2, alpha=0.9, dt=0.1, n_steps=100)   # the paper's latched system (configs/paper.yaml act3.toy)
 
 
 def test_dynamics_hand_worked():
-    cfg = LatchedConfig(m=1, n_steps=87)
+    cfg = LatchedConfig(m=1, alpha=0.9, dt=0.1, n_steps=87)
     a = np.zeros((87, 1))
     a[0], a[1], a[2] = 1.0, -1.0, 0.5
     gate = np.zeros(100, bool)
@@ -85,7 +85,7 @@ def _truth_predictor(ep: Episodes, t0: np.ndarray):
 def test_probe_oracle_recovers_target_exactly():
     ds = toy_dataset("causal", "jitter50", 0, 20, CFG)
     norm = Norm.fit(ds, np.arange(16))
-    pcfg = ProbeConfig(pairs=3)
+    pcfg = ProbeConfig(pairs=3, probe_seed=12345)
     pairs = [probe_pair("causal", "jitter50", CFG, k, pcfg.probe_seed) for k in range(3)]
     st = np.concatenate([p[0] for p in pairs])
     ep = Episodes.build(st, np.concatenate([p[1] for p in pairs]), np.concatenate([p[2] for p in pairs]),

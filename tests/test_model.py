@@ -28,8 +28,9 @@ def test_paper_configuration_has_about_0_8m_parameters() -> None:
 
 
 def test_f_blind_and_f_have_the_same_parameter_count() -> None:
-    f = WorldModel(WorldModelConfig(token_dim("F", 17, 6), 17))
-    blind = WorldModel(WorldModelConfig(token_dim("F-blind", 17, 6), 17))
+    paper = {"d_model": 128, "n_layer": 4, "n_head": 4, "context": 32}
+    f = WorldModel(WorldModelConfig(token_dim("F", 17, 6), 17, **paper))
+    blind = WorldModel(WorldModelConfig(token_dim("F-blind", 17, 6), 17, **paper))
     assert param_count(f) == param_count(blind)
 
 
@@ -83,7 +84,7 @@ def test_overfits_a_tiny_batch() -> None:
     model = tiny()
     x, y = torch.randn(4, 16, 7), torch.randn(4, 16, 3)
     mask = torch.ones(4, 16, dtype=torch.bool)
-    cfg = TrainConfig(lr=3e-3, weight_decay=0.0, precision="fp32")
+    cfg = TrainConfig(lr=3e-3, weight_decay=0.0, grad_clip=1.0, precision="fp32", batch_size=4, epochs=1, context=16)
     opt = make_optimizer(model, cfg)
     losses = [train_step(model, opt, (x, y, mask), cfg.lr, cfg.grad_clip, "fp32", i + 1) for i in range(300)]
     assert losses[-1] < losses[0] / 10
@@ -92,6 +93,6 @@ def test_overfits_a_tiny_batch() -> None:
 @pytest.mark.parametrize("field,value", [("d_model", 0), ("n_layer", -1), ("n_head", 3), ("context", 0),
                                          ("attention", "flash")])
 def test_bad_config_names_the_field(field: str, value: object) -> None:
-    kw = {"in_dim": 7, "out_dim": 3, "d_model": 32, "n_head": 2, field: value}
+    kw = {"in_dim": 7, "out_dim": 3, "d_model": 32, "n_layer": 2, "n_head": 2, "context": 16, field: value}
     with pytest.raises(ValueError, match=field if field != "n_head" else "divisible"):
         WorldModelConfig(**kw)

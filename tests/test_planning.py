@@ -52,7 +52,7 @@ def di_optimum(beta: float) -> np.ndarray:
 def test_cem_finds_the_unconstrained_optimum():
     u_star = di_optimum(1.0)  # |u*| <= 0.53: the bound is inactive, this is the closed-form LQ optimum
     assert np.abs(u_star).max() < 0.6
-    cfg = CEMConfig(horizon=H, beta=1.0, iterations=30, min_std=0.0)
+    cfg = CEMConfig(candidates=256, elites=50, horizon=H, beta=1.0, iterations=30, min_std=0.0)
     res = cem_optimize(di_returns, torch.zeros(H, 2), cfg, torch.Generator().manual_seed(0))
     assert np.abs(res.plan.numpy() - u_star).max() < 5e-3
     j_star = float(di_returns(torch.as_tensor(u_star)[:, None]))
@@ -69,7 +69,7 @@ def test_cem_respects_the_residual_bound_and_finds_the_bounded_optimum():
         seen.append(float(r.abs().max()))
         return di_returns(r)
 
-    cfg = CEMConfig(horizon=H, beta=beta, iterations=30, min_std=0.0)
+    cfg = CEMConfig(candidates=256, elites=50, horizon=H, beta=beta, iterations=30, min_std=0.0)
     res = cem_optimize(scored, torch.zeros(H, 2), cfg, torch.Generator().manual_seed(1))
     assert max(seen) <= np.float32(beta)
     assert np.abs(res.plan.numpy() - u_star).max() < 5e-3
@@ -78,7 +78,7 @@ def test_cem_respects_the_residual_bound_and_finds_the_bounded_optimum():
 def test_cem_paper_budget_gets_most_of_the_improvement():
     u_star = di_optimum(1.0)
     j0, j_star = float(di_returns(torch.zeros(H, 1, 2))), float(di_returns(torch.as_tensor(u_star)[:, None]))
-    res = cem_optimize(di_returns, torch.zeros(H, 2), CEMConfig(horizon=H, beta=1.0), torch.Generator().manual_seed(0))
+    res = cem_optimize(di_returns, torch.zeros(H, 2), CEMConfig(candidates=256, elites=50, iterations=5, horizon=H, beta=1.0), torch.Generator().manual_seed(0))
     gain = (float(di_returns(res.plan[:, None])) - j0) / (j_star - j0)
     assert gain > 0.95
 
@@ -102,9 +102,9 @@ def test_sample_residuals_time_major_clipped_and_keeps_mean():
 
 def test_cem_config_rejects_bad_values():
     with pytest.raises(ValueError, match="elites"):
-        CEMConfig(candidates=10, elites=20)
+        CEMConfig(candidates=10, elites=20, iterations=5, horizon=12, beta=0.3)
     with pytest.raises(ValueError, match="beta"):
-        CEMConfig(beta=0.0)
+        CEMConfig(candidates=256, elites=50, iterations=5, horizon=12, beta=0.0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from jobs.probe import PREV_REFRESH, REFRESH_A, REFRESH_B, T0, probe_pair
 from jobs.sensing.features import hold, schedule_features
 from jobs.sensing.rungs import encode
 
-CFG = LatchedConfig()
+CFG = LatchedConfig(m=2, alpha=0.9, dt=0.1, n_steps=100)   # the paper's latched system (configs/paper.yaml act3.toy)
 G = gate_channel(CFG)
 PAIRS = range(5)
 SEED = 12345

@@ -26,7 +26,8 @@ from jobs.train import (
 )
 
 TINY = {"d_model": 16, "n_layer": 1, "n_head": 2}
-FAST = {"batch_size": 8, "context": 16, "precision": "fp32", "lr": 3e-3, "device": "cpu"}
+FAST = {"batch_size": 8, "context": 16, "precision": "fp32", "lr": 3e-3, "weight_decay": 0.01, "grad_clip": 1.0,
+        "device": "cpu"}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -66,7 +67,7 @@ def metrics(outcome) -> dict:
                                          ("weight_decay", -1.0), ("precision", "fp16"), ("device", "tpu")])
 def test_bad_budget_or_setting_raises_naming_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"TrainConfig.{field}"):
-        TrainConfig(**{field: value})
+        cfg(**{field: value})
 
 
 def test_training_windows_are_non_overlapping_with_a_random_offset() -> None:

@@ -20,10 +20,10 @@ from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
 
 @dataclass(frozen=True)
 class LatchedConfig:
-    m: int = 2            # state dimension of u, v and p
-    alpha: float = 0.90   # velocity decay (not the ttr rho)
-    dt: float = 0.10
-    n_steps: int = 100    # transitions per episode; the probe needs steps 5..86
+    m: int                # state dimension of u, v and p
+    alpha: float          # velocity decay (not the ttr rho)
+    dt: float             # time step of the position update
+    n_steps: int          # transitions per episode; the probe needs steps 5..86
 
     def __post_init__(self) -> None:
         if self.m < 1:

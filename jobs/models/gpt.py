@@ -22,10 +22,10 @@ ATTENTION_KINDS: tuple[str, ...] = ("manual", "sdpa")
 class WorldModelConfig:
     in_dim: int  # token width: rungs.token_dim(rung, D, A), e.g. 3*17+6 = 57 for F on HalfCheetah
     out_dim: int  # number of state channels D: the head predicts the true s_{t+1} of every channel
-    d_model: int = 128  # paper: 128 (with 4 layers this is the ~0.8M-parameter model)
-    n_layer: int = 4  # paper: 4 transformer blocks
-    n_head: int = 4  # paper: 4 heads of 32 dims each
-    context: int = 32  # paper: 32 steps; size of the positional table and causal mask
+    d_model: int  # embedding width (the paper's 128 with 4 layers is the ~0.8M-parameter model)
+    n_layer: int  # transformer blocks
+    n_head: int  # attention heads
+    context: int  # steps; size of the positional table and causal mask
     mlp_ratio: int = 4  # GPT-2's 4x hidden width in the MLP
     # "manual": explicit masked softmax; under CPU bf16 autocast it is much faster than the stock
     # SDPA backward at T=32. "sdpa": F.scaled_dot_product_attention (flash kernels on CUDA).

@@ -31,11 +31,11 @@ RolloutFn = Callable[[torch.Tensor], torch.Tensor]  # residuals (H, N, A) -> ret
 
 @dataclass(frozen=True)
 class CEMConfig:
-    candidates: int = 256  # paper: 256 sequences per iteration
-    elites: int = 50  # paper: 50 elites
-    iterations: int = 5  # paper: 5 refinement iterations
-    horizon: int = 12  # paper: 12 for Ant and Walker2d, 25 for HalfCheetah (configs/paper.yaml)
-    beta: float = 0.3  # residual bound (ours, see module docstring)
+    candidates: int  # sequences per iteration
+    elites: int
+    iterations: int  # refinement iterations
+    horizon: int  # imagined steps (per env in a profile's act2.horizon)
+    beta: float  # residual bound around the policy's action
     warm_start: bool = True  # shift last decision's mean by one step
     init_std: float = 1.0  # initial std, in units of beta
     min_std: float = 0.05  # std floor, in units of beta

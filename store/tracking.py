@@ -197,11 +197,6 @@ class JobRun:
         key = clean_name(name)
         self._log_metric_list([Metric(key, float(v), now, int(s)) for s, v in values])
 
-    def log_curves(self, curves: Iterable[tuple[str, float, int]]) -> None:
-        """Log ``JobResult.curves``: ``[(name, value, step), ...]`` in batches."""
-        now = int(time.time() * 1000)
-        self._log_metric_list([Metric(clean_name(n), float(v), now, int(s)) for n, v, s in curves])
-
     def log_artifact_dir(self, path: str | Path, artifact_path: str | None = None) -> None:
         """Copy a local folder into the run's artifacts (optional: checkpoints live in the store)."""
         retry(lambda: self.client.log_artifacts(self.run_id, str(path), artifact_path))

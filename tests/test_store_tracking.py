@@ -149,7 +149,6 @@ def test_params_metrics_curves(layout: Layout, ids: dict[str, str]) -> None:
     run = _start(layout, ids["act2"], "k3", **params)
     run.log_metrics({"mse_model/h=1": 0.25, "skipped": None, "nan": float("nan")}, step=3)
     run.log_curve("train/loss", [(s, 1.0 / (s + 1)) for s in range(2500)])
-    run.log_curves([("val_loss", 0.5, 0), ("val_loss", 0.4, 1)])
     run.finish()
     client = MlflowClient(tracking_uri=layout.mlflow_uri)
     data = client.get_run(run.run_id).data
@@ -161,7 +160,6 @@ def test_params_metrics_curves(layout: Layout, ids: dict[str, str]) -> None:
     assert "skipped" not in data.metrics
     history = client.get_metric_history(run.run_id, "train/loss")
     assert len(history) == 2500 and {m.step for m in history} == set(range(2500))
-    assert len(client.get_metric_history(run.run_id, "val_loss")) == 2
     # The run is in act2's experiment, not act1's.
     assert client.get_run(run.run_id).info.experiment_id == ids["act2"]
     assert _runs(layout, ids["act1"]) == []

@@ -3,9 +3,9 @@
 Committed result files are the ledger of "done" (tasks die with the driver); re-running the same
 command resumes. Application failures are recorded by the worker and re-run only with
 --retry-failed; their dependents are reported as blocked. The first SIGINT/SIGTERM stops
-submitting, cancels the submitted tasks (stragglers die with the cluster's shutdown) and marks
-their MLflow runs KILLED (the summary says
-`cancelled`); a second one exits the process at once with status 130. Workers' output goes to
+submitting, ends the submitted tasks by shutting Ray down (they die with their owner) and marks
+their MLflow runs KILLED (the summary says `cancelled`); a second one exits the process at once
+with status 130. Workers' output goes to
 each job's log, not to this terminal.
 """
 
@@ -224,23 +224,12 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     return summary
 
 
-def cancel_pending(ray, pending: dict, layout: Layout, wait_s: float = 10.0) -> set[str]:
-    """Cancel the submitted tasks (a running one gets KeyboardInterrupt; `force=True` races Ray's own
-    completion bookkeeping and can abort the driver) and wait up to `wait_s` for them to end; those
-    still running die with the cluster's shutdown. Returns the keys that had started."""
-    refs = list(pending)
-    started = {r["key"] for r in ledger.running(layout)} & {j.key for j in pending.values()}
-    for ref in refs:
-        try:
-            ray.cancel(ref, force=False)
-        except Exception:  # noqa: BLE001 - already finished, or the cluster is going down
-            pass
-    if refs:
-        try:
-            ray.wait(refs, num_returns=len(refs), timeout=wait_s)
-        except Exception:  # noqa: BLE001
-            pass
-    return started
+def cancel_pending(ray, pending: dict, layout: Layout) -> set[str]:
+    """The submitted jobs that had started when the run was stopped. Nothing is `ray.cancel`ed: in Ray
+    2.61 a cancel racing the task's own completion can abort the driver ("Tried to complete task that
+    was not pending"), with or without `force`; the tasks die with `ray.shutdown()` instead (a local
+    cluster's workers with the cluster, a remote cluster's tasks with their owner, this driver)."""
+    return {r["key"] for r in ledger.running(layout)} & {j.key for j in pending.values()}
 
 
 def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_uri: str, experiment_ids: list[str],

@@ -91,6 +91,8 @@ class FinetuneOutcome:
     history: list[dict] = field(default_factory=list)  # epoch 0 (base) then one row per epoch
     finished: bool = True  # False when `should_stop` ended the run early
     resumed_from_epoch: int = 0  # the resume point this call started from (0: none)
+    step_s: float | None = None  # mean optimizer-step wall of this call (None: no step taken)
+    steps_wall_s: float = 0.0  # wall of this call inside optimizer steps
 
 
 def loss_protocol(cfg: FinetuneConfig) -> str | None:
@@ -244,4 +246,5 @@ def finetune(base_dir: Path, dataset: Dataset, cfg: FinetuneConfig, seed: int, w
     return FinetuneOutcome(best_epoch=int(kept["epoch"]), best_val_skill=float(kept["val_skill"]),
                            base_val_skill=float(run.history[0]["val_skill"]), epochs_run=run.epochs_run,
                            steps=run.steps, wall_s=run.wall_s, steps_per_epoch=steps_per_epoch, history=run.history,
-                           finished=run.finished, resumed_from_epoch=run.resumed_from_epoch)
+                           finished=run.finished, resumed_from_epoch=run.resumed_from_epoch, step_s=run.step_s,
+                           steps_wall_s=run.steps_wall_s)

@@ -173,6 +173,8 @@ class FitOutcome:
     history: list[dict]  # per epoch: epoch, step, train_loss, lr, the row tags, the scores, wall_s
     finished: bool  # False when `should_stop` ended the run before its budget
     resumed_from_epoch: int  # the resume point this invocation started from (0: none)
+    step_s: float | None = None  # mean wall of one optimizer step of this invocation (batch, loss, update)
+    steps_wall_s: float = 0.0  # wall inside the step loops of this invocation (the rest: data, validation, I/O)
 
 
 def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, objective: Objective, epochs: int,
@@ -225,11 +227,13 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
     best, best_epoch, history = float(progress[best_key]), int(progress["best_epoch"]), progress["history"]
     wall_before = float(progress["wall_s"])
     finished = epoch >= epochs or step >= total_steps
+    step_wall, steps_here = 0.0, 0   # time inside the step loop of this invocation, and its steps
 
     while not finished:
         epoch += 1
         model.train()
         losses, lr = [], cfg.lr
+        t_loop = time.perf_counter()
         for batch in objective.batches(epoch, step):
             if step >= total_steps:
                 break
@@ -239,6 +243,8 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
             log("train_loss", losses[-1], step)
             if objective.lr_each_step:
                 log("lr", lr, step)
+        step_wall += time.perf_counter() - t_loop
+        steps_here += len(losses)
         scores = objective.validate(epoch)
         if is_better(scores[objective.select], best):
             best, best_epoch = scores[objective.select], epoch
@@ -254,4 +260,5 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
         if not finished and should_stop is not None and should_stop():
             break
     return FitOutcome(epochs_run=epoch, steps=step, wall_s=wall_before + time.perf_counter() - t_start,
-                      history=history, finished=finished, resumed_from_epoch=resumed_from)
+                      history=history, finished=finished, resumed_from_epoch=resumed_from,
+                      step_s=step_wall / steps_here if steps_here else None, steps_wall_s=step_wall)

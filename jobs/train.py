@@ -75,6 +75,8 @@ class TrainOutcome:
     history: list[dict] = field(default_factory=list)  # per epoch: epoch, step, train_loss, val_loss, lr, wall_s
     finished: bool = True  # False when `should_stop` ended the run before its budget
     resumed_from_epoch: int = 0  # the resume point this call started from (0: none)
+    step_s: float | None = None  # mean optimizer-step wall of this call (None: no step taken)
+    steps_wall_s: float = 0.0  # wall of this call inside optimizer steps
 
 
 @dataclass(frozen=True)
@@ -249,4 +251,5 @@ def train(dataset: Dataset, rung: str, model_cfg: dict, cfg: TrainConfig, seed: 
     test = evaluate_loss(best_model, seqs, test_windows, cfg.context, cfg.precision)
     return TrainOutcome(best_val_loss=kept["val_loss"], best_epoch=kept["epoch"], test_loss=test,
                         epochs_run=run.epochs_run, steps=run.steps, wall_s=run.wall_s, history=run.history,
-                        finished=run.finished, resumed_from_epoch=run.resumed_from_epoch)
+                        finished=run.finished, resumed_from_epoch=run.resumed_from_epoch, step_s=run.step_s,
+                        steps_wall_s=run.steps_wall_s)

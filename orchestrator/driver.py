@@ -26,6 +26,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
+from orchestrator.schedule import Slots, measured_means, priorities
 from orchestrator.verify import trusted_done
 from store import ledger
 from store.layout import Layout
@@ -165,11 +166,15 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
     # max_calls, so GPU tasks go through their own remote function
     remote_gpu = ray.remote(max_calls=1)(execute)
-    cpus = float(ray.cluster_resources().get("CPU", 1.0))
+    resources = ray.cluster_resources()
+    cpus = float(resources.get("CPU", 1.0))
     per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
     progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
     pending: dict[ray.ObjectRef, Job] = {}
-    waiting = {j.key: j for j in runnable}
+    # most work downstream first (critical path), and only what fits now, so Ray's queue keeps that order
+    prio = priorities(jobs, measured_means(layout, jobs))
+    waiting = {j.key: j for j in sorted(runnable, key=lambda j: -prio[j.key])}
+    slots = Slots(cpus, float(resources.get("GPU", 0.0)))
     blocked: set[str] = set()
     try:
         while (waiting or pending) and not stop.name:
@@ -178,7 +183,8 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 if any(d in summary.failed or d in blocked for d in j.dep_keys()):
                     blocked.add(key)
                     del waiting[key]
-                elif all(d in done for d in j.dep_keys()):
+                elif all(d in done for d in j.dep_keys()) and slots.fits(j, bool(pending)):
+                    slots.take(j)
                     task = remote_gpu if j.resources["num_gpus"] else remote
                     ref = task.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
                                        max_retries=cfg.ray.max_retries, retry_exceptions=False,
@@ -194,6 +200,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 if stop.name:
                     break   # a task that died of the same signal is no failure: cancel below
                 j = pending.pop(ref)
+                slots.give(j)
                 try:
                     res = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 - a system failure past Ray's retries

@@ -17,7 +17,10 @@ from store.results import read_results
 
 
 def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
-    """{(study, stage): {n, total_s, mean_s, max_s}} from the committed results' provenance."""
+    """{(study, stage): {n, total_s, mean_s, max_s[, step_s, outside]}} from the committed results' provenance.
+
+    Training stages add `step_s` (mean optimizer step) and `outside` (the mean share of a job's
+    wall spent outside optimizer steps: data, validation, checkpoints, MLflow)."""
     keys = {j.key for j in jobs}
     try:
         df = read_results(layout)
@@ -30,6 +33,10 @@ def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
     for (st, sg), g in df.groupby(["study", "stage"]):
         w = g["wall_s"].astype(float)
         out[(st, sg)] = {"n": int(len(g)), "total_s": float(w.sum()), "mean_s": float(w.mean()), "max_s": float(w.max())}
+        if "step_s" in g and g["step_s"].notna().any():
+            t = g[g["step_s"].notna() & (w > 0)]
+            out[(st, sg)]["step_s"] = float(t["step_s"].astype(float).mean())
+            out[(st, sg)]["outside"] = float((1 - t["steps_wall_s"].astype(float) / t["wall_s"].astype(float)).mean())
     return out
 
 
@@ -70,10 +77,12 @@ def cmd_status(args, sel) -> int:
         print(f"driver running: host {driver.get('host', '?')} pid {driver.get('pid', '?')} since "
               f"{driver.get('since', '?')}")
     print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'intr':>5} {'pend':>5} {'total':>6}  "
-          f"{'mean':>8} {'max':>8} {'sum':>8}")
+          f"{'mean':>8} {'max':>8} {'sum':>8} {'step':>8} {'outside':>7}")
     for (st, sg), c in sorted(cov.items()):
         d = durations.get((st, sg))
         dur = f"{d['mean_s']:>7.1f}s {d['max_s']:>7.1f}s {fmt_s(d['total_s']):>8}" if d else ""
+        if d and "step_s" in d:
+            dur += f" {d['step_s'] * 1e3:>6.1f}ms {d['outside']:>7.0%}"
         print(f"{st:<9} {sg:<18} {c['done']:>5} {c['failed']:>5} {c['running']:>5} {c['interrupted']:>5} "
               f"{c['pending']:>5} "
               f"{sum(c.values()):>6}  {dur}")

@@ -48,11 +48,11 @@ _TS = pa.timestamp("us", tz="UTC")
 CELL_COLUMNS: tuple[str, ...] = (
     "env", "world", "schedule", "rung", "seed", "eval_seed", "arm", "protocol", "tier", "horizon",
 )  # fmt: skip
-#: Provenance: added to every row of a job by :func:`write_result` (files of older roots lack the last three:
-#: they read as null).
+#: Provenance, added to every row by :func:`write_result` (older files lack the last five: read as null).
+#: Training stages only: `step_s` (mean optimizer step), `steps_wall_s` (wall inside them), committing attempt.
 PROVENANCE_COLUMNS: tuple[str, ...] = (
     "profile", "config_hash", "code_version", "started_at", "finished_at", "wall_s", "host",
-    "device", "precision", "hardware",
+    "device", "precision", "hardware", "step_s", "steps_wall_s",
 )  # fmt: skip
 
 RESULT_SCHEMA: pa.Schema = pa.schema(
@@ -84,6 +84,8 @@ RESULT_SCHEMA: pa.Schema = pa.schema(
         pa.field("device", pa.string()),
         pa.field("precision", pa.string()),
         pa.field("hardware", pa.string()),
+        pa.field("step_s", pa.float64()),
+        pa.field("steps_wall_s", pa.float64()),
     ]
 )
 COLUMNS: tuple[str, ...] = tuple(RESULT_SCHEMA.names)
@@ -153,8 +155,9 @@ def build_table(
                 record[name] = int(v)
         for name in _TS_COLUMNS:
             record[name] = _to_utc(name, record[name])
-        if record["wall_s"] is not None:
-            record["wall_s"] = float(record["wall_s"])
+        for name in ("wall_s", "step_s", "steps_wall_s"):
+            if record[name] is not None:
+                record[name] = float(record[name])
         records.append(record)
     if not records:
         return RESULT_SCHEMA.empty_table()
@@ -278,10 +281,7 @@ def _filter_expression(filters: Mapping[str, Any] | ds.Expression | None) -> ds.
 
 
 def _types_mapper(dtype: pa.DataType) -> Any:
-    # Keep integer cell fields integers even with nulls (seed, horizon, ...).
-    if pa.types.is_integer(dtype):
-        return pd.Int64Dtype()
-    return None
+    return pd.Int64Dtype() if pa.types.is_integer(dtype) else None   # integer cell fields stay so with nulls
 
 
 def read_table(
@@ -378,8 +378,7 @@ def _any_vanished(files: list[str], fs) -> bool:
 
 
 def _looks_like_vanished(exc: BaseException) -> bool:
-    text = str(exc)
-    return isinstance(exc, FileNotFoundError) or "No such file" in text or "not found" in text
+    return isinstance(exc, FileNotFoundError) or "No such file" in str(exc) or "not found" in str(exc)
 
 
 def read_results(

@@ -43,7 +43,8 @@ def test_schema_columns_and_nullability() -> None:
     assert required == {"key", "study", "stage", "metric", "value"}
     assert RESULT_SCHEMA.field("started_at").type == pa.timestamp("us", tz="UTC")
     assert RESULT_SCHEMA.field("horizon").type == pa.int64()
-    assert len(COLUMNS) == 25
+    assert len(COLUMNS) == 27
+    assert RESULT_SCHEMA.field("step_s").type == RESULT_SCHEMA.field("steps_wall_s").type == pa.float64()
 
 
 def test_round_trip_with_nulls(tmp_path: Path) -> None:

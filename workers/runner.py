@@ -110,7 +110,7 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
         layout.push_artifacts(job.stage, job.key)   # remote root: artifacts land before the result commits
         write_result(layout, job.study, job.stage, job.key, rows,
                      {**_prov(provenance), "started_at": started, "finished_at": datetime.now(UTC), "wall_s": wall,
-                      "host": host, **where.provenance()}, artifacts=checksum_folder(artifact_folder(layout, job.stage, job.key)))
+                      "host": host, **where.provenance(), **out.timing}, artifacts=checksum_folder(artifact_folder(layout, job.stage, job.key)))
         run.finish("FINISHED")
         ledger.clear_failure(layout, job.key)
         return {"key": job.key, "status": "done", "wall_s": wall}

@@ -29,6 +29,7 @@ class StageContext:
 class StageOutput:
     rows: list[dict]
     metrics: dict = field(default_factory=dict)     # summary metrics for MLflow
+    timing: dict = field(default_factory=dict)      # training stages: step_s, steps_wall_s (provenance)
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,11 @@ def stage_toy_data(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
     return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], metrics)
 
 
+def timing(out) -> dict:
+    """A training outcome's step timing for the result provenance (this attempt only)."""
+    return {"step_s": out.step_s, "steps_wall_s": out.steps_wall_s}
+
+
 def load_model(job: Job, layout: Layout, ctx: StageContext, role: str = "model"):
     """The checkpoint of input `role` on the job's device; refuses one of another rung."""
     model, meta = load_checkpoint(dep_dir(job, layout, role), ctx.device)
@@ -81,7 +86,8 @@ def stage_train(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
                "best_epoch": out.best_epoch, "test_loss": out.test_loss, "epochs_run": out.epochs_run,
                "optimizer_steps": out.steps, "train_wall_s": out.wall_s}
     attempt_only = {"resumed_from_epoch", "train_wall_s"}   # MLflow only: results stay attempt-independent
-    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items() if k not in attempt_only], metrics)
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items() if k not in attempt_only], metrics,
+                       timing(out))
 
 
 def stage_probe(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
@@ -112,6 +118,7 @@ def stage_finetune(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
                    layout.artifacts_dir(job.stage, job.key), log=ctx.log_metric, should_stop=ctx.should_stop)
     metrics = {"best_epoch": out.best_epoch, "best_val_skill": out.best_val_skill, "base_val_skill": out.base_val_skill,
                "epochs_run": out.epochs_run, "optimizer_steps": out.steps}
-    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], {**metrics, "ft_wall_s": out.wall_s})
+    return StageOutput([{"metric": k, "value": float(v)} for k, v in metrics.items()], {**metrics, "ft_wall_s": out.wall_s},
+                       timing(out))
 
 

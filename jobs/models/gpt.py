@@ -55,23 +55,29 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
         mask = torch.tril(torch.ones(cfg.context, cfg.context, dtype=torch.bool))
         self.register_buffer("mask", mask.view(1, 1, cfg.context, cfg.context), persistent=False)
+        self.register_buffer("hidden", ~self.mask, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C = x.shape
-        q, k, v = self.qkv(x).split(C, dim=2)  # 3 x (B, T, C)
         hs = C // self.n_head
-        q = q.view(B, T, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
-        k = k.view(B, T, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
-        v = v.view(B, T, self.n_head, hs).transpose(1, 2)  # (B, nh, T, hs)
+        # q, k, v of every head laid out (3, B, nh, T, hs) by one copy (the matmuls then need none)
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_head, hs).permute(2, 0, 3, 1, 4).contiguous().unbind(0)
         if self.attention == "sdpa":
             y = F.scaled_dot_product_attention(q, k, v, is_causal=True)  # (B, nh, T, hs)
         else:
-            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(hs))  # (B, nh, T, T)
-            att = att.masked_fill(~self.mask[:, :, :T, :T], float("-inf"))
+            att = q @ k.transpose(-2, -1)  # (B, nh, T, T)
+            # in place (the same arithmetic as out-of-place; autograd keeps only the scale and the mask)
+            att.mul_(1.0 / math.sqrt(hs)).masked_fill_(self.causal_hidden(T), float("-inf"))
             att = F.softmax(att, dim=-1)
             y = att @ v  # (B, nh, T, hs)
-        y = y.transpose(1, 2).contiguous().view(B, T, C)  # (B, T, C) heads side by side
+        y = y.transpose(1, 2).reshape(B, T, C)  # (B, T, C) heads side by side
         return self.proj(y)  # (B, T, C)
+
+    def causal_hidden(self, T: int) -> torch.Tensor:
+        """(1, 1, T, T) bool: True above the diagonal (the future a step must not see)."""
+        if self.hidden.shape[-1] != T:
+            return ~self.mask[:, :, :T, :T]
+        return self.hidden
 
 
 class MLP(nn.Module):

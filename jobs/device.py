@@ -76,10 +76,19 @@ def autocast(device: torch.device | str, precision: str) -> torch.autocast:
 
 
 def predictor(model: nn.Module, precision: str) -> Predictor:
-    """`model` called in `precision` on its own device; inputs from any device, outputs back on it."""
+    """`model` called in `precision` on its own device; inputs from any device, outputs back on it.
+
+    The function's `device` attribute names the model's device: a caller that builds its tokens
+    there (`jobs.rollout.rollout(..., device=predict.device)`) moves nothing per call."""
     device = next(model.parameters()).device
 
     def predict(tokens: torch.Tensor) -> torch.Tensor:
         with autocast(device, precision):
             return model(tokens.to(device)).float().to(tokens.device)
+    predict.device = device
     return predict
+
+
+def device_of(predict: Predictor) -> torch.device:
+    """Where `predict` computes (a `predictor`'s model device; the CPU for any other callable)."""
+    return torch.device(getattr(predict, "device", "cpu"))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from jobs.device import Predictor
+from jobs.device import Predictor, device_of
 from jobs.names import PROTOCOLS, TIERS, check
 from jobs.rollout import Episodes, rollout, start_points
 from jobs.sensing.dataset import Dataset, Norm
@@ -65,8 +65,10 @@ def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: n
     rows: list[dict] = []
     with torch.no_grad():
         for protocol in protocols:
+            # tokens built on the model's device: per step only the last prediction is used, one copy at the end
             preds = torch.cat([
-                rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context)
-                for i in range(0, len(ep_idx), batch)]).numpy()
+                rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context,
+                        device=device_of(predict))
+                for i in range(0, len(ep_idx), batch)]).cpu().numpy()
             rows += tier_scores(preds, ep.take(ep_idx), t0, ds.tiers, protocol)
     return rows

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from jobs import seeds
-from jobs.device import Predictor
+from jobs.device import Predictor, device_of
 from jobs.envs.latched import LatchedConfig, check_world, gate_channel, periods, simulate, velocity_channels
 from jobs.names import PROBE_SCHEDULES, PROTOCOLS, check
 from jobs.rollout import Episodes, rollout
@@ -112,7 +112,8 @@ def probe(predict: Predictor, rung: str, norm: Norm, world: str, schedule: str, 
     rows, curves = [], {}
     for protocol in PROTOCOLS:
         with torch.no_grad():
-            preds = norm.invert(rollout(predict, rung, ep, np.full(len(states), T0), HORIZON, protocol, CONTEXT).numpy())
+            preds = norm.invert(rollout(predict, rung, ep, np.full(len(states), T0), HORIZON, protocol, CONTEXT,
+                                         device=device_of(predict)).cpu().numpy())
         v = preds[:, :, vel].reshape(pcfg.pairs, 2, HORIZON, -1)
         peak = np.linalg.norm(v[:, 0] - v[:, 1], axis=-1).max(axis=-1)               # (K,)
         rows.append({"protocol": protocol, "metric": "peak_separation", "value": float(peak.mean())})

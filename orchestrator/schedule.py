@@ -1,12 +1,14 @@
-"""Which ready job the driver submits first: the one with the most work downstream (critical path).
+"""Which ready job the driver submits first: the one with the most work downstream.
 
-A job's priority is its own expected wall plus the largest priority among the jobs that depend on
-it, i.e. the length of the longest chain of work it starts. Expected walls per (study, stage) are
-the mean walls of that stage's jobs already committed in this root, else :data:`STAGE_WEIGHTS`
-(seconds measured on the `local` profile on a 2-core CPU; only their ratios matter). With these
-priorities a long chain (SAC policy -> collection -> trainings -> evaluations and control) starts
-before independent short jobs, and the driver only submits what the cluster can run now, so Ray's
-own queue cannot reorder it.
+A job's priority is its own expected wall plus the expected walls of every job that depends on it,
+directly or through others (each counted once). Expected walls per (study, stage) are the mean
+walls of that stage's jobs already committed in this root, else :data:`STAGE_WEIGHTS` (seconds
+measured on the `local` profile on a 2-core CPU; only their ratios matter). So a SAC policy and
+its collection, which feed dozens of trainings, evaluations, control and fine-tuning jobs, start
+before Act 3's trainings, whose one probe each is all that waits on them; ties keep the plan's
+order. The driver submits only what the cluster can run now, so Ray's own queue cannot reorder it.
+(The longest chain alone would rank a collection, with short jobs below it, behind an Act 3
+training; total downstream work does not.)
 """
 
 from __future__ import annotations
@@ -46,31 +48,27 @@ def measured_means(layout, jobs: list[Job]) -> dict[tuple[str, str], float]:
 
 
 def priorities(jobs: list[Job], measured: dict[tuple[str, str], float] | None = None) -> dict[str, float]:
-    """{key: own expected wall + the longest chain of expected walls downstream of it}."""
+    """{key: own expected wall + the expected walls of all its descendants (each once)}."""
     by_key = {j.key: j for j in jobs}
     dependents: dict[str, list[str]] = defaultdict(list)
     for j in jobs:
         for d in j.dep_keys():
             if d in by_key:
                 dependents[d].append(j.key)
-    prio: dict[str, float] = {}
-    # iterative post-order: a job's priority needs its dependents' first (the grid is a DAG)
-    for root in by_key:
-        if root in prio:
-            continue
+    below: dict[str, frozenset[str]] = {}   # descendants of each job
+    for root in by_key:   # iterative post-order: a job's descendants need its dependents' first
         stack = [(root, False)]
         while stack:
             key, expanded = stack.pop()
-            if key in prio:
+            if key in below:
                 continue
             if not expanded:
                 stack.append((key, True))
-                stack.extend((d, False) for d in dependents[key] if d not in prio)
+                stack.extend((d, False) for d in dependents[key] if d not in below)
                 continue
-            j = by_key[key]
-            below = max((prio[d] for d in dependents[key]), default=0.0)
-            prio[key] = stage_weight(j.study, j.stage, measured) + below
-    return prio
+            below[key] = frozenset().union(*(below[d] | {d} for d in dependents[key]))
+    weight = {k: stage_weight(j.study, j.stage, measured) for k, j in by_key.items()}
+    return {k: weight[k] + sum(weight[d] for d in below[k]) for k in by_key}
 
 
 class Slots:

@@ -15,3 +15,26 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def smoke_act1(tmp_path_factory):
+    """The whole smoke Act 1 grid run once through the real CLI (Ray, MLflow, Parquet), shared by the
+    end-to-end tests of Act 1, Act 2 and fine-tuning: (root, the run's stderr). Tests that write
+    into a root work on a copy (`copy_root`), so this one stays as the run left it."""
+    import os
+    import subprocess
+    import sys
+    root = tmp_path_factory.mktemp("smoke-act1") / "root"
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act1",
+                        "--root", str(root)], capture_output=True, text=True, timeout=900, env=env)
+    assert p.returncode == 0, f"{p.stdout}\n{p.stderr}"
+    return root, p.stderr
+
+
+def copy_root(src, dst):
+    """A copy of a finished store root (results, artifacts, MLflow database, ledger) to run on."""
+    import shutil
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("report", "driver.lock"))
+    return dst

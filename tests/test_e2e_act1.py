@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
+from conftest import copy_root
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 ONE = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[jitter50]", "--set", "seeds=[0]",
@@ -29,19 +30,20 @@ def values(root: Path) -> dict:
     return out
 
 
-def test_same_job_key_twice_gives_identical_metrics(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    for root in (a, b):
-        cli("run", "--profile", "smoke", "--study", "act1", "--root", str(root), *ONE)
-    va, vb = values(a), values(b)
-    assert set(va) == set(vb) and len(va) == 4            # train_policy, collect, train, evaluate
-    assert va == vb                                        # same keys, bit-identical values
+def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
+    """One cell run alone in a fresh root gives the same keys, bit for bit, as in the whole grid's root."""
+    one = tmp_path / "one"
+    cli("run", "--profile", "smoke", "--study", "act1", "--root", str(one), *ONE)
+    va, vall = values(one), values(smoke_act1[0])
+    assert len(va) == 4                                    # train_policy, collect, train, evaluate
+    assert set(va) <= set(vall)                            # the same job keys ...
+    assert va == {name: vall[name] for name in va}         # ... and bit-identical values
 
 
-def test_smoke_act1_dag_and_tables(tmp_path):
-    root = tmp_path / "s"
-    p = cli("run", "--profile", "smoke", "--study", "act1", "--root", str(root))
-    assert "168 ran" in p.stderr
+def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
+    src, stderr = smoke_act1
+    assert "168 ran" in stderr
+    root = copy_root(src, tmp_path / "s")
     cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
     t = pd.read_csv(root / "report" / "tables" / "act1_prediction.csv")
     assert list(t.columns) == ["protocol", "env", "schedule", "A-ZOH", "F-blind", "F", "delta", "half_width", "n"]

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pandas as pd
+from conftest import copy_root
 from mlflow import MlflowClient
 
 from orchestrator.config import load_profile
@@ -55,8 +56,8 @@ def test_paper_act2_plan_72_control_9_reference_on_three_seed_checkpoints():
     assert len({j.key for j in both}) == len(both)
 
 
-def test_smoke_act2_to_control_table_and_episode_resume(tmp_path):
-    root = tmp_path / "a2"
+def test_smoke_act2_to_control_table_and_episode_resume(tmp_path, smoke_act1):
+    root = copy_root(smoke_act1[0], tmp_path / "a2")     # Act 1's jobs committed: Act 2 reuses their keys
     for args in (["run"], ["report"]):
         p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study", "act2",
                             "--root", str(root)], capture_output=True, text=True, timeout=900, env=ENV)

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pandas as pd
+from conftest import copy_root
 
 from orchestrator.config import load_profile
 from orchestrator.grid import plan
@@ -37,8 +38,8 @@ def test_local_finetune_plan_adds_the_cutoff_arm_on_the_same_bases():
     assert paper.isdisjoint(j.key for j in ft if j.cell["arm"] == "aligned_cutoff")
 
 
-def test_smoke_finetune_to_table(tmp_path):
-    root = tmp_path / "ft"
+def test_smoke_finetune_to_table(tmp_path, smoke_act1):
+    root = copy_root(smoke_act1[0], tmp_path / "ft")     # the base checkpoints: Act 1's committed jobs
     for args in (["run"], ["report"]):
         p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study",
                             "finetune", "--root", str(root), *SMALL], capture_output=True, text=True, timeout=900,

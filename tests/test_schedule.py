@@ -11,22 +11,23 @@ def job(key: str, study: str, stage: str, deps: tuple[str, ...] = (), cpus: floa
                {"num_cpus": cpus, "num_gpus": gpus})
 
 
-def test_priorities_are_longest_downstream_chains_worked_by_hand():
-    # weights: policy 10, collect 4, train 3, evaluate 1, toy 2 (measured override every stage)
+def test_priorities_are_total_downstream_work_worked_by_hand():
+    # weights: policy 10, collect 4, train 3, evaluate 1, toy 2, toy_train 15 (measured override every stage)
     measured = {("s", "policy"): 10.0, ("s", "collect"): 4.0, ("s", "train"): 3.0, ("s", "evaluate"): 1.0,
-                ("s", "toy"): 2.0}
+                ("s", "toy"): 2.0, ("s", "toy_train"): 15.0}
     jobs = [job("p", "s", "policy"), job("c", "s", "collect", ("p",)),
             job("t1", "s", "train", ("c",)), job("t2", "s", "train", ("c",)),
             job("e1", "s", "evaluate", ("t1",)), job("e2", "s", "evaluate", ("t1", "c")),
-            job("toy", "s", "toy")]
+            job("toy", "s", "toy"), job("tt", "s", "toy_train", ("toy",))]
     prio = priorities(jobs, measured)
     assert prio["e1"] == prio["e2"] == 1.0
-    assert prio["t1"] == 3.0 + 1.0 and prio["t2"] == 3.0
-    assert prio["c"] == 4.0 + 4.0            # the longer branch: through t1
-    assert prio["p"] == 10.0 + 8.0
-    assert prio["toy"] == 2.0
-    order = sorted(prio, key=lambda k: -prio[k])
-    assert order[0] == "p" and order.index("toy") > order.index("t2")
+    assert prio["t1"] == 3.0 + 1.0 + 1.0 and prio["t2"] == 3.0
+    assert prio["c"] == 4.0 + (3 + 3) + (1 + 1)     # e2 depends on c directly and through t1: counted once
+    assert prio["p"] == 10.0 + 12.0
+    assert prio["tt"] == 15.0 and prio["toy"] == 17.0
+    assert prio["c"] < prio["toy"] < prio["p"]      # 12 < 17 < 22
+    measured[("s", "toy_train")] = 5.0   # now the chain below c (4+3+1 = 8) is longer than below toy (2+5)
+    assert priorities(jobs, measured)["c"] > priorities(jobs, measured)["toy"]
 
 
 def test_weights_fall_back_from_measured_to_table_to_default():
@@ -59,12 +60,10 @@ def test_priorities_cover_the_whole_local_grid():
     jobs = plan(load_profile("local"), "all")
     prio = priorities(jobs)
     assert set(prio) == {j.key for j in jobs}
-    by_key = {j.key: j for j in jobs}
-    for j in jobs:   # a job outranks each of its inputs' dependents: an input always ranks above its user
+    for j in jobs:   # an input always ranks above each job that uses it
         for d in j.dep_keys():
             assert prio[d] > prio[j.key]
-    policies = [j for j in jobs if j.stage == "train_policy"]
-    act3 = [j for j in jobs if j.study == "act3" and j.stage == "train"]
-    assert policies and act3
-    assert min(prio[p.key] for p in policies) > max(prio[t.key] for t in act3)   # SAC first, then Act 3
-    assert len(by_key) == len(jobs)
+    first = lambda stage, study=None: [prio[j.key] for j in jobs if j.stage == stage and study in (None, j.study)]  # noqa: E731
+    # SAC policies and collections before any Act 3 job; an Act 3 training after every collection
+    assert min(first("train_policy")) > max(first("toy_data")) and min(first("collect")) > max(first("toy_data"))
+    assert min(first("collect")) > max(first("train", "act3"))

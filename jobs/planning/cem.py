@@ -79,8 +79,8 @@ def cem_optimize(rollout_fn: RolloutFn, mean: torch.Tensor, cfg: CEMConfig, gene
         raise ValueError(f"mean must be (horizon={cfg.horizon}, A), got {tuple(mean.shape)}")
     mean = mean.clone()
     std = torch.full_like(mean, cfg.init_std * cfg.beta)
-    best = elite_mean = float("nan")
-    for _ in range(cfg.iterations):
+    returns = top = None
+    for _ in range(cfg.iterations):   # no host sync inside: the scores are read once, after the loop
         r = sample_residuals(mean, std, cfg.candidates, cfg.beta, generator, cfg.keep_mean)  # (H, N, A)
         returns = rollout_fn(r).float()  # (N,)
         if returns.shape != (cfg.candidates,):
@@ -90,7 +90,7 @@ def cem_optimize(rollout_fn: RolloutFn, mean: torch.Tensor, cfg: CEMConfig, gene
         elites = r[:, top]  # (H, E, A)
         mean = elites.mean(dim=1)  # (H, A)
         std = elites.std(dim=1, unbiased=False).clamp_min(cfg.min_std * cfg.beta)  # (H, A)
-        best, elite_mean = float(returns[top[0]]), float(returns[top].mean())
+    best, elite_mean = float(returns[top[0]]), float(returns[top].mean())   # the last iteration's
     return CEMResult(mean, std, best, elite_mean)
 
 

@@ -287,7 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'-' * w0}  {'-' * w1}  ----")
     for what, value, note in rows:
         print(f"{what:<{w0}}  {value:>{w1}}  {note}")
-    print(f"\nhost: {os.cpu_count()} CPUs, load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    from jobs import hardware
+    print(f"\ncpu: {hardware.cpu_summary()}")
+    print(f"host: {os.cpu_count()} CPUs, load average {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     return 0
 
 

@@ -6,8 +6,9 @@ rung F, SAC actor [256, 256]. Weights are random (timing does not depend on them
 is taken at a steady-state step (t = 100: a full 32-token real context).
 
 Measured in one run, per context mode (`jobs.planning.ensemble`):
-- `begin` (per-decision caches) + `cem_plan` = one decision; the share of it spent in model
-  calls (`StackedGPT.forward`, timed by wrapping it, CUDA-synchronized);
+- `begin` (per-decision caches) + `cem_plan` = one decision, synchronized once before and once
+  after (no sync per model call); then one more decision with every `StackedGPT.forward` call
+  timed (CUDA-synchronized) for the share of the decision spent in model calls;
 - the naive loop (`EnsembleDynamics.naive_rollout`: each member and candidate separately, the
   whole window through `WorldModel.forward` every imagined step) on `--naive-candidates`
   candidates for one iteration, EXTRAPOLATED linearly to candidates x iterations;
@@ -37,6 +38,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jobs import hardware  # noqa: E402
+from jobs.device import resolve_precision  # noqa: E402
 from jobs.models.gpt import WorldModel, WorldModelConfig  # noqa: E402
 from jobs.models.stacked import StackedGPT  # noqa: E402
 from jobs.names import CONTEXT_MODES  # noqa: E402
@@ -93,6 +96,11 @@ def build(args) -> tuple[list, Policy, AsyncContext]:
     return models, policy, ctx
 
 
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 class ModelTimer:
     """Wraps `gpt_cls.forward` (StackedGPT's) to accumulate its wall time (synchronizing CUDA)."""
 
@@ -127,7 +135,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--modes", default="sliding,growing", help=f"comma list of {CONTEXT_MODES}")
-    p.add_argument("--precision", default="fp32,bf16", help="comma list of fp32, bf16")
+    p.add_argument("--precision", default="fp32,bf16", help="comma list of fp32, bf16, auto (what jobs pick here)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--horizon", type=int, default=12)
     p.add_argument("--candidates", type=int, default=256)
@@ -155,6 +163,7 @@ def run(args: argparse.Namespace) -> dict:
                     beta=0.3)   # the paper profile's act2.cem.beta
     N, M, I, H = args.candidates, args.members, args.iterations, args.horizon
     env = "Ant-v4" if args.obs == 27 else "HalfCheetah-v4"
+    print(f"cpu: {hardware.cpu_summary()}")
     print(f"device {device} threads {args.threads} | N={N} elites={args.elites} iters={I} H={H} members={M} "
           f"| model d128 L4 ctx32 in={cfg_m.in_dim} out={cfg_m.out_dim} | torch {torch.__version__}")
     results: dict = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "runs": []}
@@ -179,30 +188,37 @@ def run(args: argparse.Namespace) -> dict:
 
     for mode in args.modes.split(","):
         for precision in args.precision.split(","):
+            asked, precision = precision, resolve_precision(precision, device)
             dyn = EnsembleDynamics(env, models, policy, H, mode, precision, device=device)
-            times, shares = [], []
-            for rep in range(args.repeats + 1):
+
+            def decide(rep: int, dyn: EnsembleDynamics = dyn) -> float:
+                """One decision's wall, synchronized once before and once after (none per call)."""
                 gen = torch.Generator(device=device).manual_seed(rep)
-                with ModelTimer(device) as timer:
-                    timer.sync()
-                    t0 = time.perf_counter()
-                    decision = dyn.begin(ctx)
-                    cem_plan(partial(dyn.score, decision), torch.zeros(H, args.act, device=device), cem, gen)
-                    timer.sync()
-                    dt = time.perf_counter() - t0
-                if rep:  # rep 0 is the warm-up
-                    times.append(dt)
-                    shares.append(timer.total / dt)
+                sync(device)
+                t0 = time.perf_counter()
+                decision = dyn.begin(ctx)
+                cem_plan(partial(dyn.score, decision), torch.zeros(H, args.act, device=device), cem, gen)
+                sync(device)
+                return time.perf_counter() - t0
+
+            decide(0)   # warm-up
+            times = [decide(rep) for rep in range(1, args.repeats + 1)]
+            # the share in model calls from one more decision with each call timed (and, on CUDA, synchronized:
+            # that decision is slower than the untimed ones above, so the share is an upper bound there)
+            with ModelTimer(device) as timer:
+                timed = decide(args.repeats + 1)
+            shares = [timer.total / timed]
             med = statistics.median(times)
             f = flops[mode]
-            row = {"mode": mode, "precision": precision, "decision_s": med, "all_s": times,
+            row = {"mode": mode, "precision": precision, "asked": asked, "decision_s": med, "all_s": times,
                    "model_share": statistics.median(shares), "model_calls": timer.calls,
                    "gflop": f / 1e9, "gflops_per_s": f / 1e9 / (med * statistics.median(shares)),
                    "speedup_vs_naive_extrapolated": naive_decision / med}
             results["runs"].append(row)
             vs_naive = "" if math.isnan(naive_decision) else \
                 f"; naive (extrapolated) / this = {row['speedup_vs_naive_extrapolated']:.0f}x"
-            print(f"{mode:>9} {precision}: {med:.3f} s per decision (runs {', '.join(f'{x:.3f}' for x in times)}), "
+            label = precision if asked == precision else f"{asked}={precision}"
+            print(f"{mode:>9} {label}: {med:.3f} s per decision (runs {', '.join(f'{x:.3f}' for x in times)}), "
                   f"model calls {row['model_share'] * 100:.0f}% ({timer.calls} calls), {row['gflop']:.0f} GFLOP "
                   f"-> {row['gflops_per_s']:.0f} GFLOP/s in model calls{vs_naive}")
     if args.json:

@@ -6,7 +6,9 @@ Measures, side by side in one run (rounds interleaved, so background load hits a
 - a plain fp32 loop: `nn.TransformerEncoder` (norm_first, batch_first, causal mask, GELU,
   dropout 0) with the same d_model/layers/heads/ff, input projection, positional embedding, head,
   AdamW and grad clipping;
-- the machine's fp32 and bf16 matmul rates (square matmuls) as a ceiling.
+- the machine's fp32 and bf16 matmul rates (square matmuls) as a ceiling;
+- the CPU model and flags, what `precision: auto` picks here, and a torch.profiler top 10 of the
+  project step at that precision.
 
 Usage: python benchmarks/train_throughput.py [--device cpu] [--steps 20] [--threads 2]
 """
@@ -26,6 +28,8 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jobs import hardware  # noqa: E402
+from jobs.device import resolve_precision  # noqa: E402
 from jobs.models.gpt import WorldModel, WorldModelConfig, param_count  # noqa: E402
 from jobs.train import TrainConfig, make_optimizer, train_step  # noqa: E402
 from orchestrator.config import load_profile  # noqa: E402
@@ -112,6 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--context", type=int, default=32)
     p.add_argument("--in-dim", type=int, default=57, help="token width (57 = F rung, 17 channels, 6 actions)")
     p.add_argument("--out-dim", type=int, default=17)
+    p.add_argument("--no-profile", dest="profile", action="store_false", help="skip the torch.profiler top 10")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -121,10 +126,13 @@ def main(argv: list[str] | None = None) -> None:
     batch = (torch.randn(args.batch, args.context, args.in_dim, generator=g).to(device),
              torch.randn(args.batch, args.context, args.out_dim, generator=g).to(device),
              torch.ones(args.batch, args.context, dtype=torch.bool).to(device))
+    auto = resolve_precision("auto", device)
     variants = {"project bf16": project_step(cfg, batch, "bf16", device),
                 "project fp32": project_step(cfg, batch, "fp32", device),
                 "project bf16, attention=sdpa": project_step(cfg, batch, "bf16", device, "sdpa"),
                 "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
+    print(f"cpu: {hardware.cpu_summary()}")
+    print(f"precision auto -> {auto}" + ("" if device.type == "cuda" else f" ({hardware.cpu_bf16_decision()['by']})"))
     print(f"device={device} threads={torch.get_num_threads()} batch={args.batch}x{args.context} "
           f"d_model={cfg.d_model} layers={cfg.n_layer} heads={cfg.n_head} "
           f"params={param_count(WorldModel(cfg, torch.Generator()))}")
@@ -146,8 +154,20 @@ def main(argv: list[str] | None = None) -> None:
     plain = med["plain fp32 (nn.TransformerEncoder)"]
     print(f"ratio project bf16 / plain fp32: {plain / med['project bf16']:.2f}x")
     print(f"ratio project fp32 / plain fp32: {plain / med['project fp32']:.2f}x")
+    print(f"ratio project at auto ({auto}) / plain fp32: {plain / med[f'project {auto}']:.2f}x  "
+          f"(optimizer steps/s: {1 / med[f'project {auto}']:.2f} vs {1 / plain:.2f})")
     for dtype in (torch.float32, torch.bfloat16):
         print(f"matmul 2048^2 {str(dtype).removeprefix('torch.'):9s} {matmul_gflops(dtype, device):8.0f} GFLOP/s")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+        step = variants[f"project {auto}"]
+        with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])) as prof:
+            for _ in range(5):
+                step()
+            sync(device)
+        print(f"torch.profiler, project step at {auto}, 5 steps, top 10 by self time:")
+        print(prof.key_averages().table(sort_by="self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total",
+                                        row_limit=10, max_name_column_width=40))
     flops = 6 * param_count(WorldModel(cfg, torch.Generator())) * args.batch * args.context
     print(f"model matmul work ~{flops / 1e9:.1f} GFLOP/step (6 x params x tokens, attention excluded): "
           f"project bf16 sustains {flops / med['project bf16'] / 1e9:.0f} GFLOP/s")

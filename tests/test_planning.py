@@ -176,6 +176,24 @@ def test_stacked_forward_matches_each_model_with_and_without_prefix_cache(precis
     assert torch.allclose(out[:, 0, 0], ref[:, 0, 7], **tol)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_batched_single_query_path_equals_the_multiply_add_loop(precision):
+    """The GPU's one-contraction path for a KV-cache step gives the CPU loop's numbers (run here on the CPU)."""
+    torch.manual_seed(1)
+    models = [m for m, _ in tiny_models("F")]
+    loop, batched = StackedGPT(models, precision), StackedGPT(models, precision)
+    assert not loop.batched_single_query
+    batched.batched_single_query = True
+    x = torch.randn(3, 4, 8, token_dim("F", D, A))
+    _, kv = loop.forward(x[:, :1, :5], 0)
+    caches = [g.new_cache(4, 3) for g in (loop, batched)]
+    prefixes = [g.make_prefix([t[:, 0] for t in kv]) for g in (loop, batched)]
+    for j in range(5, 8):
+        a, _ = loop.forward(x[:, :, j:j + 1], j, prefixes[0], caches[0])
+        b, _ = batched.forward(x[:, :, j:j + 1], j, prefixes[1], caches[1])
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-6)   # the same sums, another order
+
+
 @pytest.mark.parametrize("rung", ["F", "A-ZOH", "F-blind"])
 @pytest.mark.parametrize("mode", ["sliding", "growing", "recompute"])
 @pytest.mark.parametrize("t", [0, 3, 20])  # no context, a short one, a full window that slides

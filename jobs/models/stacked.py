@@ -52,7 +52,8 @@ class StackedGPT:
       output projection as (sum_j p_j v_j) @ W_proj = p @ (V W_proj), extra input rows of it.
       So the prefix costs no extra op, for all N x S query rows at once;
     - a candidate's own keys (at most H): one query (the KV-cache step) by a batched fp32
-      dot product (`einsum`) and a multiply-add per key, several (the sliding window) by
+      dot product (`einsum`) and a multiply-add per key (on a GPU one batched contraction
+      instead, `batched_single_query`), several (the sliding window) by
       batched matmuls over (M, N, heads); either way the per-head softmax runs over
       [prefix scores, own scores] together, as one softmax over the whole window would;
     - bf16: the matmuls after a LayerNorm (qkv, fc) take their bias as an extra input row, the
@@ -101,6 +102,9 @@ class StackedGPT:
         self._zeros = torch.zeros(C, device=self.pos.device)
         self._masks: dict[tuple, torch.Tensor] = {}
         self._bufs: dict[tuple, torch.Tensor] = {}
+        # one query against its own cached keys: a per-key multiply-add loop on the CPU, one batched
+        # contraction on a GPU (where each loop step would be a kernel launch)
+        self.batched_single_query = self.pos.device.type != "cpu"
 
     def _cast(self, w: torch.Tensor, b: torch.Tensor) -> Linear:
         return w.to(self.compute_dtype), b.to(self.compute_dtype)
@@ -200,7 +204,10 @@ class StackedGPT:
         p = torch.softmax(s, dim=-1)  # (M, N, nh, Sq, P + T); fp32 inside, bf16 out for bf16 scores
         p_own = p[..., n_prefix:]                                                        # (M, N, nh, Sq, T)
         out = torch.empty(M, N, Sq, C + nh * n_prefix, dtype=self.compute_dtype, device=q.device)
-        if Sq == 1:  # y = sum_t p_t v_t, one fused multiply-add per own token
+        if Sq == 1 and self.batched_single_query:  # y = sum_t p_t v_t as one batched contraction (GPU)
+            y = torch.einsum("mnht,mnthd->mnhd", p_own.float().reshape(M, N, nh, T), v.float().reshape(M, N, T, nh, hs))
+            out[..., :C] = y.reshape(M, N, 1, C)
+        elif Sq == 1:  # y = sum_t p_t v_t, one fused multiply-add per own token (CPU: the faster way here)
             p_own = p_own.float().reshape(M, N, nh, T, 1)
             v_heads = v.reshape(M, N, T, nh, hs)
             y = p_own[:, :, :, 0] * v_heads[:, :, 0]

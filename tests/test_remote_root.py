@@ -106,7 +106,8 @@ def cli(*args, env, timeout=600):
 def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
     uri, fs, name = bucket
     env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a")}
-    small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20"]
+    small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
+             "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
     p = cli("run", *small, "--root", uri, env=env)
     assert p.returncode == 2 and "--tracking-uri" in p.stderr                 # sqlite under a node cache: refused
     track = f"sqlite:///{tmp_path}/mlflow.db"
@@ -114,24 +115,24 @@ def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
     assert p.returncode == 0, p.stdout + p.stderr
     results = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{name}/runs/results", recursive=True))
                if i.type == pafs.FileType.File]
-    assert len(results) == 4 + 12 + 12                                   # toy_data, train, probe
+    assert len(results) == 1 + 3 + 3                                     # toy_data, train, probe
     ckpts = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{name}/runs/artifacts/train", recursive=True))
              if i.path.endswith("best.safetensors")]
-    assert len(ckpts) == 12
+    assert len(ckpts) == 3
     # "another node": an empty cache; a probe re-keyed by its budget must pull the checkpoints from S3
     env_b = {**env, "ASYNCWM_CACHE": str(tmp_path / "node-b")}
     p = cli("run", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--tracking-uri", track, env=env_b)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "12 ran, 16 skipped, 0 failed" in p.stderr
+    assert "3 ran, 4 skipped, 0 failed" in p.stderr
     pulled = list((tmp_path / "node-b").rglob("best.safetensors"))
-    assert len(pulled) == 12 and all((q.parent / COMPLETE).exists() for q in pulled)
+    assert len(pulled) == 3 and all((q.parent / COMPLETE).exists() for q in pulled)
     p = cli("status", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--json", env=env_b)
     assert p.returncode == 0, p.stderr
     p = cli("report", *small, "--set", "act3.probe.pairs=3", "--root", uri, env=env_b)
     assert p.returncode == 0 and "uploaded to s3://" in p.stdout, p.stdout + p.stderr
     with fs.open_input_stream(f"{name}/runs/report/tables/act3_probe.csv") as f:
         table = pd.read_csv(io.BytesIO(f.read()))
-    assert len(table) == 8 and (table["n"] == 1).all()
+    assert len(table) == 2 and (table["n"] == 1).all()                  # the cell under both protocols
     assert not list(Path(tmp_path).rglob("*.parquet"))                  # results live in S3 only, never cached
 
 

@@ -2,7 +2,7 @@
 
 A job's priority is its own expected wall plus the expected walls of every job that depends on it,
 directly or through others (each counted once). Expected walls per (study, stage) are the mean
-walls of that stage's jobs already committed in this root, else :data:`STAGE_WEIGHTS` (seconds
+walls of that stage's jobs of this plan already committed in the root, else :data:`STAGE_WEIGHTS` (seconds
 measured on the `local` profile on a 2-core CPU; only their ratios matter). So a SAC policy and
 its collection, which feed dozens of trainings, evaluations, control and fine-tuning jobs, start
 before Act 3's trainings, whose one probe each is all that waits on them; ties keep the plan's
@@ -33,18 +33,37 @@ def stage_weight(study: str, stage: str, measured: dict[tuple[str, str], float] 
     return STAGE_WEIGHTS.get((study, stage), STAGE_WEIGHTS.get(stage, DEFAULT_WEIGHT))
 
 
-def measured_means(layout, jobs: list[Job]) -> dict[tuple[str, str], float]:
-    """Mean committed job wall per (study, stage) in this root ({} when nothing is committed yet)."""
+def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
+    """{(study, stage): {n, total_s, mean_s, max_s[, step_s, outside]}} from the committed results' provenance.
+
+    Training stages add `step_s` (mean optimizer step) and `outside` (the mean share of a job's
+    wall spent outside optimizer steps: data, validation, checkpoints, MLflow)."""
+    keys = {j.key for j in jobs}
     from store.results import read_results
     try:
-        df = read_results(layout, columns=["key", "study", "stage", "wall_s"])
-    except (FileNotFoundError, OSError, ValueError):
+        df = read_results(layout, columns=["key", "study", "stage", "wall_s", "step_s", "steps_wall_s"])
+    except FileNotFoundError:
         return {}
     if df.empty:
         return {}
-    df = df.drop_duplicates("key").dropna(subset=["wall_s"])
-    df = df[df["wall_s"] > 0]
-    return {(st, sg): float(g["wall_s"].mean()) for (st, sg), g in df.groupby(["study", "stage"])}
+    df = df[df["key"].isin(keys)].drop_duplicates("key")
+    out = {}
+    for (st, sg), g in df.groupby(["study", "stage"]):
+        w = g["wall_s"].astype(float)
+        out[(st, sg)] = {"n": int(len(g)), "total_s": float(w.sum()), "mean_s": float(w.mean()), "max_s": float(w.max())}
+        if "step_s" in g and g["step_s"].notna().any():
+            t = g[g["step_s"].notna() & (w > 0)]
+            out[(st, sg)]["step_s"] = float(t["step_s"].astype(float).mean())
+            out[(st, sg)]["outside"] = float((1 - t["steps_wall_s"].astype(float) / t["wall_s"].astype(float)).mean())
+    return out
+
+
+def measured_means(layout, jobs: list[Job]) -> dict[tuple[str, str], float]:
+    """Mean job wall per (study, stage) over this plan's committed jobs ({} when none is committed)."""
+    try:
+        return {stage: d["mean_s"] for stage, d in stage_durations(layout, jobs).items() if d["mean_s"] > 0}
+    except (OSError, ValueError):
+        return {}
 
 
 def priorities(jobs: list[Job], measured: dict[tuple[str, str], float] | None = None) -> dict[str, float]:

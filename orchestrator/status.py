@@ -11,33 +11,9 @@ import sys
 from collections import Counter
 
 from orchestrator.progress import fmt_s
+from orchestrator.schedule import stage_durations
 from orchestrator.states import job_states, live_running
 from store import ledger
-from store.results import read_results
-
-
-def stage_durations(layout, jobs) -> dict[tuple[str, str], dict]:
-    """{(study, stage): {n, total_s, mean_s, max_s[, step_s, outside]}} from the committed results' provenance.
-
-    Training stages add `step_s` (mean optimizer step) and `outside` (the mean share of a job's
-    wall spent outside optimizer steps: data, validation, checkpoints, MLflow)."""
-    keys = {j.key for j in jobs}
-    try:
-        df = read_results(layout)
-    except FileNotFoundError:
-        return {}
-    if df.empty:
-        return {}
-    df = df[df["key"].isin(keys)].drop_duplicates("key")
-    out = {}
-    for (st, sg), g in df.groupby(["study", "stage"]):
-        w = g["wall_s"].astype(float)
-        out[(st, sg)] = {"n": int(len(g)), "total_s": float(w.sum()), "mean_s": float(w.mean()), "max_s": float(w.max())}
-        if "step_s" in g and g["step_s"].notna().any():
-            t = g[g["step_s"].notna() & (w > 0)]
-            out[(st, sg)]["step_s"] = float(t["step_s"].astype(float).mean())
-            out[(st, sg)]["outside"] = float((1 - t["steps_wall_s"].astype(float) / t["wall_s"].astype(float)).mean())
-    return out
 
 
 def cmd_status(args, sel) -> int:

@@ -53,9 +53,9 @@ class CausalSelfAttention(nn.Module):
         self.attention = cfg.attention
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)  # q, k, v for all heads in one matmul
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
-        mask = torch.tril(torch.ones(cfg.context, cfg.context, dtype=torch.bool))
-        self.register_buffer("mask", mask.view(1, 1, cfg.context, cfg.context), persistent=False)
-        self.register_buffer("hidden", ~self.mask, persistent=False)
+        # True above the diagonal: the future a step must not see
+        hidden = ~torch.tril(torch.ones(cfg.context, cfg.context, dtype=torch.bool))
+        self.register_buffer("hidden", hidden.view(1, 1, cfg.context, cfg.context), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, T, C = x.shape
@@ -67,17 +67,11 @@ class CausalSelfAttention(nn.Module):
         else:
             att = q @ k.transpose(-2, -1)  # (B, nh, T, T)
             # in place (the same arithmetic as out-of-place; autograd keeps only the scale and the mask)
-            att.mul_(1.0 / math.sqrt(hs)).masked_fill_(self.causal_hidden(T), float("-inf"))
+            att.mul_(1.0 / math.sqrt(hs)).masked_fill_(self.hidden[:, :, :T, :T], float("-inf"))
             att = F.softmax(att, dim=-1)
             y = att @ v  # (B, nh, T, hs)
         y = y.transpose(1, 2).reshape(B, T, C)  # (B, T, C) heads side by side
         return self.proj(y)  # (B, T, C)
-
-    def causal_hidden(self, T: int) -> torch.Tensor:
-        """(1, 1, T, T) bool: True above the diagonal (the future a step must not see)."""
-        if self.hidden.shape[-1] != T:
-            return ~self.mask[:, :, :T, :T]
-        return self.hidden
 
 
 class MLP(nn.Module):

@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -109,6 +110,30 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
     return True
 
 
+def blocked_by(jobs: list[Job], failed: set[str]) -> set[str]:
+    """Keys of `jobs` that depend, directly or through other jobs, on a key in `failed`."""
+    blocked: set[str] = set()
+    grew = bool(failed)
+    while grew:
+        grew = False
+        for j in jobs:
+            if j.key not in blocked and any(d in failed or d in blocked for d in j.dep_keys()):
+                blocked.add(j.key)
+                grew = True
+    return blocked
+
+
+def open_tracking(layout: Layout, tracking_uri: str, studies: list[str]) -> dict[str, str]:
+    """Create (or open) the studies' MLflow experiments and close runs left RUNNING; their ids by study."""
+    from store.reconcile import reconcile_runs  # MLflow is imported only when there is work to do
+    from store.tracking import init_tracking
+    # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
+    artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
+    exp_ids = init_tracking(tracking_uri, artifact_root, studies)
+    reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
+    return exp_ids
+
+
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
              retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None) -> RunSummary:
     """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root)."""
@@ -144,24 +169,31 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
-    from store.reconcile import reconcile_runs  # MLflow is imported only when there is work to do
-    from store.tracking import init_tracking
+    blocked = blocked_by(runnable, set(failed_before))
+    runnable = [j for j in runnable if j.key not in blocked]
+    if not runnable:   # only failed jobs and their dependents are left: no cluster to start
+        summary.blocked = sorted(blocked)
+        summary.wall_s = time.perf_counter() - t_start
+        Progress(jobs, done, out=out).close(summary)
+        return summary
     tracking_uri = tracking_uri or layout.mlflow_uri
-    studies = sorted({j.study for j in jobs})
-    # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
-    artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
-    exp_ids = init_tracking(tracking_uri, artifact_root, studies)
-    reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
                   "device": cfg.device, "driver_host": socket.gethostname()}
-    if stop.name:
-        summary.cancelled = stop.name
-        return summary
-    started_ray = start_ray(cfg, address)
+    # MLflow's tables are set up in a thread while Ray starts (both mostly wait on other processes
+    # and the disk), then the workers import torch and MLflow while the first jobs are handed out
+    with ThreadPoolExecutor(1, thread_name_prefix="asyncwm-tracking") as pool:
+        tracking = pool.submit(open_tracking, layout, tracking_uri, sorted({j.study for j in jobs}))
+        started_ray = start_ray(cfg, address)   # an error here waits for the thread, then is raised
+        import ray
+        try:
+            exp_ids = tracking.result()
+        except BaseException:
+            if started_ray:
+                ray.shutdown()
+            raise
     stop.install()   # after ray.init, which may install its own handlers
-    import ray
 
-    from workers.runner import execute
+    from workers.runner import execute, warm_up
     remote = ray.remote(execute)
     # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
     # max_calls, so GPU tasks go through their own remote function
@@ -169,13 +201,15 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     resources = ray.cluster_resources()
     cpus = float(resources.get("CPU", 1.0))
     per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
+    cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
+    for _ in range(int(min(cpu_jobs, cpus // per_job))):   # never waited on: warm_up cannot fail
+        ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
     progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
     pending: dict[ray.ObjectRef, Job] = {}
     # most work downstream first (critical path), and only what fits now, so Ray's queue keeps that order
     prio = priorities(jobs, measured_means(layout, jobs))
     waiting = {j.key: j for j in sorted(runnable, key=lambda j: -prio[j.key])}
     slots = Slots(cpus, float(resources.get("GPU", 0.0)))
-    blocked: set[str] = set()
     try:
         while (waiting or pending) and not stop.name:
             for key in list(waiting):

@@ -5,6 +5,18 @@ from collections.abc import Iterator
 import pytest
 import torch
 
+# Modules that share the session-scoped `smoke_act1` root: under pytest-xdist they run on one worker.
+SMOKE_ACT1_MODULES = {"test_e2e_act1", "test_e2e_act2", "test_e2e_finetune"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """The suite runs on two pytest-xdist workers with `--dist loadgroup` (pyproject's addopts); each
+    module is one group, so its module-scoped fixtures are built once and its tests keep their order.
+    Most tests wait on subprocesses (Ray, MLflow, the CLI), so two workers keep both cores busy."""
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1]
+        item.add_marker(pytest.mark.xdist_group("smoke_act1" if module in SMOKE_ACT1_MODULES else module))
+
 
 @pytest.fixture
 def one_thread() -> Iterator[None]:

@@ -300,7 +300,8 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         first.wait(timeout=60)
     finally:
         kill_session(first)
-    left = {p.stem for p in running.glob("*.json")}
+    # a job killed between its commit and clearing its record is done, not interrupted
+    left = {p.stem for p in running.glob("*.json")} - set(result_files(root))
     st = cli("status", "--root", str(root))
     assert " running:" not in st.stdout and "\nrunning:" not in st.stdout
     if left:

@@ -67,3 +67,13 @@ def test_priorities_cover_the_whole_local_grid():
     # SAC policies and collections before any Act 3 job; an Act 3 training after every collection
     assert min(first("train_policy")) > max(first("toy_data")) and min(first("collect")) > max(first("toy_data"))
     assert min(first("collect")) > max(first("train", "act3"))
+
+
+def test_blocked_by_follows_dependencies_transitively():
+    from orchestrator.driver import blocked_by
+    # listed leaves first, so one pass over the list is not enough: the fixpoint must iterate
+    jobs = [job("e1", "s", "evaluate", ("t1",)), job("t1", "s", "train", ("c",)), job("c", "s", "collect", ("p",)),
+            job("t2", "s", "train", ("c2",)), job("e2", "s", "evaluate", ("t2", "c"))]
+    assert blocked_by(jobs, {"p"}) == {"c", "t1", "e1", "e2"}
+    assert blocked_by(jobs, {"c2"}) == {"t2", "e2"}
+    assert blocked_by(jobs, set()) == set()

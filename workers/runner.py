@@ -52,6 +52,19 @@ class CurveLogger:
         self.buf = []
 
 
+def warm_up() -> int:
+    """Import what every job imports (torch, the stages, MLflow's SQL store) so the first jobs do not
+    wait for it. The driver runs one per slot while it opens MLflow. Returns the worker's pid."""
+    try:
+        import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+        import torch  # noqa: F401
+
+        import workers.stages  # noqa: F401
+    except Exception:  # noqa: BLE001 - a broken import fails the first real job, with its reason
+        pass
+    return os.getpid()
+
+
 def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, provenance: dict) -> dict:
     """Run one job to a committed result. Returns {key, status, wall_s, reason?}."""
     import torch

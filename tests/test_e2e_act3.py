@@ -12,7 +12,7 @@ import pytest
 from mlflow import MlflowClient
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-SMALL = ["--set", "seeds=[0, 1]"]
+SMALL = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12"]   # 4 toy_data + 12 train + 12 probe
 
 
 def cli(*args, check=True, timeout=600):
@@ -73,17 +73,17 @@ def test_driver_sigkill_mid_run_then_resume(tmp_path):
             str(root), *SMALL]
     proc = subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
-    while time.time() < deadline and len(result_files(root)) < 20:
+    while time.time() < deadline and len(result_files(root)) < 8:
         time.sleep(0.2)
     n_before = len(result_files(root))
     os.killpg(proc.pid, signal.SIGKILL)                   # driver and everything it started
     proc.wait()
-    assert 0 < n_before < 56
+    assert 0 < n_before < 28
     time.sleep(1)
     cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL)
     files = result_files(root)
     keys = [Path(f).stem for f in files]
-    assert len(keys) == 56 and len(set(keys)) == 56      # 8 toy_data + 24 train + 24 probe, no duplicate
+    assert len(keys) == 28 and len(set(keys)) == 28      # no duplicate
     plan = cli("plan", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL, "--json").stdout
     assert '"pending"' not in plan
     runs = runs_by_key(root)

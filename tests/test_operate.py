@@ -23,7 +23,7 @@ from orchestrator.config import load_profile
 from orchestrator.grid import plan
 from orchestrator.selection import select
 from orchestrator.states import is_interrupted
-from store import manifest
+from store import ledger, manifest
 from store.joblog import attempts, capture, read_log
 from store.layout import Layout
 from store.lock import DriverLock, LockHeld, holder
@@ -50,6 +50,18 @@ def start(*args, log: Path, cwd=None) -> subprocess.Popen:
 
 def result_files(root: Path) -> dict[str, int]:
     return {p.stem: p.stat().st_mtime_ns for p in (root / "results").rglob("*.parquet")}
+
+
+def workers_gone(root: Path, limit_s: float = 60.0) -> None:
+    """Wait until no process named by a running record of `root` is alive (zombies count as gone)."""
+    def alive(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except (OSError, IndexError):
+            return False
+    deadline = time.time() + limit_s
+    while time.time() < deadline and any(alive(r["pid"]) for r in ledger.running(Layout(root))):
+        time.sleep(0.2)
 
 
 def wait_for(cond, proc: subprocess.Popen | None = None, limit_s: float = 400.0) -> bool:
@@ -300,6 +312,7 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         first.wait(timeout=60)
     finally:
         kill_session(first)
+    workers_gone(root)   # a worker can outlive its killed driver and raylet by a moment
     # a job killed between its commit and clearing its record is done, not interrupted
     left = {p.stem for p in running.glob("*.json")} - set(result_files(root))
     st = cli("status", "--root", str(root))

@@ -8,7 +8,7 @@ import time
 import pandas as pd
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-ARGS = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0, 1]"]
+ARGS = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0, 1]", "--set", "act3.toy.episodes=12"]
 
 
 def cli(*args, timeout=300):

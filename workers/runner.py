@@ -54,7 +54,7 @@ class CurveLogger:
 
 def warm_up() -> int:
     """Import what every job imports (torch, the stages, MLflow's SQL store) so the first jobs do not
-    wait for it. The driver runs one per slot while it opens MLflow. Returns the worker's pid."""
+    wait for it. The driver starts one per slot as soon as the cluster is up. Returns the worker's pid."""
     try:
         import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
         import torch  # noqa: F401

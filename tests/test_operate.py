@@ -53,14 +53,9 @@ def result_files(root: Path) -> dict[str, int]:
 
 
 def workers_gone(root: Path, limit_s: float = 60.0) -> None:
-    """Wait until no process named by a running record of `root` is alive (zombies count as gone)."""
-    def alive(pid: int) -> bool:
-        try:
-            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-        except (OSError, IndexError):
-            return False
+    """Wait until no running record of `root` names a live process (judged as `asyncwm status` does)."""
     deadline = time.time() + limit_s
-    while time.time() < deadline and any(alive(r["pid"]) for r in ledger.running(Layout(root))):
+    while time.time() < deadline and any(r["alive"] for r in ledger.running(Layout(root))):
         time.sleep(0.2)
 
 

@@ -53,6 +53,32 @@ def test_realized_intervals_within_bounds(kind, period):
     assert seen == set(range(lo, hi + 1))                    # every allowed interval occurs
 
 
+def draw_per_interval(kind, period, horizon, rng):
+    """The schedule written the plain way: one draw per interval (what refresh_times must equal)."""
+    lo, hi = interval_bounds(kind, period)
+    times = [0]
+    t = int(rng.integers(1, period, endpoint=True)) if period > 1 else 1
+    while t < horizon:
+        times.append(t)
+        t += int(rng.integers(lo, hi, endpoint=True))
+    return times
+
+
+@pytest.mark.parametrize("kind", ["periodic", "jitter10", "jitter50"])
+def test_refresh_times_equal_one_draw_per_interval(kind):
+    # the intervals are drawn in one call; the values must be those of the loop, step for step
+    cases = 0
+    for period in (1, 2, 3, 5, 10, 13, 50):
+        for horizon in (1, 2, 9, 10, 11, 57, 412):
+            for seed in range(6):
+                got = refresh_times(kind, period, horizon, np.random.default_rng(seed))
+                assert got.dtype == np.int64
+                assert got.tolist() == draw_per_interval(kind, period, horizon, np.random.default_rng(seed))
+                cases += 1
+    assert cases == 7 * 7 * 6
+    assert refresh_times(kind, 10, 1, np.random.default_rng(0)).tolist() == [0]   # the phase lies past the horizon
+
+
 def test_schedule_is_deterministic_from_key_and_channels_differ():
     per = np.array([1, 5, 10, 10])
     a = episode_refresh_mask("jitter50", per, 100, [3, 0], 7)

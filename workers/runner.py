@@ -53,11 +53,13 @@ class CurveLogger:
 
 
 def warm_up() -> int:
-    """Import what every job imports (torch, the stages, MLflow's SQL store) so the first jobs do not
-    wait for it. The driver starts one per slot as soon as the cluster is up. Returns the worker's pid."""
+    """Import what every job imports (torch, the stages, MLflow's SQL store, and `torch._dynamo`,
+    which the first optimizer of a process imports: about 1.5 s) so the first jobs do not wait for
+    it. The driver starts one per slot as soon as the cluster is up. Returns the worker's pid."""
     try:
         import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
         import torch  # noqa: F401
+        import torch._dynamo  # noqa: F401
 
         import workers.stages  # noqa: F401
     except Exception:  # noqa: BLE001 - a broken import fails the first real job, with its reason

@@ -42,14 +42,21 @@ def channel_rng(entropy: Sequence[int], episode: int, channel: int) -> np.random
 
 
 def refresh_times(kind: str, period: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
-    """Sorted refresh steps in [0, horizon) starting with 0. (n_refresh,) int64."""
+    """Sorted refresh steps in [0, horizon) starting with 0. (n_refresh,) int64.
+
+    t_1 = a random phase in [1, P], then t_{i+1} = t_i + an interval drawn in `interval_bounds`.
+    The intervals are drawn in one call: numpy's `Generator.integers` yields the same values for
+    `size=n` as for n calls in a row, so this equals the draw-per-interval loop (the tests check it
+    against that loop) at a fraction of the cost. Draws past the last refresh are never used.
+    """
     lo, hi = interval_bounds(kind, period)
-    times = [0]
-    t = int(rng.integers(1, period, endpoint=True)) if period > 1 else 1  # random phase in [1, P]
-    while t < horizon:
-        times.append(t)
-        t += int(rng.integers(lo, hi, endpoint=True))
-    return np.asarray(times, dtype=np.int64)
+    first = int(rng.integers(1, period, endpoint=True)) if period > 1 else 1  # random phase in [1, P]
+    if first >= horizon:
+        return np.zeros(1, dtype=np.int64)
+    n = 1 + (horizon - 1 - first) // lo  # at most this many refreshes from `first` on (each interval >= lo)
+    gaps = np.full(n - 1, lo, dtype=np.int64) if lo == hi else rng.integers(lo, hi, size=n - 1, endpoint=True)
+    after = first + np.concatenate([[0], np.cumsum(gaps, dtype=np.int64)])
+    return np.concatenate([[0], after[after < horizon]]).astype(np.int64)
 
 
 def extra_steps(periods: np.ndarray, kind: str) -> int:

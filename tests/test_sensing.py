@@ -66,14 +66,17 @@ def draw_per_interval(kind, period, horizon, rng):
 
 @pytest.mark.parametrize("kind", ["periodic", "jitter10", "jitter50"])
 def test_refresh_times_equal_one_draw_per_interval(kind):
-    # the intervals are drawn in one call; the values must be those of the loop, step for step
+    # the intervals are drawn in one call; the values and the stream must be those of the loop
     cases = 0
     for period in (1, 2, 3, 5, 10, 13, 50):
         for horizon in (1, 2, 9, 10, 11, 57, 412):
             for seed in range(6):
-                got = refresh_times(kind, period, horizon, np.random.default_rng(seed))
+                rng, ref_rng = np.random.default_rng(seed), np.random.default_rng(seed)
+                got = refresh_times(kind, period, horizon, rng)
                 assert got.dtype == np.int64
-                assert got.tolist() == draw_per_interval(kind, period, horizon, np.random.default_rng(seed))
+                assert got.tolist() == draw_per_interval(kind, period, horizon, ref_rng)
+                # the stream is left where the loop leaves it: a caller's next draws are the same
+                assert rng.integers(0, 2**31, size=3).tolist() == ref_rng.integers(0, 2**31, size=3).tolist()
                 cases += 1
     assert cases == 7 * 7 * 6
     assert refresh_times(kind, 10, 1, np.random.default_rng(0)).tolist() == [0]   # the phase lies past the horizon

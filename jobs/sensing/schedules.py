@@ -44,19 +44,28 @@ def channel_rng(entropy: Sequence[int], episode: int, channel: int) -> np.random
 def refresh_times(kind: str, period: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
     """Sorted refresh steps in [0, horizon) starting with 0. (n_refresh,) int64.
 
-    t_1 = a random phase in [1, P], then t_{i+1} = t_i + an interval drawn in `interval_bounds`.
-    The intervals are drawn in one call: numpy's `Generator.integers` yields the same values for
-    `size=n` as for n calls in a row, so this equals the draw-per-interval loop (the tests check it
-    against that loop) at a fraction of the cost. Draws past the last refresh are never used.
+    t_1 = a random phase in [1, P], then t_{i+1} = t_i + an interval drawn in `interval_bounds`,
+    one draw per refresh at or after t_1 (the last one lands past the horizon). The intervals are
+    drawn in one call: numpy's `Generator.integers` yields the same values for `size=n` as for n
+    calls in a row. `rng` is left where that loop would leave it (callers draw on from it), so the
+    result and the stream equal the draw-per-interval loop; the tests check both against it.
     """
     lo, hi = interval_bounds(kind, period)
     first = int(rng.integers(1, period, endpoint=True)) if period > 1 else 1  # random phase in [1, P]
     if first >= horizon:
         return np.zeros(1, dtype=np.int64)
     n = 1 + (horizon - 1 - first) // lo  # at most this many refreshes from `first` on (each interval >= lo)
-    gaps = np.full(n - 1, lo, dtype=np.int64) if lo == hi else rng.integers(lo, hi, size=n - 1, endpoint=True)
-    after = first + np.concatenate([[0], np.cumsum(gaps, dtype=np.int64)])
-    return np.concatenate([[0], after[after < horizon]]).astype(np.int64)
+    if lo == hi:  # nothing to draw (a draw from a one-value range takes nothing from the stream)
+        gaps = np.full(n, lo, dtype=np.int64)
+    else:
+        before = rng.bit_generator.state
+        gaps = rng.integers(lo, hi, size=n, endpoint=True)
+    after = first + np.concatenate([[0], np.cumsum(gaps[:-1], dtype=np.int64)])
+    used = after[after < horizon]
+    if lo != hi and len(used) < n:  # the loop drew one interval per refresh: rewind and take exactly that many
+        rng.bit_generator.state = before
+        rng.integers(lo, hi, size=len(used), endpoint=True)
+    return np.concatenate([[0], used]).astype(np.int64)
 
 
 def extra_steps(periods: np.ndarray, kind: str) -> int:

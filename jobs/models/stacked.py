@@ -245,7 +245,7 @@ class StackedGPT:
                 q, h = q[:, :, -1:], h[:, :, -1:]
                 s_pre = None if s_pre is None else s_pre[:, :, -1:]
             h = h + self._mm(self._attend(q, k, v, s_pre), w_proj)
-            h += self._mm(F.gelu(self._mm(self._normed(h), w_fc)), w_mp)
+            h += self._mm(torch.ops.aten.gelu_(self._mm(self._normed(h), w_fc)), w_mp)  # GELU in place: one buffer less
         if cache is not None:
             cache.n += S
         out = self._mm(self._norm(h), self.head)

@@ -19,7 +19,9 @@ from jobs.atomic import (  # noqa: F401  (the store's public writer API)
 )
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` of this host still runs. A zombie (exited, not yet reaped by its
+    parent) answers `kill(pid, 0)` but runs nothing: dead here (read from /proc where there is one)."""
     if pid <= 0:
         return False
     try:
@@ -27,8 +29,15 @@ def _pid_alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # exists, owned by someone else
+        pass
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]   # the field after "(comm)": R, S, D, Z, X, ...
+    except FileNotFoundError:  # with a /proc the process ended just now; without one (macOS) kill(0) has said it runs
+        return not Path("/proc/self").exists()
+    except (OSError, IndexError):  # unreadable: kill(0) has said it exists
         return True
-    return True
+    return state not in ("Z", "X")
 
 
 def clean_temp_files(directory: Path | str, older_than_s: float = 3600.0, recursive: bool = True) -> list[Path]:
@@ -53,7 +62,7 @@ def clean_temp_files(directory: Path | str, older_than_s: float = 3600.0, recurs
         except FileNotFoundError:
             continue  # renamed into place meanwhile
         pid = int(match["pid"])
-        dead = pid != os.getpid() and not _pid_alive(pid)
+        dead = pid != os.getpid() and not pid_alive(pid)
         if dead or age > older_than_s:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()

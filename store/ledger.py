@@ -18,7 +18,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from store.atomic import atomic_write_text
+from store.atomic import atomic_write_text, pid_alive
 from store.layout import Layout
 from store.redact import redact_record
 from store.results import check_name
@@ -80,16 +80,6 @@ def _read_all(layout: Layout, directory: Path) -> list[dict[str, Any]]:
     return records
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def mark_running(layout: Layout, key: str, info: dict[str, Any] | None = None) -> Path:
     """Record that this process started job ``key``.
 
@@ -116,7 +106,7 @@ def running(layout: Layout) -> list[dict[str, Any]]:
     for record in records:
         pid = record.get("pid")
         if record.get("host") == here and isinstance(pid, int):
-            record["alive"] = _pid_alive(pid)
+            record["alive"] = pid_alive(pid)
         else:
             record["alive"] = None
     return records

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from store import ledger
+from store.atomic import pid_alive
 from store.layout import Layout
 
 
@@ -49,6 +53,27 @@ def test_running_records(tmp_path: Path) -> None:
     ledger.clear_running(layout, "k1")  # idempotent
     assert {r["key"] for r in ledger.running(layout)} == {"k2", "k3"}
     assert not list(layout.ledger_dir.rglob(".*"))
+
+
+def test_a_zombie_worker_is_not_alive(tmp_path: Path) -> None:
+    # a worker that has exited but whose parent has not reaped it yet still answers kill(pid, 0)
+    layout = Layout(tmp_path)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        ledger.mark_running(layout, "k", {"pid": child.pid, "stage": "train"})
+        assert [r["alive"] for r in ledger.running(layout)] == [True]
+        child.kill()
+        deadline = time.monotonic() + 10
+        while Path(f"/proc/{child.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+            assert time.monotonic() < deadline, "the killed child never became a zombie"
+            time.sleep(0.01)
+        os.kill(child.pid, 0)                    # the zombie still answers the signal-0 probe ...
+        assert [r["alive"] for r in ledger.running(layout)] == [False]   # ... but counts as dead
+        assert not pid_alive(child.pid) and pid_alive(os.getpid()) and not pid_alive(0)
+    finally:
+        child.kill()
+        child.wait()
+    assert not pid_alive(child.pid)              # reaped: gone
 
 
 def test_failure_records(tmp_path: Path) -> None:

@@ -82,6 +82,29 @@ def test_refresh_times_equal_one_draw_per_interval(kind):
     assert refresh_times(kind, 10, 1, np.random.default_rng(0)).tolist() == [0]   # the phase lies past the horizon
 
 
+def test_schedule_features_equal_int64_float64_arithmetic():
+    # int32 indices and float32 division must give exactly what int64 / float64 gives
+    per = np.array([1, 3, 5, 7, 10, 13, 50])
+    for kind in ("periodic", "jitter10", "jitter50"):
+        mask = refresh_mask(kind, per, 300, [11, 2], 4)                      # (4, 301 + E, 7)
+        tau, stale, ttr = schedule_features(mask, per, 301)
+        T = mask.shape[1]
+        steps = np.arange(T)
+        ref_tau = np.stack([[[steps[:t + 1][mask[e, :t + 1, d]].max() for d in range(len(per))]
+                             for t in range(301)] for e in range(4)])
+        ref_nu = np.stack([[[steps[t + 1:][mask[e, t + 1:, d]].min() for d in range(len(per))]
+                            for t in range(301)] for e in range(4)])
+        t = np.arange(301)[:, None]
+        assert tau.dtype == np.int64 and stale.dtype == ttr.dtype == np.float32
+        assert np.array_equal(tau, ref_tau)
+        assert np.array_equal(stale, ((t - ref_tau) / per.astype(np.float64)).astype(np.float32))
+        assert np.array_equal(ttr, ((ref_nu - t) / per.astype(np.float64)).astype(np.float32))
+    with pytest.raises(ValueError, match="refresh at t=0"):
+        schedule_features(np.zeros((5, 1), bool), np.array([1]), 4)
+    with pytest.raises(ValueError, match="too short"):
+        schedule_features(np.ones((5, 1), bool), np.array([1]), 5)
+
+
 def test_schedule_is_deterministic_from_key_and_channels_differ():
     per = np.array([1, 5, 10, 10])
     a = episode_refresh_mask("jitter50", per, 100, [3, 0], 7)

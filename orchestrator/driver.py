@@ -27,7 +27,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
-from orchestrator.schedule import Slots, measured_means, priorities
+from orchestrator.schedule import Slots, dependents, measured_means, priorities
 from orchestrator.verify import trusted_done
 from store import ledger
 from store.layout import Layout
@@ -110,19 +110,6 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
     return True
 
 
-def blocked_by(jobs: list[Job], failed: set[str]) -> set[str]:
-    """Keys of `jobs` that depend, directly or through other jobs, on a key in `failed`."""
-    blocked: set[str] = set()
-    grew = bool(failed)
-    while grew:
-        grew = False
-        for j in jobs:
-            if j.key not in blocked and any(d in failed or d in blocked for d in j.dep_keys()):
-                blocked.add(j.key)
-                grew = True
-    return blocked
-
-
 def open_tracking(layout: Layout, tracking_uri: str, studies: list[str]) -> dict[str, str]:
     """Create (or open) the studies' MLflow experiments and close runs left RUNNING; their ids by study."""
     from store.reconcile import reconcile_runs  # MLflow is imported only when there is work to do
@@ -169,7 +156,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
-    blocked = blocked_by(runnable, set(failed_before))
+    blocked = {j.key for j in dependents(runnable, set(failed_before))}
     runnable = [j for j in runnable if j.key not in blocked]
     if not runnable:   # only failed jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)

@@ -17,6 +17,7 @@ import sys
 from collections import Counter
 
 from jobs.names import CELL_FIELDS, STAGES, STUDIES
+from orchestrator.schedule import dependents
 from store.integrity import artifact_folder
 from store.results import committed_keys, read_results
 from workers.job import Job
@@ -52,22 +53,6 @@ def parse_filters(items: list[str]) -> dict[str, str]:
             raise ValueError(f"--filter {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(CELL_FIELDS)}")
         out[field] = value
     return out
-
-
-def dependents(jobs: list[Job], keys: set[str]) -> list[Job]:
-    """The jobs that depend on `keys`, directly or through others (plan order)."""
-    found = set(keys)
-    out: list[Job] = []
-    grew = True
-    while grew:
-        grew = False
-        for job in jobs:
-            if job.key not in found and any(d in found for d in job.dep_keys()):
-                found.add(job.key)
-                out.append(job)
-                grew = True
-    order = {j.key: i for i, j in enumerate(jobs)}
-    return sorted(out, key=lambda j: order[j.key])
 
 
 def remove_job(layout, job: Job) -> None:

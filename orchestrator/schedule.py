@@ -66,6 +66,22 @@ def measured_means(layout, jobs: list[Job]) -> dict[tuple[str, str], float]:
         return {}
 
 
+def dependents(jobs: list[Job], keys: set[str]) -> list[Job]:
+    """The jobs that depend on `keys`, directly or through others (plan order)."""
+    found = set(keys)
+    out: list[Job] = []
+    grew = True
+    while grew:
+        grew = False
+        for job in jobs:
+            if job.key not in found and any(d in found for d in job.dep_keys()):
+                found.add(job.key)
+                out.append(job)
+                grew = True
+    order = {j.key: i for i, j in enumerate(jobs)}
+    return sorted(out, key=lambda j: order[j.key])
+
+
 def priorities(jobs: list[Job], measured: dict[tuple[str, str], float] | None = None) -> dict[str, float]:
     """{key: own expected wall + the expected walls of all its descendants (each once)}."""
     by_key = {j.key: j for j in jobs}

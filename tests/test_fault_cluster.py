@@ -24,6 +24,8 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # read when ra
 import pytest
 from mlflow import MlflowClient
 
+from store.atomic import pid_alive
+
 pytestmark = pytest.mark.slow
 
 SETS = ["--set", "seeds=[0, 1]", "--set", "train.epochs=30"]      # 8 toy_data + 24 train + 24 probe
@@ -50,14 +52,6 @@ def descends_from(pid: int, ancestor: int, depth: int = 6) -> bool:
         if pid == ancestor:
             return True
     return False
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
 
 
 def raylet_pid(node) -> int:
@@ -136,9 +130,9 @@ def test_lose_a_node_mid_sweep_grid_completes(tmp_path, cluster, driver_proc):
     n_at_kill = len(committed(root))
     cluster.remove_node(worker, allow_graceful=False)               # SIGKILL raylet & co: the node is lost
     t_lost = time.time()
-    while alive(int(victim["pid"])) and time.time() - t_lost < 30:  # its workers die with their raylet
+    while pid_alive(int(victim["pid"])) and time.time() - t_lost < 30:  # its workers die with their raylet
         time.sleep(0.1)
-    assert not alive(int(victim["pid"])), "the lost node's worker outlived its raylet"
+    assert not pid_alive(int(victim["pid"])), "the lost node's worker outlived its raylet"
     cluster.add_node(num_cpus=1)                                    # a fresh node: capacity remains
 
     rc = proc.wait(timeout=600)

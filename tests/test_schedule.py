@@ -70,7 +70,12 @@ def test_priorities_cover_the_whole_local_grid():
 
 
 def test_blocked_by_follows_dependencies_transitively():
-    from orchestrator.driver import blocked_by
+    # the driver blocks the dependents of failed jobs (`orchestrator.schedule.dependents`)
+    from orchestrator.schedule import dependents
+
+    def blocked_by(jobs, failed):
+        return {j.key for j in dependents(jobs, failed)}
+
     # listed leaves first, so one pass over the list is not enough: the fixpoint must iterate
     jobs = [job("e1", "s", "evaluate", ("t1",)), job("t1", "s", "train", ("c",)), job("c", "s", "collect", ("p",)),
             job("t2", "s", "train", ("c2",)), job("e2", "s", "evaluate", ("t2", "c"))]

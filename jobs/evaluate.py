@@ -1,7 +1,9 @@
 """Rollout evaluation under asynchronous sensing: every protocol, tier and horizon, generic over datasets.
 
 Scores `jobs.rollout.rollout` predictions against the truth and against the zero-order-hold
-baseline (the held value at t0, never refreshed), in normalized units.
+baseline (the held value at t0, never refreshed), in normalized units. The sensor_faithful
+protocol is scored by `jobs.rollout.faithful_predictions` (each distinct data window once: the
+same values as the step loop, 2x fewer forward rows at stride 25 and H = 50, 5x at stride 10).
 """
 
 from __future__ import annotations
@@ -11,8 +13,10 @@ import torch
 
 from jobs.device import Predictor, device_of
 from jobs.names import PROTOCOLS, TIERS, check
-from jobs.rollout import Episodes, rollout, start_points
+from jobs.rollout import Episodes, faithful_predictions, rollout, start_points
 from jobs.sensing.dataset import Dataset, Norm
+
+FAITHFUL_BATCH = 256  # windows per forward pass (on this CPU 256 ran faster than 1024 in both precisions)
 
 
 def tier_scores(preds: np.ndarray, ep: Episodes, t0: np.ndarray, tiers: tuple[str, ...], protocol: str,
@@ -63,12 +67,17 @@ def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: n
         raise ValueError("no rollout start point fits: episodes shorter than context + horizon")
     ep = Episodes.build(ds.states, ds.actions, ds.refresh, ds.periods, norm)
     rows: list[dict] = []
+    device = device_of(predict)
     with torch.no_grad():
         for protocol in protocols:
             # tokens built on the model's device: per step only the last prediction is used, one copy at the end
-            preds = torch.cat([
-                rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context,
-                        device=device_of(predict))
-                for i in range(0, len(ep_idx), batch)]).cpu().numpy()
+            if protocol == "sensor_faithful":   # nothing fed back: each distinct data window once
+                preds = faithful_predictions(predict, rung, ep, t0, horizon, context, episode=ep_idx, device=device,
+                                             batch=FAITHFUL_BATCH).cpu().numpy()
+            else:
+                preds = torch.cat([
+                    rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context,
+                            device=device)
+                    for i in range(0, len(ep_idx), batch)]).cpu().numpy()
             rows += tier_scores(preds, ep.take(ep_idx), t0, ds.tiers, protocol)
     return rows

@@ -5,6 +5,11 @@ s_{t0+1}, ..., s_{t0+H} consuming its own outputs. At step t0+k every channel th
 refreshes is written into the held buffer: `cutoff` writes the model's prediction,
 `sensor_faithful` the true value. Staleness and ttr always follow the true schedule. Everything
 is in normalized units. Gradients flow through the rollout unless it runs under `torch.no_grad()`.
+
+Under sensor_faithful nothing the model predicts is fed back: every token is the data's (the held
+buffer at t is the data's held value at t), so the prediction of s_{t+1} depends on the episode
+and t alone. `faithful_predictions` uses that to score each distinct window once, however many
+start points' horizons cover it.
 """
 
 from __future__ import annotations
@@ -103,3 +108,38 @@ def rollout(predict: Predictor, rung: str, ep: Episodes, t0: np.ndarray, horizon
         buffer = torch.where(fresh, written, buffer)
         window = torch.cat([window[:, 1:], tok(buffer[:, None, :], t[:, None])], dim=1)
     return torch.stack(preds, dim=1)
+
+
+def faithful_predictions(predict: Predictor, rung: str, ep: Episodes, t0: np.ndarray, horizon: int,
+                         context: int = 32, episode: np.ndarray | None = None, device: torch.device | str = "cpu",
+                         batch: int = 1024) -> torch.Tensor:
+    """The sensor_faithful `rollout`'s predictions (B, H, D), each distinct window scored once.
+
+    Row b's step k predicts s_{t0+k} from the data window ending at t0+k-1, the same window for
+    every start point whose horizon covers that step; with start points every `stride` < H steps
+    an evaluation holds about H / stride copies of each. The distinct (episode, end) windows are
+    scored `batch` at a time and their predictions copied to every row that uses them. The same
+    tokens and the same per-window forward pass as the step loop (a test checks the values are
+    identical); no gradients are needed here (evaluation).
+    """
+    t0 = np.asarray(t0, dtype=np.int64).reshape(-1)
+    B = t0.shape[0]
+    e = np.arange(B) if episode is None else np.asarray(episode, dtype=np.int64).reshape(B)
+    if (t0 < context - 1).any() or (t0 + horizon > ep.actions.shape[1]).any():
+        raise ValueError("start points need context-1 <= t0 and t0 + horizon <= T")
+    span = ep.actions.shape[1] + 1
+    ends = (e[:, None] * span + t0[:, None] + np.arange(horizon)[None, :]).reshape(-1)   # (B*H,) window ends
+    unique, inverse = np.unique(ends, return_inverse=True)
+    ue, us = np.divmod(unique, span)                                                      # (U,) episode, end step
+
+    def dev(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+    out = []
+    for i in range(0, len(unique), batch):
+        rows = ue[i:i + batch, None]
+        steps = us[i:i + batch, None] + np.arange(-context + 1, 1)[None, :]               # (n, C)
+        tokens = encode(rung, dev(ep.held_n[rows, steps]), dev(ep.stale[rows, steps]), dev(ep.ttr[rows, steps]),
+                        dev(ep.actions[rows, steps]))
+        out.append(predict(tokens)[:, -1].float())                                        # (n, D)
+    return torch.cat(out)[torch.from_numpy(inverse).to(device)].view(B, horizon, -1)

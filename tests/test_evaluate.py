@@ -90,3 +90,60 @@ def test_evaluate_rows_cover_protocols_tiers_horizons(data):
     keys = {(r["protocol"], r["tier"], r["horizon"], r["metric"]) for r in rows}
     assert len(keys) == len(rows) == 2 * 2 * 50 * 4     # toy has fast + slow tiers
     assert token_dim("A-ZOH", 6, 2) == 8
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_faithful_predictions_equal_the_step_loop(data, precision):
+    """Each distinct data window scored once gives exactly the step loop's sensor_faithful predictions,
+    for overlapping horizons (stride < H), any chunking, and start points in any order."""
+    from jobs.device import predictor
+    from jobs.models.gpt import WorldModel, WorldModelConfig
+    from jobs.rollout import faithful_predictions
+
+    ds, norm, split = data
+    model = WorldModel(WorldModelConfig(token_dim("F", ds.n_channels, ds.n_actions), ds.n_channels, 32, 2, 2, 32),
+                       torch.Generator().manual_seed(3)).eval()
+    predict = predictor(model, precision)
+    ep = Episodes.build(ds.states, ds.actions, ds.refresh, ds.periods, norm)
+    for stride, horizon in ((7, 20), (20, 20), (3, 12)):
+        ep_idx, t0 = start_points(ds.lengths, split["test"], stride=stride, horizon=horizon)
+        order = np.random.default_rng(stride).permutation(len(t0))            # rows need not be sorted
+        ep_idx, t0 = ep_idx[order], t0[order]
+        with torch.no_grad():
+            loop = rollout(predict, "F", ep.take(ep_idx), t0, horizon, "sensor_faithful")
+            for batch in (1, 37, 256, 10_000):
+                got = faithful_predictions(predict, "F", ep, t0, horizon, episode=ep_idx, batch=batch)
+                assert got.shape == loop.shape == (len(t0), horizon, ds.n_channels)
+                assert torch.equal(got, loop), (stride, horizon, batch)
+    calls = []
+    def counting(window):
+        calls.append(window.shape[0])
+        return predict(window)
+    ep_idx, t0 = start_points(ds.lengths, split["test"], stride=5, horizon=20)
+    faithful_predictions(counting, "F", ep, t0, 20, episode=ep_idx, batch=10_000)
+    # hand count: per episode the windows end at t0..t0+19 for t0 = 31, 36, ..., i.e. 31..last t0 + 19
+    expected = sum(len(range(31, int(ds.lengths[e]) - 20 + 1, 5)) and
+                   (max(range(31, int(ds.lengths[e]) - 20 + 1, 5)) + 20 - 31) for e in split["test"])
+    assert calls == [expected] and expected < len(t0) * 20
+    with pytest.raises(ValueError, match="start points"):
+        faithful_predictions(predict, "F", ep, np.array([5]), 20, episode=np.array([0]))
+
+
+def test_evaluate_sensor_faithful_rows_equal_the_step_loop(data):
+    """`evaluate` (faithful windows once) gives the rows tier_scores gives on the step loop's predictions."""
+    from jobs.device import predictor
+    from jobs.models.gpt import WorldModel, WorldModelConfig
+
+    ds, norm, split = data
+    model = WorldModel(WorldModelConfig(token_dim("F-blind", ds.n_channels, ds.n_actions), ds.n_channels, 32, 2, 2, 32),
+                       torch.Generator().manual_seed(4)).eval()
+    predict = predictor(model, "bf16")
+    rows = evaluate(predict, "F-blind", norm, ds, split["test"], stride=10, horizon=30, protocols=("sensor_faithful",))
+    ep_idx, t0 = start_points(ds.lengths, split["test"], 10, 30)
+    ep = Episodes.build(ds.states, ds.actions, ds.refresh, ds.periods, norm).take(ep_idx)
+    with torch.no_grad():
+        loop = rollout(predict, "F-blind", ep, t0, 30, "sensor_faithful").numpy()
+    want = tier_scores(loop, ep, t0, ds.tiers, "sensor_faithful")
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "value"} for r in rs]   # noqa: E731
+    assert strip(rows) == strip(want)
+    np.testing.assert_array_equal([r["value"] for r in rows], [r["value"] for r in want])   # NaN == NaN here

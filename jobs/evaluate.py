@@ -3,7 +3,8 @@
 Scores `jobs.rollout.rollout` predictions against the truth and against the zero-order-hold
 baseline (the held value at t0, never refreshed), in normalized units. The sensor_faithful
 protocol is scored by `jobs.rollout.faithful_predictions` (each distinct data window once: the
-same values as the step loop, 2x fewer forward rows at stride 25 and H = 50, 5x at stride 10).
+step loop's values, bit for bit on the CPU, tested; up to H / stride times fewer forward rows, about
+1.9x at stride 25 and H = 50 on 400-step episodes, 4.4x at stride 10).
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ from jobs.names import PROTOCOLS, TIERS, check
 from jobs.rollout import Episodes, faithful_predictions, rollout, start_points
 from jobs.sensing.dataset import Dataset, Norm
 
-FAITHFUL_BATCH = 256  # windows per forward pass (on this CPU 256 ran faster than 1024 in both precisions)
+# windows per forward pass of the sensor_faithful scoring (`batch` counts start points of the step
+# loop); tuned on a 2-core CPU, where 256 ran faster than 1024 in both precisions (not measured on CUDA)
+FAITHFUL_BATCH = 256
 
 
 def tier_scores(preds: np.ndarray, ep: Episodes, t0: np.ndarray, tiers: tuple[str, ...], protocol: str,
@@ -70,11 +73,11 @@ def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: n
     device = device_of(predict)
     with torch.no_grad():
         for protocol in protocols:
-            # tokens built on the model's device: per step only the last prediction is used, one copy at the end
+            # tokens built on the model's device, one copy of the predictions at the end
             if protocol == "sensor_faithful":   # nothing fed back: each distinct data window once
                 preds = faithful_predictions(predict, rung, ep, t0, horizon, context, episode=ep_idx, device=device,
                                              batch=FAITHFUL_BATCH).cpu().numpy()
-            else:
+            else:   # per step only the last prediction is used
                 preds = torch.cat([
                     rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context,
                             device=device)

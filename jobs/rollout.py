@@ -119,8 +119,10 @@ def faithful_predictions(predict: Predictor, rung: str, ep: Episodes, t0: np.nda
     every start point whose horizon covers that step; with start points every `stride` < H steps
     an evaluation holds about H / stride copies of each. The distinct (episode, end) windows are
     scored `batch` at a time and their predictions copied to every row that uses them. The same
-    tokens and the same per-window forward pass as the step loop (a test checks the values are
-    identical); no gradients are needed here (evaluation).
+    tokens and the same per-window forward pass as the step loop; the values are the loop's bit
+    for bit where a window's forward pass does not depend on how many windows share the batch
+    (on the CPU, tested in fp32 and bf16; CUDA kernels chosen by batch size may round
+    differently, as the loop's own chunks may). For evaluation: no gradients are needed.
     """
     t0 = np.asarray(t0, dtype=np.int64).reshape(-1)
     B = t0.shape[0]

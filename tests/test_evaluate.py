@@ -115,6 +115,16 @@ def test_faithful_predictions_equal_the_step_loop(data, precision):
                 got = faithful_predictions(predict, "F", ep, t0, horizon, episode=ep_idx, batch=batch)
                 assert got.shape == loop.shape == (len(t0), horizon, ds.n_channels)
                 assert torch.equal(got, loop), (stride, horizon, batch)
+    # episodes of different usable lengths (start points end earlier in some) and a 16-step context
+    small = WorldModel(WorldModelConfig(token_dim("F", ds.n_channels, ds.n_actions), ds.n_channels, 16, 1, 2, 16),
+                       torch.Generator().manual_seed(5)).eval()
+    lengths = ds.lengths - (np.arange(ds.n_episodes) * 7) % 40
+    ep_idx, t0 = start_points(lengths, split["test"], stride=6, horizon=15, context=16)
+    assert len(set(lengths[split["test"]])) > 1 and t0.min() == 15
+    with torch.no_grad():
+        loop = rollout(predictor(small, precision), "F", ep.take(ep_idx), t0, 15, "sensor_faithful", 16)
+        got = faithful_predictions(predictor(small, precision), "F", ep, t0, 15, 16, episode=ep_idx, batch=50)
+    assert torch.equal(got, loop)
     calls = []
     def counting(window):
         calls.append(window.shape[0])

@@ -263,13 +263,16 @@ def cancel_pending(ray, pending: dict, layout: Layout) -> set[str]:
 def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_uri: str, experiment_ids: list[str],
                     out) -> set[str]:
     """After the cluster is gone: clear the cancelled jobs' running records and close their MLflow runs
-    KILLED. Returns the submitted keys that committed all the same (before their cancel landed)."""
+    KILLED. Returns the submitted keys that committed all the same (before their cancel landed).
+
+    Every submitted job's running record goes, committed or not: a worker stopped between its
+    commit and its own clean-up (`workers.runner.execute` clears the record last) leaves one
+    behind for a job that is done."""
     from store.reconcile import reconcile_runs
     refs = list(pending)
     committed = committed_keys(layout)
     for job in pending.values():
-        if job.key not in committed:
-            ledger.clear_running(layout, job.key)
+        ledger.clear_running(layout, job.key)
     counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed)
     late = {j.key for j in pending.values()} & committed
     print(f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started); MLflow runs "

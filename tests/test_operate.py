@@ -321,3 +321,35 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     assert set(result_files(root)) == planned_keys(root, *GRID28)
     assert not list(running.glob("*.json"))
     assert all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in mlflow_runs(root).values())
+
+
+def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its_worker_stopped(tmp_path):
+    """A worker stopped between its commit and its own clean-up leaves a running record for a done
+    job (seen in a SIGINT run under load): the driver's cancel clears every submitted job's record,
+    reports the committed one as done all the same, and closes the other's MLflow run KILLED."""
+    import io
+
+    from orchestrator.driver import close_cancelled, open_tracking
+    from store.results import write_result
+    from store.tracking import JobRun
+
+    layout = Layout(tmp_path / "root")
+    done, cut = [j for j in plan(load_profile("smoke"), "act3") if j.stage == "train"][:2]
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    exp_ids = open_tracking(layout, uri, ["act3"])
+    runs = {}
+    for j in (done, cut):
+        ledger.mark_running(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name,
+                                            "pid": os.getpid(), "host": "elsewhere"})
+        runs[j.key] = JobRun.start(uri, exp_ids["act3"], j.key, j.name, {"asyncwm.key": j.key}, {})
+    write_result(layout, done.study, done.stage, done.key, [{**done.cell, "metric": "m", "value": 1.0}])
+    runs[done.key].finish("FINISHED")   # committed and finished, stopped before clear_running
+    assert {r["key"] for r in ledger.running(layout)} == {done.key, cut.key}
+    out = io.StringIO()
+    late = close_cancelled({1: done, 2: cut}, {done.key, cut.key}, layout, uri, list(exp_ids.values()), out)
+    assert late == {done.key}
+    assert ledger.running(layout) == []
+    assert "cancelled 1 submitted jobs (1 had started)" in out.getvalue()
+    status = {r.data.tags["asyncwm.key"]: r.info.status
+              for r in MlflowClient(tracking_uri=uri).search_runs(list(exp_ids.values()))}
+    assert status == {done.key: "FINISHED", cut.key: "KILLED"}

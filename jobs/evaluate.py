@@ -69,6 +69,7 @@ def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: n
     if ep_idx.size == 0:
         raise ValueError("no rollout start point fits: episodes shorter than context + horizon")
     ep = Episodes.build(ds.states, ds.actions, ds.refresh, ds.periods, norm)
+    scored = ep.take(ep_idx)   # row b: the episode of start point b (what tier_scores compares against)
     rows: list[dict] = []
     device = device_of(predict)
     with torch.no_grad():
@@ -79,8 +80,8 @@ def evaluate(predict: Predictor, rung: str, norm: Norm, ds: Dataset, episodes: n
                                              batch=FAITHFUL_BATCH).cpu().numpy()
             else:   # per step only the last prediction is used
                 preds = torch.cat([
-                    rollout(predict, rung, ep.take(ep_idx[i:i + batch]), t0[i:i + batch], horizon, protocol, context,
-                            device=device)
-                    for i in range(0, len(ep_idx), batch)]).cpu().numpy()
-            rows += tier_scores(preds, ep.take(ep_idx), t0, ds.tiers, protocol)
+                    rollout(predict, rung, scored, t0[i:i + batch], horizon, protocol, context,
+                            episode=np.arange(i, min(i + batch, len(t0))), device=device)
+                    for i in range(0, len(t0), batch)]).cpu().numpy()
+            rows += tier_scores(preds, scored, t0, ds.tiers, protocol)
     return rows

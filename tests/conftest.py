@@ -5,8 +5,12 @@ from collections.abc import Iterator
 import pytest
 import torch
 
-# Modules that share the session-scoped `smoke_act1` root: under pytest-xdist they run on one worker.
-SMOKE_ACT1_MODULES = {"test_e2e_act1", "test_e2e_act2", "test_e2e_finetune"}
+# Modules that share a session-scoped root run on one pytest-xdist worker (the root is built once):
+# `smoke_act1` and `act3_grid`.
+SHARED_ROOT_GROUPS = {"test_e2e_act1": "smoke_act1", "test_e2e_act2": "smoke_act1", "test_e2e_finetune": "smoke_act1",
+                      "test_integrity": "act3_grid", "test_invalidate": "act3_grid"}
+#: The 28-job Act 3 grid of `act3_grid`: 4 toy_data, 12 train, 12 probe (one seed, 12 toy episodes).
+ACT3_GRID = ["--profile", "smoke", "--study", "act3", "--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
 
 
 def pytest_collection_modifyitems(config, items):
@@ -15,7 +19,7 @@ def pytest_collection_modifyitems(config, items):
     Most tests wait on subprocesses (Ray, MLflow, the CLI), so two workers keep both cores busy."""
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1]
-        item.add_marker(pytest.mark.xdist_group("smoke_act1" if module in SMOKE_ACT1_MODULES else module))
+        item.add_marker(pytest.mark.xdist_group(SHARED_ROOT_GROUPS.get(module, module)))
 
 
 @pytest.fixture
@@ -34,13 +38,23 @@ def smoke_act1(tmp_path_factory):
     """The whole smoke Act 1 grid run once through the real CLI (Ray, MLflow, Parquet), shared by the
     end-to-end tests of Act 1, Act 2 and fine-tuning: (root, the run's stderr). Tests that write
     into a root work on a copy (`copy_root`), so this one stays as the run left it."""
+    return _cli_run(tmp_path_factory.mktemp("smoke-act1") / "root", ["--profile", "smoke", "--study", "act1"])
+
+
+@pytest.fixture(scope="session")
+def act3_grid(tmp_path_factory):
+    """`ACT3_GRID` run once through the real CLI, for the tests that damage, invalidate and recompute
+    a finished root (each on a `copy_root`): (root, the run's stderr)."""
+    return _cli_run(tmp_path_factory.mktemp("act3-grid") / "root", ACT3_GRID)
+
+
+def _cli_run(root, args):
     import os
     import subprocess
     import sys
-    root = tmp_path_factory.mktemp("smoke-act1") / "root"
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act1",
-                        "--root", str(root)], capture_output=True, text=True, timeout=900, env=env)
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", *args, "--root", str(root)],
+                       capture_output=True, text=True, timeout=900, env=env)
     assert p.returncode == 0, f"{p.stdout}\n{p.stderr}"
     return root, p.stderr
 

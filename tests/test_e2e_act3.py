@@ -1,5 +1,6 @@
 """End to end through every layer: CLI -> Ray (local, 2 CPUs) -> workers -> MLflow + Parquet -> report."""
 
+import json
 import os
 import signal
 import subprocess
@@ -9,7 +10,10 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import copy_root
 from mlflow import MlflowClient
+
+from store.joblog import read_log
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 SMALL = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12"]   # 4 toy_data + 12 train + 12 probe
@@ -92,17 +96,44 @@ def test_driver_sigkill_mid_run_then_resume(tmp_path):
         assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
 
 
-def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path):
-    root = tmp_path / "nan"
-    sets = ["--set", "seeds=[0]", "--set", "act3.worlds=[reveal]", "--set", "act3.schedules=[periodic]",
+NAN_SETS = ["--set", "seeds=[0]", "--set", "act3.worlds=[reveal]", "--set", "act3.schedules=[periodic]",
             "--set", "rungs=[F]", "--set", "train.lr=1e30"]
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
+
+
+@pytest.fixture(scope="module")
+def nan_run(tmp_path_factory):
+    """One toy_data and one training whose loss overflows (lr 1e30), its probe blocked: (root, the run).
+    The module's tests read it in order (the logs first), and re-run only on a copy."""
+    root = tmp_path_factory.mktemp("nan") / "root"
+    return root, cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS, check=False)
+
+
+def test_logs_of_a_failed_nan_job(nan_run):
+    root, p = nan_run
+    assert p.returncode == 1
+    failed = cli("plan", "--root", str(root), "--json").stdout
+    train = next(j["key"] for j in json.loads(failed)["jobs"] if j["stage"] == "train")
+    out = cli("logs", train[:10], "--root", str(root)).stdout
+    assert "state    failed" in out and "NonFiniteLossError" in out and "traceback:" in out
+    assert "Traceback (most recent call last)" in read_log(root / "artifacts" / "train" / train / "job.log")
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act3")
+    (run,) = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["asyncwm.key"] == train]
+    assert run.info.status == "FAILED" and [a.path for a in client.list_artifacts(run.info.run_id)] == ["job.log"]
+    tail = cli("logs", train, "--root", str(root), "--tail", "2").stdout
+    assert "last 2 lines of" in tail
+
+
+def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path, nan_run):
+    root, p = nan_run
+    sets = NAN_SETS
     assert p.returncode == 1
     assert "non-finite training loss" in p.stderr and "1 jobs blocked" in p.stderr
     st = cli("status", "--profile", "smoke", "--root", str(root), *sets).stdout
     assert "NonFiniteLossError" in st
     runs = runs_by_key(root)
     assert sorted(s for v in runs.values() for s in v) == ["FAILED", "FINISHED"]  # toy_data ok, train failed
+    root = copy_root(root, tmp_path / "nan")
     p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
     assert "nothing" not in p.stderr and p.returncode == 1 and "re-run them with --retry-failed" in p.stderr
     assert len(runs_by_key(root)) == 2                    # not re-run without --retry-failed

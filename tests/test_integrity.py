@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import copy_root
 
 from store.integrity import artifact_folder, check_job, checksum_folder, quarantine
 from store.layout import Layout
 from store.results import DamagedResultWarning, read_results, write_result
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-GRID = ["--profile", "smoke", "--study", "act3", "--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
 VALUES = ["key", "study", "stage", "world", "schedule", "rung", "seed", "protocol", "horizon", "metric", "value"]
 
 
@@ -84,9 +84,8 @@ def _rows(root: Path, keys=None) -> pd.DataFrame:
     return df.sort_values(["key", "metric", "protocol", "horizon"], na_position="first").reset_index(drop=True)
 
 
-def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path):
-    root = tmp_path / "root"
-    cli("run", "--root", str(root), *GRID)
+def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path, act3_grid):
+    root = copy_root(act3_grid[0], tmp_path / "root")   # conftest.ACT3_GRID, finished through the CLI
     before = _rows(root)
     jobs = json.loads(cli("plan", "--root", str(root), "--json").stdout)["jobs"]
     probes = [j for j in jobs if j["stage"] == "probe"]

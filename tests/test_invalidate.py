@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pandas as pd
+from conftest import copy_root
 
 from orchestrator.config import load_profile
 from orchestrator.driver import code_version
@@ -71,16 +72,17 @@ def test_status_flags_stages_committed_by_other_code(tmp_path):
     assert "train" in flagged and "12 by 0123456789ab" in flagged and "probe" not in flagged
 
 
-def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path):
-    root = str(tmp_path / "root")
-    small = ["--profile", "smoke", "--study", "act3", *SETS, "--set", "act3.worlds=[reveal]",
-             "--set", "act3.schedules=[periodic]"]
-    cli("run", "--root", root, *small)
-    cols = ["key", "stage", "rung", "metric", "protocol", "horizon", "value"]
+def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_grid):
+    root = str(copy_root(act3_grid[0], tmp_path / "root"))   # conftest.ACT3_GRID (= FLAGS), finished
+    cols = ["key", "stage", "world", "schedule", "rung", "metric", "protocol", "horizon", "value"]
     before = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
-    p = cli("invalidate", "--root", root, "--study", "act3", "--stage", "toy_data", "--yes")
+    cell = (before.world == "reveal") & (before.schedule == "periodic")
+    removed = set(before.key[cell])
+    assert len(removed) == 7 and len(set(before.key)) == 28      # one toy_data, its 3 trainings and 3 probes
+    p = cli("invalidate", "--root", root, "--study", "act3", "--stage", "toy_data", "--filter", "world=reveal",
+            "--filter", "schedule=periodic", "--yes")
     assert "would remove 7 committed results" in p.stdout
-    assert committed_keys(Layout(root)) == set()
+    assert committed_keys(Layout(root)) == set(before.key) - removed   # the dependents went, nothing else
     p = cli("run", "--root", root)
     assert "7 ran" in p.stderr
     after = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)

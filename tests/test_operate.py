@@ -225,24 +225,6 @@ def test_manifest_defaults_logs_and_union(tmp_path):
         assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
 
 
-def test_logs_of_a_failed_nan_job(tmp_path):
-    root = tmp_path / "nan"
-    sets = [*TINY, "--set", "act3.worlds=[reveal]", "--set", "rungs=[F]", "--set", "train.lr=1e6"]
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
-    assert p.returncode == 1
-    failed = json.loads(cli("plan", "--root", str(root), "--json").stdout)
-    train = next(j["key"] for j in failed["jobs"] if j["stage"] == "train")
-    out = cli("logs", train[:10], "--root", str(root)).stdout
-    assert "state    failed" in out and "NonFiniteLossError" in out and "traceback:" in out
-    assert "Traceback (most recent call last)" in read_log(root / "artifacts" / "train" / train / "job.log")
-    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
-    exp = client.get_experiment_by_name("asyncwm-act3")
-    (run,) = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["asyncwm.key"] == train]
-    assert run.info.status == "FAILED" and [a.path for a in client.list_artifacts(run.info.run_id)] == ["job.log"]
-    tail = cli("logs", train, "--root", str(root), "--tail", "2").stdout
-    assert "last 2 lines of" in tail
-
-
 def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     root = tmp_path / "cancel"
     keys = planned_keys(root, *GRID28)

@@ -63,6 +63,20 @@ def start_points(lengths: np.ndarray, episodes: np.ndarray, stride: int, horizon
     return np.asarray(ep_idx, np.int64), np.asarray(t0s, np.int64)
 
 
+def _start_rows(ep: Episodes, t0: np.ndarray, episode: np.ndarray | None, context: int,
+                horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(t0, episode row) per start point as int64 (rows default to 0..B-1), checked to fit the episodes."""
+    t0 = np.asarray(t0, dtype=np.int64).reshape(-1)
+    e = np.arange(t0.shape[0]) if episode is None else np.asarray(episode, dtype=np.int64).reshape(t0.shape[0])
+    if (t0 < context - 1).any() or (t0 + horizon > ep.actions.shape[1]).any():
+        raise ValueError("start points need context-1 <= t0 and t0 + horizon <= T")
+    return t0, e
+
+
+def _on(device: torch.device | str, a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
 def rollout(predict: Predictor, rung: str, ep: Episodes, t0: np.ndarray, horizon: int, protocol: str,
             context: int = 32, episode: np.ndarray | None = None, device: torch.device | str = "cpu",
             one_pass: bool = False) -> torch.Tensor:
@@ -74,15 +88,12 @@ def rollout(predict: Predictor, rung: str, ep: Episodes, t0: np.ndarray, horizon
     forward pass instead of H steps (equal up to floating-point reassociation).
     """
     check("protocol", protocol, PROTOCOLS)
-    t0 = np.asarray(t0, dtype=np.int64).reshape(-1)
+    t0, e = _start_rows(ep, t0, episode, context, horizon)
     B = t0.shape[0]
-    e = np.arange(B) if episode is None else np.asarray(episode, dtype=np.int64).reshape(B)
-    if (t0 < context - 1).any() or (t0 + horizon > ep.actions.shape[1]).any():
-        raise ValueError("start points need context-1 <= t0 and t0 + horizon <= T")
     rows = e[:, None]
 
     def dev(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+        return _on(device, a)
 
     def tok(held_n: torch.Tensor, t_idx: np.ndarray) -> torch.Tensor:  # (B, L, in) tokens of steps t_idx
         return encode(rung, held_n, dev(ep.stale[rows, t_idx]), dev(ep.ttr[rows, t_idx]), dev(ep.actions[rows, t_idx]))
@@ -124,18 +135,15 @@ def faithful_predictions(predict: Predictor, rung: str, ep: Episodes, t0: np.nda
     (on the CPU, tested in fp32 and bf16; CUDA kernels chosen by batch size may round
     differently, as the loop's own chunks may). For evaluation: no gradients are needed.
     """
-    t0 = np.asarray(t0, dtype=np.int64).reshape(-1)
+    t0, e = _start_rows(ep, t0, episode, context, horizon)
     B = t0.shape[0]
-    e = np.arange(B) if episode is None else np.asarray(episode, dtype=np.int64).reshape(B)
-    if (t0 < context - 1).any() or (t0 + horizon > ep.actions.shape[1]).any():
-        raise ValueError("start points need context-1 <= t0 and t0 + horizon <= T")
     span = ep.actions.shape[1] + 1
     ends = (e[:, None] * span + t0[:, None] + np.arange(horizon)[None, :]).reshape(-1)   # (B*H,) window ends
     unique, inverse = np.unique(ends, return_inverse=True)
     ue, us = np.divmod(unique, span)                                                      # (U,) episode, end step
 
     def dev(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+        return _on(device, a)
 
     out = []
     for i in range(0, len(unique), batch):

@@ -70,15 +70,16 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None) -> Provenan
 
 def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = ()) -> dict:
     """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}."""
-    from store.tracking import step_metrics  # MLflow is slow to import
-
     studies = reported({(j.study, j.stage) for j in jobs})
+    curves = curves_of(studies)
+    if curves:   # only Act 1 draws training curves; MLflow takes 1.5-4 s to import, so only then
+        from store.tracking import step_metrics
     inputs = Inputs(
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},
         curves={(c.study, c.stage): step_metrics(layout.mlflow_uri, c.study, c.stage, c.metrics,
                                                  _keys(jobs, c.study, c.stage))
-                for c in curves_of(studies)},
+                for c in curves},
         saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
                for s in saved_of(studies)})
     preamble = [provenance_section(provenance(layout, jobs, cfg))]

@@ -1,4 +1,5 @@
-"""Small MLflow helpers shared by :mod:`store.tracking`: names, limits, quoting, retries.
+"""Small MLflow helpers shared by :mod:`store.tracking`: names, limits, quoting, retries, and the
+empty tracking database a new sqlite DB is copied from.
 
 Every param and tag value is scrubbed of credentials (:func:`store.redact.redact`) before it is logged.
 
@@ -8,9 +9,13 @@ silences the INFO chatter of database creation and migration.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import os
 import re
+import shutil
+import sqlite3
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -143,3 +148,58 @@ def all_runs(client: MlflowClient, experiment_ids: list[str], filter_string: str
         token = page.token
         if not token:
             return runs
+
+
+def template_dir() -> Path:
+    """Where this host keeps the empty tracking database: ``$XDG_CACHE_HOME/asyncwm`` (default ``~/.cache``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "asyncwm"
+
+
+def _empty_db() -> Path:
+    """This MLflow version's empty, fully migrated sqlite tracking DB without its "Default"
+    experiment, built once per host and version (under a file lock; written to a temporary name
+    and renamed, so a reader never sees half of one)."""
+    import mlflow
+    from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+    folder = template_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"mlflow-{mlflow.__version__}-empty.db"
+    if path.is_file():
+        return path
+    with open(folder / f"{path.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.is_file():
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.unlink(missing_ok=True)
+            store = SqlAlchemyStore(f"sqlite:///{tmp}", str(folder / "unused-artifacts"))
+            store.engine.dispose()
+            with contextlib.closing(sqlite3.connect(tmp)) as con, con:
+                con.execute("DELETE FROM experiments WHERE experiment_id = 0")  # each DB makes its own
+            os.replace(tmp, path)
+    return path
+
+
+def drop_empty_db() -> None:
+    """Remove this host's empty tracking DB; the next new DB rebuilds it."""
+    import mlflow
+
+    (template_dir() / f"mlflow-{mlflow.__version__}-empty.db").unlink(missing_ok=True)
+
+
+def seed_sqlite_db(db: Path) -> bool:
+    """Start a new sqlite tracking DB as a copy of the empty migrated one (`_empty_db`).
+
+    A fresh DB otherwise runs MLflow's whole chain of schema migrations, about 2 s per new root
+    (every smoke run and test root pays it). The copy is what the migrations produce: the same
+    tables, indices and schema version; MLflow's store then adds the "Default" experiment for this
+    DB's own artifact root, as it does for a new DB. Returns False (and leaves the DB to MLflow)
+    when the template cannot be built or copied, e.g. an unwritable cache folder."""
+    try:
+        template = _empty_db()
+        tmp = db.with_name(f"{db.name}.{os.getpid()}.seed")
+        shutil.copyfile(template, tmp)
+        os.replace(tmp, db)
+        return True
+    except Exception:  # noqa: BLE001 - only a shortcut: without it MLflow builds the DB itself
+        return False

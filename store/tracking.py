@@ -44,6 +44,7 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
     as_uri,
     clean_name,
     clean_tags,
+    drop_empty_db,
     experiment_name,
     flatten,
     is_sqlite,
@@ -51,6 +52,7 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
     quiet_mlflow_logging,
     quote,
     retry,
+    seed_sqlite_db,
     sqlite_path,
 )
 from store.redact import check_uri, display_uri
@@ -95,10 +97,24 @@ def _init_lock(tracking_uri: str) -> Iterator[None]:
 
 
 def _create_db(tracking_uri: str, artifact_root_uri: str | None) -> None:
-    """Constructing the store runs the migrations and creates "Default" (artifacts under root)."""
+    """Constructing the store runs the migrations and creates "Default" (artifacts under root);
+    a new sqlite DB starts as a copy of the empty migrated one (`seed_sqlite_db`)."""
     from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
-    SqlAlchemyStore(tracking_uri, artifact_root_uri or "./mlruns")
+    db = sqlite_path(tracking_uri) if is_sqlite(tracking_uri) else None
+    seeded = db is not None and not db.exists() and seed_sqlite_db(db)
+    try:
+        SqlAlchemyStore(tracking_uri, artifact_root_uri or "./mlruns")
+    except Exception:
+        if not seeded:
+            raise
+        # a damaged template (say, edited by hand): drop it and the copy, and let MLflow build the DB
+        engine = SqlAlchemyStore._engine_map.pop(tracking_uri, None)
+        if engine is not None:
+            engine.dispose()
+        db.unlink()
+        drop_empty_db()
+        SqlAlchemyStore(tracking_uri, artifact_root_uri or "./mlruns")
 
 
 def _get_or_create_experiment(client: MlflowClient, name: str, location: str | None, study: str) -> str:

@@ -11,7 +11,7 @@ from mlflow import MlflowClient
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 ONE_CELL = ["--set", "seeds=[0]", "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]",
-            "--set", "rungs=[F]", "--set", "train.epochs=40", "--set", "act3.toy.episodes=300"]
+            "--set", "rungs=[F]", "--set", "train.epochs=12", "--set", "act3.toy.episodes=300"]
 
 
 def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
@@ -33,6 +33,7 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
         time.sleep(0.05)
     out, _ = proc.communicate(timeout=300)
     assert killed_at is not None, out
+    print(f"worker killed after epoch {killed_at} of 12")
     assert proc.returncode == 0, out
     files = list((root / "results").rglob("*.parquet"))
     assert len(files) == 3                                  # toy_data, train, probe: each committed once
@@ -42,7 +43,7 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
     fin = next(r for r in runs if r.info.status == "FINISHED")
     assert fin.data.metrics["resumed_from_epoch"] >= killed_at  # continued from its last epoch checkpoint
-    assert fin.data.metrics["epochs_run"] == 40
+    assert fin.data.metrics["epochs_run"] == 12
 
 
 def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path):

@@ -6,6 +6,7 @@ import multiprocessing as mp
 import os
 import shutil
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -70,13 +71,64 @@ def test_init_tracking_creates_db_and_experiments(tmp_path: Path) -> None:
     assert len({*again.values()}) == 3
 
 
+def _schema(db: Path) -> tuple[list, list, list]:
+    """(every CREATE statement, the alembic version, the experiments without their times) of a sqlite DB."""
+    with sqlite3.connect(db) as con:
+        sql = sorted(r[0] for r in con.execute("SELECT sql FROM sqlite_master WHERE sql IS NOT NULL"))
+        version = con.execute("SELECT * FROM alembic_version").fetchall()
+        exps = con.execute("SELECT experiment_id, name, artifact_location, lifecycle_stage FROM experiments "
+                           "ORDER BY experiment_id").fetchall()
+    return sql, version, exps
+
+
+def test_new_db_is_a_copy_of_the_empty_migrated_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A new sqlite DB starts from the host's empty migrated DB (built once): the same tables, indices,
+    schema version and experiments, with its own artifact root, as the DB MLflow's migrations build."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "nocache"))
+    (tmp_path / "nocache").write_text("a file, so no cache folder can be made: MLflow migrates")
+    by_mlflow = Layout(tmp_path / "a")
+    init_tracking(by_mlflow.mlflow_uri, by_mlflow.mlartifacts, ["act1", "act2"])
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    first, second = Layout(tmp_path / "b"), Layout(tmp_path / "c")
+    init_tracking(first.mlflow_uri, first.mlartifacts, ["act1", "act2"])   # builds the empty DB, then copies it
+    template = next((tmp_path / "cache" / "asyncwm").glob("mlflow-*-empty.db"))
+    start = time.perf_counter()
+    init_tracking(second.mlflow_uri, second.mlartifacts, ["act1", "act2"])
+    print(f"second new DB from the empty one in {time.perf_counter() - start:.2f}s")
+    sql, version, exps = _schema(by_mlflow.mlflow_db)
+    assert len(sql) > 50 and version and [e[1] for e in exps] == ["Default", "asyncwm-act1", "asyncwm-act2"]
+    for layout in (first, second):
+        got = _schema(layout.mlflow_db)
+        assert got[:2] == (sql, version)
+        moved = [tuple(str(v).replace(str(layout.root), str(by_mlflow.root)) for v in e) for e in got[2]]
+        assert moved == [tuple(map(str, e)) for e in exps]   # each with its own artifact root
+    assert _schema(template)[2] == []                         # "Default" is made by each new DB
+    client = MlflowClient(tracking_uri=second.mlflow_uri)
+    assert client.get_experiment("0").artifact_location.startswith(second.mlartifacts.as_uri())
+
+
+def test_damaged_empty_db_is_dropped_and_mlflow_builds_the_db(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    init_tracking(Layout(tmp_path / "a").mlflow_uri, Layout(tmp_path / "a").mlartifacts, [])
+    template = next((tmp_path / "cache" / "asyncwm").glob("mlflow-*-empty.db"))
+    with sqlite3.connect(template) as con:
+        con.execute("UPDATE alembic_version SET version_num = 'not-a-revision'")
+    layout = Layout(tmp_path / "b")
+    ids = init_tracking(layout.mlflow_uri, layout.mlartifacts, ["act3"])
+    assert not template.exists()                              # dropped; the next new DB rebuilds it
+    assert _schema(layout.mlflow_db)[1] == _schema(Layout(tmp_path / "a").mlflow_db)[1]
+    assert MlflowClient(tracking_uri=layout.mlflow_uri).get_experiment(ids["act3"]).name == "asyncwm-act3"
+
+
 def _init(uri: str, root: str, out: mp.Queue) -> None:
     out.put(init_tracking(uri, root, ["act1", "act2", "act3"]))
 
 
-def test_concurrent_init_is_serialized(tmp_path: Path) -> None:
-    """Parallel first-time migrations of a fresh sqlite DB fail in MLflow; the lock prevents it."""
-    layout = Layout(tmp_path)
+def test_concurrent_init_is_serialized(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Parallel first-time migrations of a fresh sqlite DB fail in MLflow; the locks prevent it (here
+    three processes also race to build the host's empty migrated DB)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    layout = Layout(tmp_path / "root")
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     procs = [ctx.Process(target=_init, args=(layout.mlflow_uri, str(layout.mlartifacts), out)) for _ in range(3)]

@@ -206,6 +206,7 @@ def cmd_run(args, sel: Selection) -> int:
     from store import ledger, manifest
     from store.lock import DriverLock, LockHeld
     from store.redact import check_uri, redact
+    from workers.runner import TrackingUnavailable
     layout, jobs = sel.layout, sel.jobs
     try:
         if args.tracking_uri:
@@ -243,6 +244,9 @@ def cmd_run(args, sel: Selection) -> int:
     except StoreUnavailable as exc:     # a root that cannot be created: bad input, like a bad flag
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
+    except TrackingUnavailable as exc:  # raised by the run's first task (workers.runner.open_tracking)
+        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        return 1
     except SystemExit as exc:           # orchestrator.resources.StoreUnwritable: a full or unwritable store
         outcome = "stopped" if type(exc).__name__ == "StoreUnwritable" else outcome
         raise

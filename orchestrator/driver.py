@@ -19,7 +19,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,17 +109,6 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
     return True
 
 
-def open_tracking(layout: Layout, tracking_uri: str, studies: list[str]) -> dict[str, str]:
-    """Create (or open) the studies' MLflow experiments and close runs left RUNNING; their ids by study."""
-    from store.reconcile import reconcile_runs  # MLflow is imported only when there is work to do
-    from store.tracking import init_tracking
-    # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
-    artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
-    exp_ids = init_tracking(tracking_uri, artifact_root, studies)
-    reconcile_runs(tracking_uri, list(exp_ids.values()), committed=committed_keys(layout))
-    return exp_ids
-
-
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
              retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None) -> RunSummary:
     """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root)."""
@@ -166,31 +154,34 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     tracking_uri = tracking_uri or layout.mlflow_uri
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
                   "device": cfg.device, "driver_host": socket.gethostname()}
-    # MLflow's tables are set up in a thread while Ray starts (both mostly wait on other processes
-    # and the disk), then the workers import torch and MLflow while the first jobs are handed out
-    with ThreadPoolExecutor(1, thread_name_prefix="asyncwm-tracking") as pool:
-        tracking = pool.submit(open_tracking, layout, tracking_uri, sorted({j.study for j in jobs}))
-        started_ray = start_ray(cfg, address)   # an error here waits for the thread, then is raised
-        import ray
-        try:
-            exp_ids = tracking.result()
-        except BaseException:
-            if started_ray:
-                ray.shutdown()
-            raise
+    started_ray = start_ray(cfg, address)
+    import ray
+
+    from workers.runner import execute, open_tracking, warm_up
+    resources = ray.cluster_resources()
+    cpus = float(resources.get("CPU", 1.0))
+    per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
+    # MLflow's experiments are opened by the run's first task, in a worker (the driver never imports
+    # MLflow), while the other workers import torch and MLflow
+    tracking = ray.remote(open_tracking).options(num_cpus=per_job, max_retries=0, name="open_tracking").remote(
+        layout.location, tracking_uri, sorted({j.study for j in jobs}), sorted(committed_keys(layout)))
+    cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
+    for _ in range(int(min(cpu_jobs, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
+        ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
+    try:
+        exp_ids = ray.get(tracking)
+    except BaseException as exc:
+        if started_ray:
+            ray.shutdown()
+        if isinstance(exc, ray.exceptions.RayTaskError) and isinstance(exc.cause, Exception):
+            raise exc.cause from None   # the error as it was raised (Ray's wrapper adds its traceback text)
+        raise
     stop.install()   # after ray.init, which may install its own handlers
 
-    from workers.runner import execute, warm_up
     remote = ray.remote(execute)
     # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
     # max_calls, so GPU tasks go through their own remote function
     remote_gpu = ray.remote(max_calls=1)(execute)
-    resources = ray.cluster_resources()
-    cpus = float(resources.get("CPU", 1.0))
-    per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
-    cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
-    for _ in range(int(min(cpu_jobs, cpus // per_job))):   # never waited on: warm_up cannot fail
-        ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
     progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
     pending: dict[ray.ObjectRef, Job] = {}
     # most work downstream first (critical path), and only what fits now, so Ray's queue keeps that order

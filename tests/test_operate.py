@@ -311,14 +311,15 @@ def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its
     reports the committed one as done all the same, and closes the other's MLflow run KILLED."""
     import io
 
-    from orchestrator.driver import close_cancelled, open_tracking
+    from orchestrator.driver import close_cancelled
     from store.results import write_result
     from store.tracking import JobRun
+    from workers.runner import open_tracking
 
     layout = Layout(tmp_path / "root")
     done, cut = [j for j in plan(load_profile("smoke"), "act3") if j.stage == "train"][:2]
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    exp_ids = open_tracking(layout, uri, ["act3"])
+    exp_ids = open_tracking(layout.location, uri, ["act3"], [])
     runs = {}
     for j in (done, cut):
         ledger.mark_running(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name,

@@ -120,6 +120,26 @@ def test_damaged_empty_db_is_dropped_and_mlflow_builds_the_db(tmp_path: Path, mo
     assert MlflowClient(tracking_uri=layout.mlflow_uri).get_experiment(ids["act3"]).name == "asyncwm-act3"
 
 
+def test_a_tracking_store_that_does_not_answer_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The run's first task opens MLflow (workers.runner.open_tracking); a server that is not there
+    (a closed loopback port) is one line naming it, credentials scrubbed, for `asyncwm run` to print."""
+    from workers.runner import TrackingUnavailable, open_tracking
+
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "5")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]   # closed again when the block ends: nothing listens there
+    with pytest.raises(TrackingUnavailable) as err:
+        open_tracking(str(tmp_path / "root"), f"http://127.0.0.1:{port}", ["act3"], [])
+    message = str(err.value)
+    assert message.startswith(f"cannot open the MLflow tracking store http://127.0.0.1:{port}: ")
+    assert "\n" not in message and "Connection refused" in message
+    layout = Layout(tmp_path / "ok")
+    ids = open_tracking(layout.location, layout.mlflow_uri, ["act3"], [])   # a local store opens as before
+    assert MlflowClient(tracking_uri=layout.mlflow_uri).get_experiment(ids["act3"]).name == "asyncwm-act3"
+
+
 def _init(uri: str, root: str, out: mp.Queue) -> None:
     out.put(init_tracking(uri, root, ["act1", "act2", "act3"]))
 

@@ -17,16 +17,19 @@ import socket
 import time
 import traceback
 from datetime import UTC, datetime
+from typing import TYPE_CHECKING
 
 from store import ledger
 from store.integrity import artifact_folder, checksum_folder
 from store.joblog import LOG_NAME, capture
 from store.layout import Layout
-from store.redact import redact
+from store.redact import display_uri, redact
 from store.results import is_committed, write_result
 from store.space import store_error
-from store.tracking import JobRun
 from workers.job import Job
+
+if TYPE_CHECKING:   # MLflow (through store.tracking) is imported where a job runs, never by the driver
+    from store.tracking import JobRun
 
 CURVE_FLUSH = 500  # buffered step metrics per MLflow batch
 SMALL_ARTIFACT = 256 * 1024   # JSON files of a job's folder up to this size are copied into its MLflow run
@@ -67,10 +70,36 @@ def warm_up() -> int:
     return os.getpid()
 
 
+class TrackingUnavailable(RuntimeError):
+    """The MLflow tracking store cannot be opened (a server that does not answer, a broken database)."""
+
+
+def open_tracking(root: str, tracking_uri: str, studies: list[str], committed: list[str]) -> dict[str, str]:
+    """Create (or open) the studies' MLflow experiments and close runs left RUNNING (`committed`: the
+    keys with results); their ids by study. A run's first task: the driver then never imports MLflow
+    (≈ 4 s of CPU per run), which its workers import for their jobs anyway. Any failure is one
+    `TrackingUnavailable` line naming the store (credentials scrubbed)."""
+    from store.reconcile import reconcile_runs
+    from store.tracking import init_tracking
+
+    layout = Layout(root)
+    # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
+    artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
+    try:
+        exp_ids = init_tracking(tracking_uri, artifact_root, studies)
+        reconcile_runs(tracking_uri, list(exp_ids.values()), committed=set(committed))
+    except Exception as exc:  # noqa: BLE001 - MLflow's errors come in many types; the user needs one line
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise TrackingUnavailable(redact(f"cannot open the MLflow tracking store {display_uri(tracking_uri)}: "
+                                         f"{first}")) from None
+    return exp_ids
+
+
 def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, provenance: dict) -> dict:
     """Run one job to a committed result. Returns {key, status, wall_s, reason?}."""
     import torch
 
+    from store.tracking import JobRun
     from workers.stages import STAGES, StageContext
     from workers.stages.common import place
 

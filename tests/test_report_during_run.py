@@ -35,12 +35,13 @@ def test_report_and_status_while_a_run_writes(tmp_path):
             seen_rows.append(int(table["n"].sum()))
             st = cli("status", *ARGS, "--root", root, "--json")
             assert st.returncode == 0, st.stderr
-            time.sleep(0.5)
+            time.sleep(1.0)   # a few reports overlap the run; back to back they would mostly slow it
         out = run.stdout.read()
     finally:
         if run.poll() is None:
             run.kill()
     assert run.returncode == 0, out
+    print(f"{reports} reports overlapped the run")
     assert reports >= 2, f"only {reports} reports overlapped the run"
     final = cli("report", *ARGS, "--root", root)
     assert "act3_probe: 8 rows, 0 missing cells" in final.stdout

@@ -162,8 +162,10 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     cpus = float(resources.get("CPU", 1.0))
     per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
     # MLflow's experiments are opened by the run's first task, in a worker (the driver never imports
-    # MLflow), while the other workers import torch and MLflow
-    tracking = ray.remote(open_tracking).options(num_cpus=per_job, max_retries=0, name="open_tracking").remote(
+    # MLflow), while the other workers import torch and MLflow; the task is never larger than the
+    # cluster (a job that is runs alone later; this one must not wait for it)
+    tracking = ray.remote(open_tracking).options(num_cpus=min(per_job, cpus), max_retries=0,
+                                                 name="open_tracking").remote(
         layout.location, tracking_uri, sorted({j.study for j in jobs}), sorted(committed_keys(layout)))
     cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
     for _ in range(int(min(cpu_jobs, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
@@ -194,6 +196,12 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 j = waiting[key]
                 if any(d in summary.failed or d in blocked for d in j.dep_keys()):
                     blocked.add(key)
+                    del waiting[key]
+                elif (reason := slots.never_fits(j)) is not None:   # Ray would hold it forever
+                    ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
+                                          reason, reason)
+                    summary.failed[j.key] = reason
+                    progress.finished(j, {"status": "failed", "reason": reason, "wall_s": 0.0})
                     del waiting[key]
                 elif all(d in done for d in j.dep_keys()) and slots.fits(j, bool(pending)):
                     slots.take(j)

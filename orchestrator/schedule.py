@@ -114,12 +114,23 @@ class Slots:
         self.used_cpus = self.used_gpus = 0.0
 
     def fits(self, job: Job, anything_running: bool) -> bool:
-        """True when `job` fits beside what runs (always when nothing runs: a job larger than the cluster
-        is Ray's to refuse or wait for, not the driver's to hold back forever)."""
+        """True when `job` fits beside what runs (always when nothing runs: a job larger than a free
+        cluster waits for nothing; one larger than the whole cluster is failed first, `never_fits`)."""
         if not anything_running:
             return True
         cpu, gpu = float(job.resources.get("num_cpus") or 0), float(job.resources.get("num_gpus") or 0)
         return self.used_cpus + cpu <= self.cpus + 1e-9 and self.used_gpus + gpu <= self.gpus + 1e-9
+
+    def never_fits(self, job: Job) -> str | None:
+        """Why `job` can never start on this cluster (it asks for more CPUs or GPUs than the whole
+        cluster has: Ray would hold it forever), or None. The reason names the profile field."""
+        cpu, gpu = float(job.resources.get("num_cpus") or 0), float(job.resources.get("num_gpus") or 0)
+        if cpu <= self.cpus + 1e-9 and gpu <= self.gpus + 1e-9:
+            return None
+        fix = (f"--set resources.{job.stage}.num_gpus=0 runs it on CPU" if gpu > self.gpus + 1e-9
+               else f"lower resources.{job.stage}.num_cpus or add CPUs (ray.num_cpus, or a larger cluster)")
+        return (f"needs {cpu:g} CPU and {gpu:g} GPU (resources.{job.stage}) but the Ray cluster has "
+                f"{self.cpus:g} CPU and {self.gpus:g} GPU in all, so it could never start; {fix}")
 
     def take(self, job: Job) -> None:
         self.used_cpus += float(job.resources.get("num_cpus") or 0)

@@ -54,6 +54,18 @@ def test_slots_admit_only_what_fits_but_never_block_an_idle_cluster():
     assert not s.fits(gpu, anything_running=True)   # no GPU in this cluster: waits until it runs alone
 
 
+def test_a_job_larger_than_the_whole_cluster_is_named_not_held():
+    """Ray holds a task larger than every node forever; the driver fails it with this reason instead."""
+    s = Slots(cpus=2.0, gpus=0.0)
+    assert s.never_fits(job("a", "s", "x", cpus=2.0)) is None
+    big = s.never_fits(job("big", "s", "train", cpus=3.0))
+    assert big == ("needs 3 CPU and 0 GPU (resources.train) but the Ray cluster has 2 CPU and 0 GPU in all, so it "
+                   "could never start; lower resources.train.num_cpus or add CPUs (ray.num_cpus, or a larger cluster)")
+    gpu = s.never_fits(job("g", "s", "probe", gpus=0.25))
+    assert "needs 1 CPU and 0.25 GPU (resources.probe)" in gpu and "--set resources.probe.num_gpus=0" in gpu
+    assert Slots(cpus=2.0, gpus=1.0).never_fits(job("g", "s", "probe", gpus=0.25)) is None
+
+
 def test_priorities_cover_the_whole_local_grid():
     from orchestrator.config import load_profile
     from orchestrator.grid import plan

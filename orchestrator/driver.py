@@ -197,7 +197,9 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 if any(d in summary.failed or d in blocked for d in j.dep_keys()):
                     blocked.add(key)
                     del waiting[key]
-                elif (reason := slots.never_fits(j)) is not None:   # Ray would hold it forever
+                elif address is None and (reason := slots.never_fits(j)) is not None:
+                    # this local cluster never grows, and Ray would hold the task forever (a cluster
+                    # joined with --address may still gain the node it needs: there the task waits)
                     ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
                                           reason, reason)
                     summary.failed[j.key] = reason

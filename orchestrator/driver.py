@@ -164,8 +164,8 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # MLflow's experiments are opened by the run's first task, in a worker (the driver never imports
     # MLflow), while the other workers import torch and MLflow; the task is never larger than the
     # cluster (a job that is runs alone later; this one must not wait for it)
-    tracking = ray.remote(open_tracking).options(num_cpus=min(per_job, cpus), max_retries=0,
-                                                 name="open_tracking").remote(
+    tracking = ray.remote(open_tracking).options(num_cpus=min(per_job, cpus), max_retries=cfg.ray.max_retries,
+                                                 retry_exceptions=False, name="open_tracking").remote(
         layout.location, tracking_uri, sorted({j.study for j in jobs}), sorted(committed_keys(layout)))
     cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
     for _ in range(int(min(cpu_jobs, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail

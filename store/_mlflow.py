@@ -172,11 +172,14 @@ def _empty_db() -> Path:
         if not path.is_file():
             tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
             tmp.unlink(missing_ok=True)
-            store = SqlAlchemyStore(f"sqlite:///{tmp}", str(folder / "unused-artifacts"))
-            store.engine.dispose()
-            with contextlib.closing(sqlite3.connect(tmp)) as con, con:
-                con.execute("DELETE FROM experiments WHERE experiment_id = 0")  # each DB makes its own
-            os.replace(tmp, path)
+            try:
+                store = SqlAlchemyStore(f"sqlite:///{tmp}", str(folder / "unused-artifacts"))
+                store.engine.dispose()
+                with contextlib.closing(sqlite3.connect(tmp)) as con, con:
+                    con.execute("DELETE FROM experiments WHERE experiment_id = 0")  # each DB makes its own
+                os.replace(tmp, path)
+            finally:
+                tmp.unlink(missing_ok=True)
     return path
 
 
@@ -195,11 +198,12 @@ def seed_sqlite_db(db: Path) -> bool:
     tables, indices and schema version; MLflow's store then adds the "Default" experiment for this
     DB's own artifact root, as it does for a new DB. Returns False (and leaves the DB to MLflow)
     when the template cannot be built or copied, e.g. an unwritable cache folder."""
+    tmp = db.with_name(f"{db.name}.{os.getpid()}.seed")
     try:
-        template = _empty_db()
-        tmp = db.with_name(f"{db.name}.{os.getpid()}.seed")
-        shutil.copyfile(template, tmp)
+        shutil.copyfile(_empty_db(), tmp)
         os.replace(tmp, db)
         return True
     except Exception:  # noqa: BLE001 - only a shortcut: without it MLflow builds the DB itself
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
         return False

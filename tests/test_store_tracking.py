@@ -72,9 +72,15 @@ def test_init_tracking_creates_db_and_experiments(tmp_path: Path) -> None:
 
 
 def _schema(db: Path) -> tuple[list, list, list]:
-    """(every CREATE statement, the alembic version, the experiments without their times) of a sqlite DB."""
+    """(every CREATE statement, the alembic version, the experiments without their times) of a sqlite DB.
+
+    A statement is compared as its sorted lines: MLflow's migrations write a table's CHECK constraints
+    in an order that differs from one migration run to the next (two DBs it migrates differ so)."""
+    def lines(sql: str) -> tuple[str, ...]:
+        return tuple(sorted(line.strip().rstrip(",") for line in sql.splitlines()))
+
     with sqlite3.connect(db) as con:
-        sql = sorted(r[0] for r in con.execute("SELECT sql FROM sqlite_master WHERE sql IS NOT NULL"))
+        sql = sorted(lines(r[0]) for r in con.execute("SELECT sql FROM sqlite_master WHERE sql IS NOT NULL"))
         version = con.execute("SELECT * FROM alembic_version").fetchall()
         exps = con.execute("SELECT experiment_id, name, artifact_location, lifecycle_stage FROM experiments "
                            "ORDER BY experiment_id").fetchall()

@@ -167,8 +167,10 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     tracking = ray.remote(open_tracking).options(num_cpus=min(per_job, cpus), max_retries=cfg.ray.max_retries,
                                                  retry_exceptions=False, name="open_tracking").remote(
         layout.location, tracking_uri, sorted({j.study for j in jobs}), sorted(committed_keys(layout)))
-    cpu_jobs = sum(1 for j in runnable if not j.resources["num_gpus"])
-    for _ in range(int(min(cpu_jobs, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
+    # warm only the workers the jobs ready now can keep busy (a chain of single jobs needs one);
+    # a worker first used later imports what its first job needs then
+    ready_now = sum(1 for j in runnable if not j.resources["num_gpus"] and all(d in done for d in j.dep_keys()))
+    for _ in range(int(min(ready_now, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
         ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
     try:
         exp_ids = ray.get(tracking)

@@ -14,6 +14,7 @@ start points' horizons cover it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,8 +93,7 @@ def rollout(predict: Predictor, rung: str, ep: Episodes, t0: np.ndarray, horizon
     B = t0.shape[0]
     rows = e[:, None]
 
-    def dev(a: np.ndarray) -> torch.Tensor:
-        return _on(device, a)
+    dev = functools.partial(_on, device)
 
     def tok(held_n: torch.Tensor, t_idx: np.ndarray) -> torch.Tensor:  # (B, L, in) tokens of steps t_idx
         return encode(rung, held_n, dev(ep.stale[rows, t_idx]), dev(ep.ttr[rows, t_idx]), dev(ep.actions[rows, t_idx]))
@@ -142,8 +142,7 @@ def faithful_predictions(predict: Predictor, rung: str, ep: Episodes, t0: np.nda
     unique, inverse = np.unique(ends, return_inverse=True)
     ue, us = np.divmod(unique, span)                                                      # (U,) episode, end step
 
-    def dev(a: np.ndarray) -> torch.Tensor:
-        return _on(device, a)
+    dev = functools.partial(_on, device)
 
     out = []
     for i in range(0, len(unique), batch):

@@ -155,16 +155,21 @@ def template_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "asyncwm"
 
 
+def _empty_db_path() -> Path:
+    import mlflow
+
+    return template_dir() / f"mlflow-{mlflow.__version__}-empty.db"
+
+
 def _empty_db() -> Path:
     """This MLflow version's empty, fully migrated sqlite tracking DB without its "Default"
     experiment, built once per host and version (under a file lock; written to a temporary name
     and renamed, so a reader never sees half of one)."""
-    import mlflow
     from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
-    folder = template_dir()
+    path = _empty_db_path()
+    folder = path.parent
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"mlflow-{mlflow.__version__}-empty.db"
     if path.is_file():
         return path
     with open(folder / f"{path.name}.lock", "w") as lock:
@@ -185,9 +190,7 @@ def _empty_db() -> Path:
 
 def drop_empty_db() -> None:
     """Remove this host's empty tracking DB; the next new DB rebuilds it."""
-    import mlflow
-
-    (template_dir() / f"mlflow-{mlflow.__version__}-empty.db").unlink(missing_ok=True)
+    _empty_db_path().unlink(missing_ok=True)
 
 
 def seed_sqlite_db(db: Path) -> bool:

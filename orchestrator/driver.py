@@ -186,10 +186,11 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
     # max_calls, so GPU tasks go through their own remote function
     remote_gpu = ray.remote(max_calls=1)(execute)
-    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job))
+    measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
+    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job), measured=measured)
     pending: dict[ray.ObjectRef, Job] = {}
     # most work downstream first (critical path), and only what fits now, so Ray's queue keeps that order
-    prio = priorities(jobs, measured_means(layout, jobs))
+    prio = priorities(jobs, measured)
     waiting = {j.key: j for j in sorted(runnable, key=lambda j: -prio[j.key])}
     slots = Slots(cpus, float(resources.get("GPU", 0.0)))
     try:

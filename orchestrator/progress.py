@@ -17,13 +17,18 @@ def fmt_s(s: float) -> str:
 class Progress:
     """Prints one line per finished job and a summary line at most every `every` seconds."""
 
-    def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0) -> None:
+    def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0,
+                 measured: dict[tuple[str, str], float] | None = None) -> None:
+        """`measured`: mean job wall per (study, stage) from earlier runs of this plan (committed
+        jobs), used for the ETA until this run has timed that stage itself."""
         self.out, self.every, self.slots = out, every, slots
         self.total = Counter((j.study, j.stage) for j in jobs)
         self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
         self.failed: Counter = Counter()
-        self.walls: dict[str, list[float]] = defaultdict(list)
-        self.remaining = Counter((j.stage) for j in jobs if j.key not in done)
+        # per (study, stage): a stage name alone is not a duration (act1/train ~4 s, act3/train ~90 s locally)
+        self.walls: dict[tuple[str, str], list[float]] = defaultdict(list)
+        self.measured = dict(measured or {})
+        self.remaining = Counter((j.study, j.stage) for j in jobs if j.key not in done)
         self.n_total, self.n_done0 = len(jobs), len(done)
         self.t0 = self.last = time.perf_counter()
         self.running = 0
@@ -34,11 +39,11 @@ class Progress:
 
     def finished(self, job: Job, res: dict) -> None:
         self.running -= 1
-        self.remaining[job.stage] -= 1
+        self.remaining[(job.study, job.stage)] -= 1
         if res["status"] == "done":
             self.done[(job.study, job.stage)] += 1
             if not res.get("skipped"):
-                self.walls[job.stage].append(res.get("wall_s", 0.0))
+                self.walls[(job.study, job.stage)].append(res.get("wall_s", 0.0))
             status = f"done in {res.get('wall_s', 0.0):.1f}s"
         else:
             self.failed[(job.study, job.stage)] += 1
@@ -47,12 +52,19 @@ class Progress:
         print(f"[{n:>4}/{self.n_total}] {job.name} {status}", file=self.out, flush=True)
         self.tick(self.running, force=False)
 
+    def mean_wall(self, stage: tuple[str, str]) -> float | None:
+        """This run's mean job wall of (study, stage), else the earlier runs' (`measured`), else None."""
+        walls = self.walls.get(stage)
+        return sum(walls) / len(walls) if walls else self.measured.get(stage)
+
     def eta(self) -> tuple[float, list[str]] | None:
-        """(remaining jobs of timed stages x their mean wall / slots, stages not timed yet)."""
-        if not any(self.walls.values()):
+        """(remaining jobs of timed stages x their mean wall / slots, "study/stage" of those not timed yet)."""
+        left = {s: n for s, n in self.remaining.items() if n > 0}
+        means = {s: self.mean_wall(s) for s in left}
+        if all(m is None for m in means.values()):
             return None
-        work = sum(n * sum(self.walls[s]) / len(self.walls[s]) for s, n in self.remaining.items() if n > 0 and self.walls[s])
-        unseen = sorted(s for s, n in self.remaining.items() if n > 0 and not self.walls[s])
+        work = sum(n * means[s] for s, n in left.items() if means[s] is not None)
+        unseen = sorted(f"{st}/{sg}" for (st, sg), m in means.items() if m is None)
         return work / max(1.0, self.slots), unseen
 
     def line(self) -> str:

@@ -1,4 +1,4 @@
-"""Progress ETA: per-stage mean walls over the slots; untimed stages are named, not guessed."""
+"""Progress ETA: mean walls per (study, stage) over the slots; untimed stages are named, not guessed."""
 
 import io
 
@@ -6,8 +6,8 @@ from orchestrator.progress import Progress
 from workers.job import Job
 
 
-def job(stage, i):
-    return Job(f"{stage}{i}", "act3", stage, {"seed": i}, {}, {}, {"num_cpus": 1, "num_gpus": 0})
+def job(stage, i, study="act3"):
+    return Job(f"{study}{stage}{i}", study, stage, {"seed": i}, {}, {}, {"num_cpus": 1, "num_gpus": 0})
 
 
 def test_eta_hand_worked():
@@ -20,7 +20,32 @@ def test_eta_hand_worked():
     p.started(jobs[1])
     p.finished(jobs[1], {"status": "done", "wall_s": 30.0})
     work, unseen = p.eta()
-    assert work == 2 * 20.0 / 2 and unseen == ["probe"]     # 2 trains left x mean 20 s over 2 slots
-    assert "untimed stages (probe)" in p.line()
+    assert work == 2 * 20.0 / 2 and unseen == ["act3/probe"]     # 2 trains left x mean 20 s over 2 slots
+    assert "untimed stages (act3/probe)" in p.line()
     p.finished(jobs[4], {"status": "failed", "reason": "x"})
     assert "1 failed" in p.line() and "FAILED: x" in out.getvalue()
+
+
+def test_a_stage_name_two_studies_share_is_timed_per_study():
+    """act1/train (seconds) and act3/train (minutes) are two durations, not one mean: the local run's
+    ETA once multiplied 81 Act 1 trainings by the Act 3 mean (1 h 14 m shown, 32 min left)."""
+    a3 = [job("train", i) for i in range(3)]
+    a1 = [job("train", i, "act1") for i in range(5)]
+    p = Progress(a3 + a1, set(), out=io.StringIO(), slots=2)
+    p.finished(a3[0], {"status": "done", "wall_s": 90.0})
+    work, unseen = p.eta()
+    assert work == 2 * 90.0 / 2 and unseen == ["act1/train"]     # not (2 + 5) x 90 / 2
+    p.finished(a1[0], {"status": "done", "wall_s": 4.0})
+    p.finished(a1[1], {"status": "done", "wall_s": 6.0})
+    work, unseen = p.eta()
+    assert work == (2 * 90.0 + 3 * 5.0) / 2 and unseen == []
+
+
+def test_earlier_runs_means_time_a_resumed_run_until_it_times_the_stage_itself():
+    jobs = [job("train", i) for i in range(4)] + [job("probe", i) for i in range(2)]
+    done = {jobs[0].key}                                             # committed by an earlier run
+    p = Progress(jobs, done, out=io.StringIO(), slots=2, measured={("act3", "train"): 80.0})
+    work, unseen = p.eta()
+    assert work == 3 * 80.0 / 2 and unseen == ["act3/probe"]          # known before any job of this run ends
+    p.finished(jobs[1], {"status": "done", "wall_s": 60.0})           # this run's own mean takes over
+    assert p.eta()[0] == 2 * 60.0 / 2

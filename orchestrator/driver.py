@@ -26,7 +26,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
-from orchestrator.schedule import Slots, dependents, measured_means, priorities
+from orchestrator.schedule import Slots, dependents, measured_means, submission_order
 from orchestrator.verify import trusted_done
 from store import ledger
 from store.layout import Layout
@@ -189,9 +189,9 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
     progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job), measured=measured)
     pending: dict[ray.ObjectRef, Job] = {}
-    # most work downstream first (critical path), and only what fits now, so Ray's queue keeps that order
-    prio = priorities(jobs, measured)
-    waiting = {j.key: j for j in sorted(runnable, key=lambda j: -prio[j.key])}
+    # quick leaves, then most work downstream first (critical path), and only what fits now, so Ray's
+    # queue keeps that order
+    waiting = {j.key: j for j in submission_order(jobs, runnable, measured)}
     slots = Slots(cpus, float(resources.get("GPU", 0.0)))
     try:
         while (waiting or pending) and not stop.name:

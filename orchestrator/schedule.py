@@ -9,6 +9,12 @@ before Act 3's trainings, whose one probe each is all that waits on them; ties k
 order. The driver submits only what the cluster can run now, so Ray's own queue cannot reorder it.
 (The longest chain alone would rank a collection, with short jobs below it, behind an Act 3
 training; total downstream work does not.)
+
+One exception to that order (`submission_order`): a *quick leaf*, a job nothing depends on whose
+expected wall is at most :data:`QUICK_LEAF_SHARE` of the plan's longest expected job (a probe, an
+evaluation), goes first once its inputs are done. By priority alone it would run last, so a cell's
+results (Act 3's probe table on `local`) would appear only in the run's final minutes; run early,
+each delays the others by a second or two.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ STAGE_WEIGHTS: dict[tuple[str, str] | str, float] = {
     "control": 6.5, "reference_control": 11.0, "finetune": 5.5,
 }
 DEFAULT_WEIGHT = 5.0
+#: A job nothing depends on, expected to take at most this share of the plan's longest job, is submitted first.
+QUICK_LEAF_SHARE = 0.02
 
 
 def stage_weight(study: str, stage: str, measured: dict[tuple[str, str], float] | None = None) -> float:
@@ -104,6 +112,26 @@ def priorities(jobs: list[Job], measured: dict[tuple[str, str], float] | None = 
             below[key] = frozenset().union(*(below[d] | {d} for d in dependents[key]))
     weight = {k: stage_weight(j.study, j.stage, measured) for k, j in by_key.items()}
     return {k: weight[k] + sum(weight[d] for d in below[k]) for k in by_key}
+
+
+def quick_leaves(jobs: list[Job], measured: dict[tuple[str, str], float] | None = None,
+                 share: float = QUICK_LEAF_SHARE) -> set[str]:
+    """Keys of the jobs no job of `jobs` depends on whose expected wall is at most `share` x the
+    longest expected wall in `jobs`."""
+    if not jobs:
+        return set()
+    inputs = {d for j in jobs for d in j.dep_keys()}
+    weight = {j.key: stage_weight(j.study, j.stage, measured) for j in jobs}
+    cap = share * max(weight.values())
+    return {j.key for j in jobs if j.key not in inputs and weight[j.key] <= cap}
+
+
+def submission_order(jobs: list[Job], runnable: list[Job],
+                     measured: dict[tuple[str, str], float] | None = None) -> list[Job]:
+    """`runnable` in the order the driver submits them as their inputs complete: quick leaves of the
+    plan `jobs` first, then the most work downstream first (`priorities`); ties keep the plan order."""
+    prio, quick = priorities(jobs, measured), quick_leaves(jobs, measured)
+    return sorted(runnable, key=lambda j: (j.key not in quick, -prio[j.key]))
 
 
 class Slots:

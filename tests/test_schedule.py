@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from orchestrator.schedule import STAGE_WEIGHTS, Slots, priorities, stage_weight
+from orchestrator.schedule import STAGE_WEIGHTS, Slots, priorities, quick_leaves, stage_weight, submission_order
 from workers.job import Dep, Job
 
 
@@ -28,6 +28,28 @@ def test_priorities_are_total_downstream_work_worked_by_hand():
     assert prio["c"] < prio["toy"] < prio["p"]      # 12 < 17 < 22
     measured[("s", "toy_train")] = 5.0   # now the chain below c (4+3+1 = 8) is longer than below toy (2+5)
     assert priorities(jobs, measured)["c"] > priorities(jobs, measured)["toy"]
+
+
+def test_quick_leaves_go_first_then_the_most_work_downstream():
+    measured = {("s", "policy"): 100.0, ("s", "train"): 50.0, ("s", "probe"): 1.0, ("s", "control"): 10.0}
+    jobs = [job("p", "s", "policy"), job("t1", "s", "train", ("p",)), job("t2", "s", "train", ("p",)),
+            job("pr1", "s", "probe", ("t1",)), job("pr2", "s", "probe", ("t2",)), job("c", "s", "control", ("t1",))]
+    # leaves: pr1, pr2 (1 s <= 2 % of the longest, 100 s) and c (10 s > 2 s); t1, t2, p have dependents
+    assert quick_leaves(jobs, measured) == {"pr1", "pr2"}
+    assert quick_leaves(jobs, measured, share=0.005) == set()
+    assert quick_leaves(jobs, {**measured, ("s", "control"): 2.0}) == {"pr1", "pr2", "c"}
+    # then by priority: p 100 + 2 x 50 + 2 x 1 + 10 = 212, t1 50 + 1 + 10 = 61, t2 51, c 10
+    assert [j.key for j in submission_order(jobs, jobs, measured)] == ["pr1", "pr2", "p", "t1", "t2", "c"]
+    assert [j.key for j in submission_order(jobs, jobs[3:], measured)] == ["pr1", "pr2", "c"]
+    assert quick_leaves([], measured) == set()
+
+
+def test_local_probes_and_evaluations_are_quick_leaves_sac_and_control_are_not():
+    from orchestrator.config import load_profile
+    from orchestrator.grid import plan
+    jobs = plan(load_profile("local"), "all")
+    quick = {(j.study, j.stage) for j in jobs if j.key in quick_leaves(jobs)}   # table weights, longest SAC 170 s
+    assert quick == {("act3", "probe"), ("act1", "evaluate"), ("finetune", "evaluate")}
 
 
 def test_weights_fall_back_from_measured_to_table_to_default():

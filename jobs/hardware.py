@@ -5,8 +5,10 @@ says what torch was built for, which driver is installed (from /proc/driver/nvid
 `nvidia-smi`, when readable) and what torch sees; `cuda_missing_reason()` turns that into one
 line. `cpu_bf16_faster()` decides `precision: auto` on a CPU: AMX-BF16 yes; no bf16 instructions at
 all (neither AMX-BF16 nor AVX512-BF16) no; AVX512-BF16 without AMX by a short measured matmul
-probe. The verdict is cached per host in `~/.cache/asyncwm/` ($XDG_CACHE_HOME honoured), so every
-job of one host decides alike. `python -m jobs.hardware [--require-cuda] [--expect-cuda 12.8]` prints
+probe. oneDNN's ISA cap (`ONEDNN_MAX_CPU_ISA`, or the older `DNNL_MAX_CPU_ISA`) hides instructions
+the flags still list (`AVX512_CORE` runs bf16 matmuls emulated, about 30x slower than with AMX), so
+under a cap the probe decides. The verdict is cached per host, CPU, torch and cap in
+`~/.cache/asyncwm/` ($XDG_CACHE_HOME honoured), so every job of one host decides alike. `python -m jobs.hardware [--require-cuda] [--expect-cuda 12.8]` prints
 the facts and exits 1 when CUDA is required but unusable or torch is another build (the image's checks).
 """
 
@@ -53,6 +55,18 @@ def cpu_flags() -> frozenset[str]:
     return frozenset(match.group(1).split()) if match else frozenset()
 
 
+def isa_cap() -> str | None:
+    """oneDNN's ISA cap as set in the environment (upper case), or None where none is set.
+
+    oneDNN reads `ONEDNN_MAX_CPU_ISA` first, then `DNNL_MAX_CPU_ISA`; `DEFAULT` and `ALL` mean no cap.
+    """
+    for name in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):
+        value = os.environ.get(name, "").strip().upper()
+        if value:
+            return None if value in ("DEFAULT", "ALL") else value
+    return None
+
+
 def matmul_flags(flags: frozenset[str] | None = None) -> list[str]:
     """The flags that matter for matmul speed (AVX2/FMA, AVX-512, bf16, AMX), sorted."""
     flags = cpu_flags() if flags is None else flags
@@ -61,7 +75,9 @@ def matmul_flags(flags: frozenset[str] | None = None) -> list[str]:
 
 def cpu_summary() -> str:
     """One line for benchmarks and logs: model, core count, matmul flags."""
-    return f"{cpu_model()} ({os.cpu_count()} cores; flags: {' '.join(matmul_flags()) or 'none of avx2/avx512/amx'})"
+    cap = isa_cap()
+    return (f"{cpu_model()} ({os.cpu_count()} cores; flags: {' '.join(matmul_flags()) or 'none of avx2/avx512/amx'}"
+            + (f"; oneDNN ISA capped at {cap}" if cap else "") + ")")
 
 
 # ---- CUDA -------------------------------------------------------------------------------------
@@ -117,7 +133,10 @@ def gpu_summary(device: str | torch.device = "cuda") -> str:
 
 def hardware_label(device: str | torch.device) -> str:
     """The model a job computes on: the GPU (with CUDA and driver) for CUDA, else the CPU."""
-    return gpu_summary(device) if torch.device(device).type == "cuda" else cpu_model()
+    if torch.device(device).type == "cuda":
+        return gpu_summary(device)
+    cap = isa_cap()
+    return f"{cpu_model()} (oneDNN ISA capped at {cap})" if cap else cpu_model()
 
 
 # ---- bf16 on a CPU ----------------------------------------------------------------------------
@@ -145,26 +164,33 @@ def matmul_rates(seconds: float = 0.25) -> dict[str, float]:
     return rates
 
 
-def bf16_rule(flags: frozenset[str]) -> bool | None:
-    """The flags' verdict: True (AMX-BF16), False (no bf16 instructions), None (measure)."""
-    if "amx_bf16" in flags:
-        return True
+def bf16_rule(flags: frozenset[str], cap: str | None = None) -> bool | None:
+    """The flags' verdict: True (AMX-BF16), False (no bf16 instructions), None (measure).
+
+    Under a oneDNN ISA cap (`cap`), only the probe can say what the kernels oneDNN still may use do.
+    """
     if not any(f in flags for f in BF16_FLAGS):
         return False
+    if cap is not None:
+        return None
+    if "amx_bf16" in flags:
+        return True
     return None
 
 
 def cpu_bf16_decision() -> dict:
-    """This host's bf16-vs-fp32 verdict and how it was reached (cached per host, CPU and torch)."""
-    ident = {"host": socket.gethostname(), "cpu": cpu_model(), "torch": torch.__version__, "version": PROBE_VERSION}
-    path = cache_dir() / f"precision-{re.sub(r'[^A-Za-z0-9_.-]', '_', ident['host'])}.json"
+    """This host's bf16-vs-fp32 verdict and how it was reached (cached per host, CPU, torch and ISA cap)."""
+    ident = {"host": socket.gethostname(), "cpu": cpu_model(), "torch": torch.__version__, "version": PROBE_VERSION,
+             "isa_cap": isa_cap()}
+    name = ident["host"] + (f"-{ident['isa_cap']}" if ident["isa_cap"] else "")
+    path = cache_dir() / f"precision-{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}.json"
     try:
         cached = json.loads(path.read_text())
         if {k: cached.get(k) for k in ident} == ident and isinstance(cached.get("bf16_faster"), bool):
             return cached
     except (OSError, ValueError):
         pass
-    verdict = bf16_rule(cpu_flags())
+    verdict = bf16_rule(cpu_flags(), ident["isa_cap"])
     decision = {**ident, "bf16_faster": verdict, "by": "cpu flags"}
     if verdict is None:
         rates = matmul_rates()

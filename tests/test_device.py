@@ -101,6 +101,40 @@ def test_cpu_flags_decide_the_clear_cases_and_a_probe_the_rest():
     assert hardware.bf16_rule(frozenset({"avx512f", "amx_bf16", "amx_tile"})) is True
     assert hardware.bf16_rule(frozenset({"avx2", "avx512f"})) is False
     assert hardware.bf16_rule(frozenset({"avx512f", "avx512_bf16"})) is None
+    # under a oneDNN ISA cap the flags still list AMX but the kernels may not use it: measure
+    assert hardware.bf16_rule(frozenset({"avx512f", "amx_bf16", "amx_tile"}), "AVX512_CORE") is None
+    assert hardware.bf16_rule(frozenset({"avx2", "avx512f"}), "AVX512_CORE") is False
+
+
+def test_the_isa_cap_is_read_as_onednn_reads_it(monkeypatch):
+    for name in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"):
+        monkeypatch.delenv(name, raising=False)
+    assert hardware.isa_cap() is None
+    monkeypatch.setenv("DNNL_MAX_CPU_ISA", "avx2")
+    assert hardware.isa_cap() == "AVX2"
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")    # the newer name wins
+    assert hardware.isa_cap() == "AVX512_CORE"
+    assert "oneDNN ISA capped at AVX512_CORE" in hardware.cpu_summary()
+    assert hardware.hardware_label("cpu") == f"{hardware.cpu_model()} (oneDNN ISA capped at AVX512_CORE)"
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "ALL")
+    assert hardware.isa_cap() is None and hardware.hardware_label("cpu") == hardware.cpu_model()
+
+
+def test_a_capped_isa_is_measured_and_cached_apart(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("DNNL_MAX_CPU_ISA", raising=False)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: frozenset({"avx512f", "avx512_bf16", "amx_bf16"}))
+    calls = []
+    monkeypatch.setattr(hardware, "matmul_rates", lambda: calls.append(1) or {"fp32": 154.0, "bf16": 33.0})
+    assert hardware.cpu_bf16_decision()["bf16_faster"] is True and calls == []     # AMX, no cap: the flags say
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
+    capped = hardware.cpu_bf16_decision()
+    assert capped["bf16_faster"] is False and capped["by"] == "measured matmul probe" and calls == [1]
+    assert capped["isa_cap"] == "AVX512_CORE" and hardware.cpu_bf16_decision() == capped and calls == [1]
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+    assert hardware.cpu_bf16_faster() is True and calls == [1]                    # each cap has its own cache
+    assert len(list((tmp_path / "asyncwm").glob("precision-*.json"))) == 2
 
 
 def test_the_cpu_verdict_is_measured_once_and_cached_per_host(monkeypatch, tmp_path):
@@ -121,7 +155,9 @@ def test_the_cpu_verdict_is_measured_once_and_cached_per_host(monkeypatch, tmp_p
     assert hardware.cpu_bf16_decision()["by"] == "cpu flags" and calls == [1, 2]
 
 
-def test_summaries_name_the_cpu_and_its_matmul_flags():
+def test_summaries_name_the_cpu_and_its_matmul_flags(monkeypatch):
+    monkeypatch.delenv("DNNL_MAX_CPU_ISA", raising=False)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     assert hardware.cpu_model() in hardware.cpu_summary()
     assert set(hardware.matmul_flags(frozenset({"sse2", "avx2", "amx_bf16", "avx512f"}))) == {"avx2", "amx_bf16",
                                                                                                "avx512f"}
@@ -138,7 +174,7 @@ def test_auto_is_resolved_into_the_spec_the_stage_sees_and_the_key_stays(monkeyp
     assert tr.spec["precision"] == "auto"
     staged, where = place(tr, "auto")
     assert staged.spec["precision"] == "fp32" and staged.key == tr.key and tr.spec["precision"] == "auto"
-    assert where.provenance() == {"device": "cpu", "precision": "fp32", "hardware": hardware.cpu_model()}
+    assert where.provenance() == {"device": "cpu", "precision": "fp32", "hardware": hardware.hardware_label("cpu")}
     toy = next(j for j in jobs if j.stage == "toy_data")
     assert place(toy, "auto")[0] is toy and place(toy, "auto")[1].precision == "fp32"   # no world model: fp32
 
@@ -169,7 +205,7 @@ def test_a_cpu_job_records_where_it_computed(monkeypatch, toy_job):
     assert out["status"] == "done", out
     rows = read_results(layout)
     assert len(rows) and (rows["device"] == "cpu").all() and (rows["precision"] == "fp32").all()
-    assert (rows["hardware"] == hardware.cpu_model()).all()
+    assert (rows["hardware"] == hardware.hardware_label("cpu")).all()
     (run,) = MlflowClient(uri).search_runs([exp])
     assert run.data.tags["asyncwm.device"] == "cpu" and run.data.tags["asyncwm.precision"] == "fp32"
     assert run.data.tags["asyncwm.cpu"] == hardware.cpu_model()

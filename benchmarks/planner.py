@@ -16,9 +16,10 @@ Measured in one run, per context mode (`jobs.planning.ensemble`):
   head; the actor and elementwise ops excluded; what the implementation spends on top, e.g. the
   prefix folded into per-head weight columns, is not counted) for the naive full windows,
   "sliding" (exact, prefix reuse) and "growing" (KV cache, approximate context), and the
-  achieved rate (those FLOPs / time in model calls).
+  achieved rate (those FLOPs / time in model calls);
+- the matmul floor of each decision: its FLOPs at this machine's 2048^2 matmul rate in that precision.
 
-Usage: python benchmarks/planner.py [--modes sliding,growing] [--precision fp32,bf16]
+Usage: python benchmarks/planner.py [--modes sliding,growing] [--precision auto,fp32]
        [--threads 2] [--horizon 12] [--candidates 256] [--device cpu] [--repeats 2]
 """
 
@@ -135,7 +136,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
     p.add_argument("--modes", default="sliding,growing", help=f"comma list of {CONTEXT_MODES}")
-    p.add_argument("--precision", default="fp32,bf16", help="comma list of fp32, bf16, auto (what jobs pick here)")
+    p.add_argument("--precision", default="auto,fp32", help="comma list of fp32, bf16, auto (what jobs pick here)")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--horizon", type=int, default=12)
     p.add_argument("--candidates", type=int, default=256)
@@ -221,6 +222,16 @@ def run(args: argparse.Namespace) -> dict:
             print(f"{mode:>9} {label}: {med:.3f} s per decision (runs {', '.join(f'{x:.3f}' for x in times)}), "
                   f"model calls {row['model_share'] * 100:.0f}% ({timer.calls} calls), {row['gflop']:.0f} GFLOP "
                   f"-> {row['gflops_per_s']:.0f} GFLOP/s in model calls{vs_naive}")
+    # what no decision can beat: its matmul work at this machine's best matmul rate, per precision run
+    for dtype in sorted({row["precision"] for row in results["runs"]}):
+        rate = hardware.matmul_ceiling(torch.bfloat16 if dtype == "bf16" else torch.float32, device)
+        results.setdefault("ceiling_gflops", {})[dtype] = rate
+        for row in (r for r in results["runs"] if r["precision"] == dtype):
+            row["floor_s"] = row["gflop"] / rate
+            label = dtype if row["asked"] == dtype else f"{row['asked']}={dtype}"
+            print(f"{row['mode']:>9} {label}: matmul floor {row['floor_s']:.3f} s ({row['gflop']:.0f} GFLOP at "
+                  f"{rate:.0f} GFLOP/s, 2048^2 {dtype} matmul) -> the decision is {row['decision_s'] / row['floor_s']:.2f}x "
+                  f"its floor")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return results

@@ -91,21 +91,6 @@ def plain_step(cfg: WorldModelConfig, batch: tuple, device: torch.device) -> Cal
     return step
 
 
-def matmul_gflops(dtype: torch.dtype, device: torch.device, n: int = 2048, reps: int = 10) -> float:
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
-    for _ in range(2):
-        a @ b
-    sync(device)
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        a @ b
-        sync(device)
-        best = min(best, time.perf_counter() - t)
-    return 2 * n ** 3 / best / 1e9
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
@@ -156,8 +141,20 @@ def main(argv: list[str] | None = None) -> None:
     print(f"ratio project fp32 / plain fp32: {plain / med['project fp32']:.2f}x")
     print(f"ratio project at auto ({auto}) / plain fp32: {plain / med[f'project {auto}']:.2f}x  "
           f"(optimizer steps/s: {1 / med[f'project {auto}']:.2f} vs {1 / plain:.2f})")
+    ceiling = {}
     for dtype in (torch.float32, torch.bfloat16):
-        print(f"matmul 2048^2 {str(dtype).removeprefix('torch.'):9s} {matmul_gflops(dtype, device):8.0f} GFLOP/s")
+        ceiling[dtype] = hardware.matmul_ceiling(dtype, device)
+        print(f"matmul 2048^2 {str(dtype).removeprefix('torch.'):9s} {ceiling[dtype]:8.0f} GFLOP/s")
+    # what no step at this precision can beat: its matmul work at the ceiling rate
+    rate = ceiling[torch.bfloat16 if auto == "bf16" else torch.float32]
+    # 6 x params x tokens (forward, and backward twice that) plus attention's two batched products per layer
+    tokens = args.batch * args.context
+    flops = 6 * param_count(WorldModel(cfg, torch.Generator())) * tokens \
+        + 3 * cfg.n_layer * 4 * tokens * args.context * cfg.d_model
+    floor_ms = flops / rate / 1e6
+    print(f"matmul floor of one step at auto ({auto}, {rate:.0f} GFLOP/s): {floor_ms:.1f} ms -> at most "
+          f"{plain * 1e3 / floor_ms:.2f}x the plain loop; the project step is {med[f'project {auto}'] * 1e3 / floor_ms:.2f}x "
+          f"its floor")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
         step = variants[f"project {auto}"]
@@ -168,9 +165,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"torch.profiler, project step at {auto}, 5 steps, top 10 by self time:")
         print(prof.key_averages().table(sort_by="self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total",
                                         row_limit=10, max_name_column_width=40))
-    flops = 6 * param_count(WorldModel(cfg, torch.Generator())) * args.batch * args.context
-    print(f"model matmul work ~{flops / 1e9:.1f} GFLOP/step (6 x params x tokens, attention excluded): "
-          f"project bf16 sustains {flops / med['project bf16'] / 1e9:.0f} GFLOP/s")
+    print(f"model matmul work ~{flops / 1e9:.1f} GFLOP/step (6 x params x tokens, attention included): "
+          f"project {auto} sustains {flops / med[f'project {auto}'] / 1e9:.0f} GFLOP/s")
 
 
 if __name__ == "__main__":

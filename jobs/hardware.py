@@ -164,6 +164,27 @@ def matmul_rates(seconds: float = 0.25) -> dict[str, float]:
     return rates
 
 
+def matmul_ceiling(dtype: torch.dtype, device: str | torch.device = "cpu", n: int = 2048, reps: int = 10) -> float:
+    """Best-of-`reps` GFLOP/s of one n x n matmul in `dtype` (current threads): the benchmarks' ceiling."""
+    device = torch.device(device)
+    a, b = torch.randn(n, n, device=device).to(dtype), torch.randn(n, n, device=device).to(dtype)
+
+    def sync() -> None:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    for _ in range(2):
+        a @ b
+    sync()
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        sync()
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 / best / 1e9
+
+
 def bf16_rule(flags: frozenset[str], cap: str | None = None) -> bool | None:
     """The flags' verdict: True (AMX-BF16), False (no bf16 instructions), None (measure).
 

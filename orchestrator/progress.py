@@ -18,9 +18,9 @@ class Progress:
     """Prints one line per finished job and a summary line at most every `every` seconds."""
 
     def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0,
-                 measured: dict[tuple[str, str], float] | None = None) -> None:
+                 measured: dict[tuple[str, str], float] | None = None, clock=time.perf_counter) -> None:
         """`measured`: mean job wall per (study, stage) from earlier runs of this plan (committed
-        jobs), used for the ETA until this run has timed that stage itself."""
+        jobs), used for the ETA until this run has timed that stage itself. `clock`: seconds."""
         self.out, self.every, self.slots = out, every, slots
         self.total = Counter((j.study, j.stage) for j in jobs)
         self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
@@ -30,15 +30,19 @@ class Progress:
         self.measured = dict(measured or {})
         self.remaining = Counter((j.study, j.stage) for j in jobs if j.key not in done)
         self.n_total, self.n_done0 = len(jobs), len(done)
-        self.t0 = self.last = time.perf_counter()
+        self.clock = clock
+        self.t0 = self.last = clock()
         self.running = 0
+        self.inflight: dict[str, tuple[tuple[str, str], float]] = {}   # key -> ((study, stage), started at)
         print(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run", file=out)
 
     def started(self, job: Job) -> None:
         self.running += 1
+        self.inflight[job.key] = ((job.study, job.stage), self.clock())
 
     def finished(self, job: Job, res: dict) -> None:
         self.running -= 1
+        self.inflight.pop(job.key, None)
         self.remaining[(job.study, job.stage)] -= 1
         if res["status"] == "done":
             self.done[(job.study, job.stage)] += 1
@@ -58,12 +62,17 @@ class Progress:
         return sum(walls) / len(walls) if walls else self.measured.get(stage)
 
     def eta(self) -> tuple[float, list[str]] | None:
-        """(remaining jobs of timed stages x their mean wall / slots, "study/stage" of those not timed yet)."""
+        """(remaining jobs of timed stages x their mean wall / slots, "study/stage" of those not timed yet).
+
+        A job in flight counts for what its mean has left: the mean less the time it has run (not below 0).
+        """
         left = {s: n for s, n in self.remaining.items() if n > 0}
         means = {s: self.mean_wall(s) for s in left}
         if all(m is None for m in means.values()):
             return None
         work = sum(n * means[s] for s, n in left.items() if means[s] is not None)
+        now = self.clock()
+        work -= sum(min(now - t, means[s]) for s, t in self.inflight.values() if means.get(s) is not None)
         unseen = sorted(f"{st}/{sg}" for (st, sg), m in means.items() if m is None)
         return work / max(1.0, self.slots), unseen
 
@@ -71,7 +80,7 @@ class Progress:
         parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
                  for (st, sg), n in sorted(self.total.items())]
         eta = self.eta()
-        el = fmt_s(time.perf_counter() - self.t0)
+        el = fmt_s(self.clock() - self.t0)
         tail = ""
         if eta is not None:
             tail = f" | ETA {fmt_s(eta[0])}" + (f" + untimed stages ({', '.join(eta[1])})" if eta[1] else "")
@@ -79,7 +88,7 @@ class Progress:
 
     def tick(self, running: int, force: bool = False) -> None:
         self.running = running
-        now = time.perf_counter()
+        now = self.clock()
         if force or now - self.last >= self.every:
             self.last = now
             print(self.line(), file=self.out, flush=True)

@@ -49,3 +49,20 @@ def test_earlier_runs_means_time_a_resumed_run_until_it_times_the_stage_itself()
     assert work == 3 * 80.0 / 2 and unseen == ["act3/probe"]          # known before any job of this run ends
     p.finished(jobs[1], {"status": "done", "wall_s": 60.0})           # this run's own mean takes over
     assert p.eta()[0] == 2 * 60.0 / 2
+
+
+def test_jobs_in_flight_count_for_what_their_mean_has_left():
+    now = [0.0]
+    jobs = [job("train", i) for i in range(5)]
+    p = Progress(jobs, set(), out=io.StringIO(), slots=2, clock=lambda: now[0])
+    p.started(jobs[0])
+    now[0] = 40.0
+    p.finished(jobs[0], {"status": "done", "wall_s": 40.0})              # mean 40 s
+    p.started(jobs[1])
+    p.started(jobs[2])
+    now[0] = 55.0                                                       # they have run 15 s each
+    assert p.eta() == ((4 * 40.0 - 2 * 15.0) / 2, [])                 # 65 s, not 80
+    now[0] = 100.0                                                      # past the mean: nothing left, not less
+    assert p.eta() == ((4 * 40.0 - 2 * 40.0) / 2, [])
+    p.finished(jobs[1], {"status": "done", "wall_s": 60.0})           # mean 50 s; job 2 has run 60 s
+    assert p.eta() == ((3 * 50.0 - 50.0) / 2, [])

@@ -8,8 +8,9 @@ all (neither AMX-BF16 nor AVX512-BF16) no; AVX512-BF16 without AMX by a short me
 probe. oneDNN's ISA cap (`ONEDNN_MAX_CPU_ISA`, or the older `DNNL_MAX_CPU_ISA`) hides instructions
 the flags still list (`AVX512_CORE` runs bf16 matmuls emulated, about 30x slower than with AMX), so
 under a cap the probe decides. The verdict is cached per host, CPU, torch and cap in
-`~/.cache/asyncwm/` ($XDG_CACHE_HOME honoured), so every job of one host decides alike. `python -m jobs.hardware [--require-cuda] [--expect-cuda 12.8]` prints
-the facts and exits 1 when CUDA is required but unusable or torch is another build (the image's checks).
+`~/.cache/asyncwm/` ($XDG_CACHE_HOME honoured), so every job of one host decides alike.
+`python -m jobs.hardware [--require-cuda] [--expect-cuda 12.8]` prints the facts and exits 1 when
+CUDA is required but unusable or torch is another build (the image's checks).
 """
 
 from __future__ import annotations

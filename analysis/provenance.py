@@ -24,8 +24,8 @@ STATE_COLUMNS = ["study", "stage", "key", "state"]
 class Provenance:
     profile: str
     config_hash: str | None = None                   # of the profile this report was asked for
-    overrides: Sequence[str] | None = None            # the --set values of the recorded runs (None: not recorded)
-    runs: Sequence[str] = field(default_factory=tuple)   # the recorded runs, as flags
+    overrides: Sequence[str] | None = None            # the --set values of the runs reported (None: not recorded)
+    runs: Sequence[str] = field(default_factory=tuple)   # the runs the report covers, as flags
     jobs: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=JOB_COLUMNS))    # committed jobs
     states: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=STATE_COLUMNS))  # planned jobs
 
@@ -83,5 +83,5 @@ def provenance_section(prov: Provenance) -> Section:
              f"- Dates: {_dates(jobs) if not jobs.empty else 'no job finished yet'}",
              f"- Jobs: {summary}"]
     if prov.runs:
-        lines.append("- Recorded runs: " + "; ".join(md_text(r) for r in prov.runs))
+        lines.append("- Runs: " + "; ".join(md_text(r) for r in prov.runs))
     return Section("Provenance and completeness", "\n".join(lines) + "\n\n" + to_markdown(table))

@@ -8,7 +8,12 @@ Measures, side by side in one run (rounds interleaved, so background load hits a
   AdamW and grad clipping;
 - the machine's fp32 and bf16 matmul rates (square matmuls) as a ceiling;
 - the CPU model and flags, what `precision: auto` picks here, and a torch.profiler top 10 of the
-  project step at that precision.
+  project step at that precision, with its self time split into matmuls (`mm`, `addmm`, `bmm`,
+  `baddbmm`) and everything else: the matmuls' share of the measured step bounds what any
+  fusion of the rest could gain (at most the plain loop / the matmul part);
+- with `--compile`, the project step at that precision with its loss under `torch.compile`
+  (inductor: the elementwise work between matmuls fused into generated kernels), timed and split
+  the same way; it compiles first (tens of seconds), and jobs do not use it.
 
 Usage: python benchmarks/train_throughput.py [--device cpu] [--steps 20] [--threads 2]
 """
@@ -30,11 +35,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jobs import hardware  # noqa: E402
 from jobs.device import resolve_precision  # noqa: E402
+from jobs.fit import optimizer_step  # noqa: E402
 from jobs.models.gpt import WorldModel, WorldModelConfig, param_count  # noqa: E402
-from jobs.train import TrainConfig, make_optimizer, train_step  # noqa: E402
+from jobs.train import TrainConfig, make_optimizer, one_step_loss, train_step  # noqa: E402
 from orchestrator.config import load_profile  # noqa: E402
 
 PAPER = load_profile("paper")   # the paper's model and optimizer (configs/paper.yaml)
+MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")   # the ops that run the step's matmuls
+GOAL = {"bf16": 4.0, "fp32": 2.0}   # issue 15's goal over the plain loop: with bf16 hardware, and without
 
 
 class PlainModel(nn.Module):
@@ -64,13 +72,38 @@ def sync(device: torch.device) -> None:
 
 
 def project_step(cfg: WorldModelConfig, batch: tuple, precision: str, device: torch.device,
-                 attention: str = "manual") -> Callable[[], None]:
+                 attention: str = "manual", compile_loss: bool = False) -> Callable[[], None]:
     model = WorldModel(replace(cfg, attention=attention), torch.Generator().manual_seed(0)).to(device)
     train = PAPER.train
     tcfg = TrainConfig(lr=train.lr, weight_decay=train.weight_decay, grad_clip=train.grad_clip,
                        batch_size=train.batch_size, epochs=train.epochs, context=PAPER.model.context, precision=precision)
     opt = make_optimizer(model, tcfg)
-    return lambda: train_step(model, opt, batch, tcfg.lr, tcfg.grad_clip, precision, 1)
+    if not compile_loss:
+        return lambda: train_step(model, opt, batch, tcfg.lr, tcfg.grad_clip, precision, 1)
+    loss = torch.compile(lambda b: one_step_loss(model, b, precision), dynamic=False)   # forward and backward
+    return lambda: optimizer_step(model, opt, loss(batch), tcfg.lr, tcfg.grad_clip, 1)
+
+
+def profile_split(step: Callable[[], None], device: torch.device, steps: int = 5) -> tuple[object, float]:
+    """torch.profiler over `steps` calls of `step`: (its key averages, the matmuls' share of the self time)."""
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])) as prof:
+        for _ in range(steps):
+            step()
+        sync(device)
+    events = prof.key_averages()
+    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    total = sum(getattr(e, attr) for e in events)
+    return events, sum(getattr(e, attr) for e in events if e.key in MATMULS) / max(total, 1e-9)
+
+
+def split_line(name: str, step_s: float, share: float, plain_s: float, goal: float) -> str:
+    """The measured step split by the profiled matmul share, and what that leaves for the rest."""
+    mm, rest = share * step_s, (1 - share) * step_s
+    budget = plain_s / goal - mm
+    return (f"{name}: matmuls {mm * 1e3:.1f} ms ({share:.0%}) + the rest {rest * 1e3:.1f} ms; with the rest free it "
+            f"would be at most {plain_s / mm:.2f}x the plain loop; {goal:g}x needs the rest <= {budget * 1e3:.1f} ms"
+            + ("" if budget > 0 else " (impossible: the matmuls alone exceed it)"))
 
 
 def plain_step(cfg: WorldModelConfig, batch: tuple, device: torch.device) -> Callable[[], None]:
@@ -102,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--in-dim", type=int, default=57, help="token width (57 = F rung, 17 channels, 6 actions)")
     p.add_argument("--out-dim", type=int, default=17)
     p.add_argument("--no-profile", dest="profile", action="store_false", help="skip the torch.profiler top 10")
+    p.add_argument("--compile", action="store_true",
+                   help="also time the step at the auto precision with its loss under torch.compile (compiles first)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -116,14 +151,20 @@ def main(argv: list[str] | None = None) -> None:
                 "project fp32": project_step(cfg, batch, "fp32", device),
                 "project bf16, attention=sdpa": project_step(cfg, batch, "bf16", device, "sdpa"),
                 "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
+    compiled = f"project {auto}, torch.compile"
+    if args.compile:
+        variants[compiled] = project_step(cfg, batch, auto, device, compile_loss=True)
     print(f"cpu: {hardware.cpu_summary()}")
     print(f"precision auto -> {auto}" + ("" if device.type == "cuda" else f" ({hardware.cpu_bf16_decision()['by']})"))
     print(f"device={device} threads={torch.get_num_threads()} batch={args.batch}x{args.context} "
           f"d_model={cfg.d_model} layers={cfg.n_layer} heads={cfg.n_head} "
           f"params={param_count(WorldModel(cfg, torch.Generator()))}")
-    for fn in variants.values():  # warm-up: allocator, oneDNN kernels, autocast caches
+    for name, fn in variants.items():  # warm-up: allocator, oneDNN kernels, autocast caches (and compilation)
+        t = time.perf_counter()
         for _ in range(3):
             fn()
+        if name == compiled:
+            print(f"{compiled}: compiled and warmed up in {time.perf_counter() - t:.1f} s")
     sync(device)
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(args.rounds):
@@ -141,6 +182,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"ratio project fp32 / plain fp32: {plain / med['project fp32']:.2f}x")
     print(f"ratio project at auto ({auto}) / plain fp32: {plain / med[f'project {auto}']:.2f}x  "
           f"(optimizer steps/s: {1 / med[f'project {auto}']:.2f} vs {1 / plain:.2f})")
+    if args.compile:
+        print(f"ratio {compiled} / plain fp32: {plain / med[compiled]:.2f}x")
     ceiling = {}
     for dtype in (torch.float32, torch.bfloat16):
         ceiling[dtype] = hardware.matmul_ceiling(dtype, device)
@@ -156,15 +199,14 @@ def main(argv: list[str] | None = None) -> None:
           f"{plain * 1e3 / floor_ms:.2f}x the plain loop; the project step is {med[f'project {auto}'] * 1e3 / floor_ms:.2f}x "
           f"its floor")
     if args.profile:
-        from torch.profiler import ProfilerActivity, profile
-        step = variants[f"project {auto}"]
-        with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])) as prof:
-            for _ in range(5):
-                step()
-            sync(device)
+        events, share = profile_split(variants[f"project {auto}"], device)
         print(f"torch.profiler, project step at {auto}, 5 steps, top 10 by self time:")
-        print(prof.key_averages().table(sort_by="self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total",
-                                        row_limit=10, max_name_column_width=40))
+        print(events.table(sort_by="self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total",
+                           row_limit=10, max_name_column_width=40))
+        goal = GOAL[auto]
+        print(split_line(f"project {auto}", med[f"project {auto}"], share, plain, goal))
+        if args.compile:
+            print(split_line(compiled, med[compiled], profile_split(variants[compiled], device)[1], plain, goal))
     print(f"model matmul work ~{flops / 1e9:.1f} GFLOP/step (6 x params x tokens, attention included): "
           f"project {auto} sustains {flops / med[f'project {auto}'] / 1e9:.0f} GFLOP/s")
 

@@ -15,7 +15,7 @@ import shlex
 import sys
 from collections import Counter
 
-from configs import PROFILES
+from orchestrator.config import is_profile_file
 from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection, subcommand
 
 EXAMPLES = argparse.RawDescriptionHelpFormatter
@@ -156,8 +156,9 @@ def cmd_query(args) -> int:
         except (CredentialError, ValueError) as exc:
             print(f"asyncwm query: error: {exc}", file=sys.stderr)
             return 2
-    if args.profile is None or args.profile not in PROFILES:
+    if args.profile is None or is_profile_file(args.profile):
         args.profile = "local"     # the root is resolved: the profile only named the default root
+    # else a built-in name, or an unknown one that the query's own check refuses (exit 2)
     return run_query(args)
 
 
@@ -279,7 +280,7 @@ def cmd_report(args, sel: Selection) -> int:
     from analysis.reference import ReferenceError
     from orchestrator.reports import write_reports
     try:
-        out = write_reports(sel.layout, sel.jobs, sel.cfg, references=args.reference)
+        out = write_reports(sel.layout, sel.jobs, sel.cfg, references=args.reference, runs=sel.runs)
     except ReferenceError as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2

@@ -27,7 +27,7 @@ from orchestrator.config import config_hash
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
 from orchestrator.schedule import Slots, dependents, measured_means, submission_order
-from orchestrator.verify import trusted_done
+from orchestrator.verify import inspect_done, set_aside
 from store import ledger
 from store.layout import Layout
 from store.redact import redact
@@ -111,22 +111,26 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
 
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
              retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None) -> RunSummary:
-    """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root)."""
+    """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root).
+
+    Nothing under the root changes before `before_work` returns: damaged results are found first
+    but moved to quarantine, and failure records cleared for `retry_failed`, only after it."""
     t_start = time.perf_counter()
     by_key = {j.key: j for j in jobs}
-    done = trusted_done(layout, jobs, committed_keys(layout) & set(by_key), out=out)
-    failed_before = {f["key"]: f for f in ledger.failures(layout) if f["key"] in by_key and f["key"] not in done}
+    done, damaged = inspect_done(layout, jobs, committed_keys(layout) & set(by_key))
     summary = RunSummary(planned=len(jobs), skipped=len(done))
-    if retry_failed:
-        for key in failed_before:
-            ledger.clear_failure(layout, key)
-        failed_before = {}
     todo = [j for j in jobs if j.key not in done]
     if not todo:
         print(f"nothing to do: all {len(jobs)} jobs are committed under {layout.display}", file=out)
         return summary
     if before_work is not None:
         before_work()
+    set_aside(layout, jobs, damaged, out)
+    failed_before = {f["key"]: f for f in ledger.failures(layout) if f["key"] in by_key and f["key"] not in done}
+    if retry_failed:
+        for key in failed_before:
+            ledger.clear_failure(layout, key)
+        failed_before = {}
     warn_if_short(layout, jobs, todo, out)
     stop = StopSignal().install()
     try:
@@ -244,6 +248,8 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
         if stop.name:
             summary.cancelled = stop.name
             started = cancel_pending(ray, pending, layout)
+        else:   # what still waits depends, perhaps through other waiting jobs, on a failed or blocked one
+            blocked |= {j.key for j in dependents(list(waiting.values()), set(summary.failed) | blocked)}
     finally:
         if started_ray:
             ray.shutdown()   # a local cluster's workers die with it; a remote one's with their owner

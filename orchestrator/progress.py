@@ -41,8 +41,9 @@ class Progress:
         self.inflight[job.key] = ((job.study, job.stage), self.clock())
 
     def finished(self, job: Job, res: dict) -> None:
-        self.running -= 1
-        self.inflight.pop(job.key, None)
+        """`job` ended; one that never started (refused before submission) was not in flight."""
+        if self.inflight.pop(job.key, None) is not None:
+            self.running -= 1
         self.remaining[(job.study, job.stage)] -= 1
         if res["status"] == "done":
             self.done[(job.study, job.stage)] += 1

@@ -50,9 +50,23 @@ def saved_files(layout: Layout, keys: set[str], stage: str, name: str) -> dict[s
     return out
 
 
-def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None) -> Provenance:
-    """Profile, overrides and runs from the manifest, committed jobs' provenance and every planned job's state."""
+def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,
+               planned: Sequence[tuple[str, list[str], str]] | None = None) -> Provenance:
+    """Profile, overrides and runs, committed jobs' provenance and every planned job's state.
+
+    `planned`: the (profile, sets, study) runs the jobs were planned from (`Selection.runs`); the
+    overrides and runs shown are theirs. None: every run the manifest records."""
     runs = read_runs(layout)
+    if planned is not None:
+        shown = [describe(p, list(sets), st) for p, sets, st in planned]
+        others = {describe(str(r.get("profile")), list(r.get("sets") or []), str(r.get("study"))) for r in runs} \
+            - set(shown)
+        overrides = list(dict.fromkeys(s for _, sets, _ in planned for s in sets)) if runs else None
+        shown = shown + ([f"({len(others)} other recorded run{'s' * (len(others) > 1)} not in this report)"]
+                         if others else [])
+    else:
+        shown = [describe(str(r.get("profile")), list(r.get("sets") or []), str(r.get("study"))) for r in runs]
+        overrides = list(dict.fromkeys(s for r in runs for s in r.get("sets") or [])) if runs else None
     keys = {j.key for j in jobs}
     rows = read_results(layout, columns=JOB_COLUMNS)
     committed = (rows[rows["key"].isin(keys)].drop_duplicates("key") if not rows.empty
@@ -61,15 +75,18 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None) -> Provenan
     return Provenance(
         profile=cfg.name if cfg else (runs[-1].get("profile", "?") if runs else "?"),
         config_hash=config_hash(cfg) if cfg else None,
-        overrides=list(dict.fromkeys(s for r in runs for s in r.get("sets") or [])) if runs else None,
-        runs=[describe(str(r.get("profile")), list(r.get("sets") or []), str(r.get("study"))) for r in runs],
+        overrides=overrides,
+        runs=shown,
         jobs=committed,
         states=pd.DataFrame([{"study": j.study, "stage": j.stage, "key": j.key, "state": states[j.key]}
                              for j in jobs], columns=["study", "stage", "key", "state"]))
 
 
-def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = ()) -> dict:
-    """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}."""
+def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = (),
+                  runs: Sequence[tuple[str, list[str], str]] | None = None) -> dict:
+    """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}.
+
+    `runs`: the recorded runs the jobs were planned from, named in the provenance (None: all recorded)."""
     studies = reported({(j.study, j.stage) for j in jobs})
     curves = curves_of(studies)
     if curves:   # only Act 1 draws training curves; MLflow takes 1.5-4 s to import, so only then
@@ -82,7 +99,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
                 for c in curves},
         saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
                for s in saved_of(studies)})
-    preamble = [provenance_section(provenance(layout, jobs, cfg))]
+    preamble = [provenance_section(provenance(layout, jobs, cfg, runs))]
     appendix = [budget_section(cfg.model_dump(mode="json"), load_tree("paper"))] if cfg else []
     out = write_study_reports(layout.report_dir, studies, inputs, preamble, appendix,
                               bounds=cfg.verdicts if cfg else None, references=references)

@@ -5,8 +5,9 @@ is given, else the root under ``./asyncwm-runs/`` whose manifest records the lat
 else ``./asyncwm-runs/local``.
 
 Jobs: with none of ``--profile``/``--set``/``--study`` given, a root with a manifest plans every
-recorded (profile, sets, study) from its recorded config and takes the union by key (``run``:
-the last recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
+recorded (profile, sets, study) from its recorded config and takes the union, one job per (study,
+stage, cell): where runs planned a cell differently, the later run's job, with a one-line note
+(``run``: the last recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
 profile is the last recorded one; on a root with no manifest, the root's folder name when it is a
 built-in profile, else local), with a one-line warning when that differs from the record.
 """
@@ -14,9 +15,11 @@ built-in profile, else local), with a one-line warning when that differs from th
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,6 +118,11 @@ def _entry_plan(entry: dict) -> tuple[Profile, list[Job]]:
     return cfg, plan(cfg, entry.get("study", "all"))
 
 
+def cell_id(job: Job) -> tuple:
+    """What a job computes for, whatever the settings: its study, stage and cell (unique within a plan)."""
+    return job.study, job.stage, json.dumps(job.cell, sort_keys=True)
+
+
 def _record_of(entry: dict) -> tuple[str, list[str], str]:
     return str(entry.get("profile", "?")), list(entry.get("sets") or []), str(entry.get("study", "all"))
 
@@ -132,8 +140,10 @@ def select(args, command: str, layout, warn=None) -> Selection:
             profile, sets, study = _record_of(entry)
             distinct.pop((profile, tuple(sets), study), None)
             distinct[(profile, tuple(sets), study)] = entry
-        jobs: dict[str, Job] = {}
-        cfg, runs = None, []
+        # one job per (study, stage, cell): where runs planned the same cell differently (other
+        # --set values), the latest run's job stands for it, as a table holds one value per cell
+        jobs: dict[tuple, Job] = {}
+        cfg, runs, superseded, owner = None, [], Counter(), {}
         for entry in distinct.values():
             try:
                 cfg, planned = _entry_plan(entry)
@@ -142,8 +152,17 @@ def select(args, command: str, layout, warn=None) -> Selection:
                       file=warn)
                 continue
             for job in planned:
-                jobs.setdefault(job.key, job)
+                earlier = jobs.get(cell_id(job))
+                if earlier is not None and earlier.key != job.key:
+                    superseded[describe(*_record_of(entry))] += 1
+                jobs[cell_id(job)] = job
+                owner[cell_id(job)] = len(runs)
             runs.append(_record_of(entry))
+        runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose cells all came later: gone
+        for latest, n in superseded.items():
+            print(f"asyncwm: note: {n} cells of {layout.display} were planned differently by an earlier recorded "
+                  f"run; shown as the later run [{latest}] plans them (pass --profile/--set/--study to pick a run)",
+                  file=warn)
         if cfg is not None:
             if command == "run":
                 print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",

@@ -35,6 +35,18 @@ def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bo
 
 def trusted_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True, out=sys.stderr) -> set[str]:
     """`done` without the jobs found damaged (which are reported and quarantined)."""
+    trusted, damaged = inspect_done(layout, jobs, done, full_inputs)
+    set_aside(layout, jobs, damaged, out)
+    return trusted
+
+
+def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr) -> None:
+    """Report the damaged jobs and move their files to quarantine."""
+    _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
+
+
+def inspect_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True) -> tuple[set[str], list[Damage]]:
+    """(`done` without the damaged jobs, the damage found); reads only: nothing is moved."""
     by_key = {j.key: j for j in jobs}
     damaged: dict[str, Damage] = {}
 
@@ -56,8 +68,7 @@ def trusted_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = Tr
             check(key, full=True)
         checked |= inputs
         trusted -= set(damaged)
-    _report(layout, list(damaged.values()), {k: j.name for k, j in by_key.items()}, out, moved=True)
-    return trusted
+    return trusted, list(damaged.values())
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -108,6 +108,16 @@ def nan_run(tmp_path_factory):
     return root, cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS, check=False)
 
 
+def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
+    """A toy_data that can never fit the local cluster fails at once; its training is blocked, and so is
+    the probe behind the training (counted, not left out of the summary)."""
+    root = tmp_path / "root"
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS[:-2],
+            "--set", "resources.toy_data.num_cpus=99", check=False)
+    assert p.returncode == 1 and "0 ran, 0 skipped, 1 failed, 2 blocked" in p.stderr, p.stderr
+    assert "2 jobs blocked by failed dependencies" in p.stderr and "in flight -" not in p.stderr
+
+
 def test_logs_of_a_failed_nan_job(nan_run):
     root, p = nan_run
     assert p.returncode == 1

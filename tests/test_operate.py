@@ -167,6 +167,51 @@ def test_manifest_replans_recorded_runs_by_key(tmp_path, capsys):
     assert err.count("\n") == 1 and "warning" in err and "act3.worlds=[reveal]" in err
 
 
+def test_manifest_union_takes_each_cell_from_the_latest_run(tmp_path, capsys):
+    """Two recorded runs of one study with another probe setting: one job per cell (the later run's,
+    with a note), and a report asked for one run names that run's overrides only."""
+    layout = Layout(tmp_path)
+    base = ["seeds=[0]", "act3.worlds=[reveal]"]
+    later = [*base, "act3.probe.pairs=3"]
+    for sets in (base, later):
+        manifest.start_run(layout, "smoke", sets, "act3", load_profile("smoke", sets).model_dump(mode="json"), "v1")
+    first, second = plan(load_profile("smoke", base), "act3"), plan(load_profile("smoke", later), "act3")
+    changed = {j.key for j in first} - {j.key for j in second}
+    assert changed and {j.stage for j in first if j.key in changed} == {"probe"}
+    none = argparse.Namespace(profile=None, sets=None, study=None, root=str(tmp_path))
+    capsys.readouterr()
+    sel = select(none, "report", layout)
+    assert [j.key for j in sel.jobs] == [j.key for j in second]               # the plan's order, the later probes
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{len(changed)} cells" in err and "act3.probe.pairs=3" in err
+    from orchestrator.reports import provenance
+    one = provenance(layout, first, load_profile("smoke", base), planned=[("smoke", base, "act3")])
+    assert list(one.overrides) == base and "(1 other recorded run not in this report)" in one.runs
+    assert sel.runs == [("smoke", later, "act3")]                              # the first run adds no job
+    shown = provenance(layout, sel.jobs, sel.cfg, planned=sel.runs)
+    assert list(shown.overrides) == later and shown.runs[1] == "(1 other recorded run not in this report)"
+
+
+def test_a_refused_run_changes_nothing_under_the_root(tmp_path):
+    """`run --retry-failed` on a root another driver holds: its failure records and a damaged result stay."""
+    layout = Layout(tmp_path)
+    layout.ensure()
+    cfg = load_profile("smoke", ["seeds=[0]", "act3.worlds=[reveal]", "act3.schedules=[periodic]", "rungs=[F]"])
+    jobs = plan(cfg, "act3")
+    toy, train = (next(j for j in jobs if j.stage == stage) for stage in ("toy_data", "train"))
+    ledger.record_failure(layout, train.key, {"stage": train.stage, "study": train.study, "name": train.name},
+                          "boom", "a traceback")
+    damaged = layout.result_path(toy.study, toy.stage, toy.key)
+    damaged.parent.mkdir(parents=True, exist_ok=True)
+    damaged.write_bytes(b"not parquet")
+    from orchestrator.driver import run_grid
+    with DriverLock(tmp_path):
+        with pytest.raises(LockHeld):
+            run_grid(cfg, jobs, layout, retry_failed=True, before_work=lambda: DriverLock(tmp_path).acquire())
+    assert [f["key"] for f in ledger.failures(layout)] == [train.key] and damaged.read_bytes() == b"not parquet"
+    assert not (tmp_path / "quarantine").exists()
+
+
 def test_cli_polish_and_missing_root(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as exc:
         main(["--version"])

@@ -165,3 +165,17 @@ def test_parse_filters() -> None:
         "stage": "probe", "rung": "F", "seed": "0", "params.spec.train.epochs": "2"}
     with pytest.raises(ValueError, match="conflicting"):
         parse_filters(["stage=train"], stage="probe")
+
+
+def test_cli_refuses_an_unknown_profile_and_takes_a_profile_file(root: Path, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Through `asyncwm query` (the CLI entry point), not only the query module: a profile name that
+    is neither built in nor a file is bad input; a profile file only names the default root."""
+    from orchestrator.cli import main
+    assert main(["query", "--root", str(root), "--profile", "nosuch"]) == 2
+    err = capsys.readouterr().err
+    assert "asyncwm query: error:" in err and "nosuch" in err and "smoke" in err
+    own = tmp_path / "mine.yaml"
+    own.write_text("base: smoke\n", encoding="utf-8")
+    assert main(["query", "--root", str(root), "--profile", str(own), "--format", "csv"]) == 0
+    assert capsys.readouterr().out.startswith("run_name,")

@@ -2,7 +2,7 @@
 
 A profile file holds `base: <profile>` and only the fields it changes; `configs/paper.yaml` is the
 full tree and the built-in `local` and `smoke` are deltas of it. `--set a.b=value` may change only a
-field that exists; values are YAML without anchors or aliases. The result is a frozen
+field that exists; values are YAML without anchors, aliases or a key given twice. The result is a frozen
 `jobs.config.Profile`; every error is a `ConfigError` naming the field and the allowed values.
 """
 
@@ -91,8 +91,24 @@ def _merge(into: dict, delta: dict, where: str) -> None:
             into[k] = v
 
 
+class _UniqueKeys(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a mapping that names one key twice (it would keep the last silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, str) and key in seen:
+                raise ConfigError(f"{self.name}: key {key!r} appears twice in one mapping (lines {seen[key]} and "
+                                  f"{key_node.start_mark.line + 1}); give it once")
+            if isinstance(key, str):
+                seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep)
+
+
 def parse_yaml(text: str, where: str) -> Any:
-    """YAML with no anchors or aliases, at most MAX_YAML_DEPTH levels deep; errors as ConfigError."""
+    """YAML with no anchors or aliases, no key twice in a mapping, at most MAX_YAML_DEPTH levels deep;
+    errors as ConfigError."""
     if len(text) > MAX_YAML_BYTES:
         raise ConfigError(f"{where}: more than {MAX_YAML_BYTES} bytes of YAML")
     try:
@@ -106,7 +122,12 @@ def parse_yaml(text: str, where: str) -> Any:
                     raise ConfigError(f"{where}: nested more than {MAX_YAML_DEPTH} levels deep")
             elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
                 depth -= 1
-        return yaml.safe_load(text)
+        loader = _UniqueKeys(text)
+        loader.name = where
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
     except ConfigError:
         raise
     except (yaml.YAMLError, RecursionError, ValueError) as exc:

@@ -128,6 +128,8 @@ def test_profile_file_is_a_delta_on_its_base(tmp_path):
     ("train: {epochs: 3}\n", "needs `base:"),
     ("base: smoke\ntrain: {epochs: 0}\n", "train.epochs must be a positive integer"),
     ("base: smoke\nx: &a [1]\ny: *a\n", "anchors and aliases"),
+    ("base: smoke\ntrain: {epochs: 2}\nact3: {}\ntrain: {lr: 0.001}\n", "key 'train' appears twice in one mapping (lines 2 and 4)"),
+    ("base: smoke\ntrain: {epochs: 2, epochs: 3}\n", "key 'epochs' appears twice"),
     ("- just\n- a list\n", "must be a mapping"),
 ])
 def test_bad_profile_file_fails_naming_the_field(tmp_path, text, needle):

@@ -231,6 +231,8 @@ def cmd_run(args, sel: Selection) -> int:
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.remote is None or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])
+        if layout.remote is None:   # (a filesystem-URI root's lock is per host: another host may drive it)
+            manifest.close_open_runs(layout)
         started["id"] = manifest.start_run(layout, manifest_profile(sel.profile), sel.sets, sel.study,
                                            sel.cfg.model_dump(mode="json"), code_version())
 

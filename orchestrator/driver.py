@@ -126,7 +126,10 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     if before_work is not None:
         before_work()
     set_aside(layout, jobs, damaged, out)
-    failed_before = {f["key"]: f for f in ledger.failures(layout) if f["key"] in by_key and f["key"] not in done}
+    # a job refused for its resources (`Slots.never_fits`) is not a failed computation: every run checks
+    # it again against its own settings and cluster (`--set resources...` as the refusal suggests)
+    failed_before = {f["key"]: f for f in ledger.failures(layout)
+                     if f["key"] in by_key and f["key"] not in done and not f.get("unschedulable")}
     if retry_failed:
         for key in failed_before:
             ledger.clear_failure(layout, key)
@@ -207,8 +210,8 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 elif address is None and (reason := slots.never_fits(j)) is not None:
                     # this local cluster never grows, and Ray would hold the task forever (a cluster
                     # joined with --address may still gain the node it needs: there the task waits)
-                    ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
-                                          reason, reason)
+                    ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name,
+                                                          "unschedulable": True}, reason, reason)
                     summary.failed[j.key] = reason
                     progress.finished(j, {"status": "failed", "reason": reason, "wall_s": 0.0})
                     del waiting[key]

@@ -4,7 +4,9 @@ The targets are the planned jobs of ``--study``/``--stage`` whose cell matches e
 field=value``; their dependents follow the plan's dependencies transitively (any study of the
 root's recorded runs). Listed first, then, after confirmation (``--yes``; with no terminal and
 no ``--yes`` nothing is removed), each job's artifact folder (checkpoints, resume points) and
-then its result file are deleted, so the next ``run`` recomputes them from scratch.
+then its result file are deleted, so the next ``run`` recomputes them from scratch. It holds the
+root's driver lock meanwhile: while a run works there it refuses, naming that driver, and removes
+nothing.
 :func:`stale_code` tells `status` which stages hold rows of another code version.
 """
 
@@ -12,13 +14,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shlex
 import shutil
 import sys
 from collections import Counter
 
-from jobs.names import CELL_FIELDS, STAGES, STUDIES
+from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
 from store.integrity import artifact_folder
+from store.lock import DriverLock, LockHeld
 from store.results import committed_keys, read_results
 from workers.job import Job
 
@@ -46,11 +50,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def parse_filters(items: list[str]) -> dict[str, str]:
+    """``["rung=F", "seed=01"]`` -> ``{"rung": "F", "seed": "1"}``; a field or value no cell can have is a ValueError
+    (a typo would otherwise match nothing, and `invalidate ... && asyncwm run` recompute nothing)."""
     out = {}
     for item in items:
         field, sep, value = item.partition("=")
         if not sep or field not in CELL_FIELDS:
             raise ValueError(f"--filter {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(CELL_FIELDS)}")
+        if field in CELL_VALUES and value not in CELL_VALUES[field]:
+            raise ValueError(f"--filter {item!r}: unknown {field} {value!r}; allowed: {', '.join(CELL_VALUES[field])}")
+        if field in INT_CELL_FIELDS:
+            if not value.isdigit():
+                raise ValueError(f"--filter {item!r}: {field} must be a non-negative integer")
+            value = str(int(value))
         out[field] = value
     return out
 
@@ -100,6 +112,20 @@ def cmd_invalidate(args) -> int:
         print(f"nothing to invalidate: no committed {args.target_study}/{args.stage} job matches "
               f"({len(targets)} planned match) under {layout.display}")
         return 0
+    try:   # a driver at work there would commit into folders removed under it, from inputs removed
+        lock = DriverLock(layout.root).acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
+    except LockHeld as exc:
+        print(f"asyncwm: error: {exc}; nothing removed (invalidate once that run has finished, or stop it first)",
+              file=sys.stderr)
+        return 1
+    try:
+        return _remove(args, layout, targets, chosen, committed)
+    finally:
+        lock.release()
+
+
+def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[str]) -> int:
+    """List `chosen`, ask (unless --yes), remove; the caller holds the root."""
     target_keys = {j.key for j in targets}
     n_results = sum(j.key in committed for j in chosen)
     print(f"would remove {n_results} committed results ({sum(j.key in committed for j in targets)} of "

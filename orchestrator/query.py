@@ -16,7 +16,6 @@ import math
 import os
 import sys
 from collections.abc import Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any, TextIO
 
 import pandas as pd
@@ -132,7 +131,7 @@ def tracking_uri_of(args: argparse.Namespace) -> str:
         raise QueryError(str(exc)) from None
     from store.layout import Layout
 
-    return Layout(Path(args.root or os.path.join("asyncwm-runs", args.profile))).mlflow_uri
+    return Layout(args.root or os.path.join("asyncwm-runs", args.profile)).mlflow_uri   # a path or file:// URI
 
 
 def check_database(tracking_uri: str) -> None:

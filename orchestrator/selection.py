@@ -96,13 +96,14 @@ def describe(profile: str, sets: list[str], study: str) -> str:
 
 def root_arg(args) -> str | Path:
     """The root the flags name (a URI kept as given, credentials refused), absolute."""
+    from store.layout import local_path
     from store.redact import check_uri
     from store.remote import is_remote_uri
     given = getattr(args, "root", None) or os.environ.get(ROOT_ENV) or None
     if given and is_remote_uri(given):
         return check_uri(given, "--root")
-    if given:
-        return Path(given).expanduser().resolve()
+    if given:   # a path, or a file:// URI (a local root too)
+        return Path(local_path(given)).expanduser().resolve()
     if getattr(args, "profile", None):
         return Path(RUNS_DIR, profile_label(args.profile)).resolve()
     from store.manifest import latest_root

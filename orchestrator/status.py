@@ -19,11 +19,12 @@ from store import ledger
 def cmd_status(args, sel) -> int:
     from orchestrator.invalidate import stale_code_lines
     from orchestrator.selection import describe
-    from orchestrator.verify import trusted_done
+    from orchestrator.verify import inspect_done, set_aside_if_free
     from store.lock import holder
     from store.results import committed_keys
     cfg, jobs, layout = sel.cfg, sel.jobs, sel.layout
-    trusted_done(layout, jobs, committed_keys(layout) & {j.key for j in jobs}, full_inputs=False, out=sys.stderr)
+    _, damaged = inspect_done(layout, jobs, committed_keys(layout) & {j.key for j in jobs}, full_inputs=False)
+    set_aside_if_free(layout, jobs, damaged, "asyncwm status", sys.stderr)
     states = job_states(jobs, layout)
     names = {j.key: j.name for j in jobs}
     cov: dict = {}

@@ -1,13 +1,16 @@
 """`asyncwm verify`, and the check `run` and `status` make before they trust a committed job.
 
-- `run` (:func:`trusted_done`): every planned committed job gets the cheap check (its result
-  file's footer reads; each recorded artifact exists with its recorded size), and every committed
-  input of a job about to run also the full one (row groups read, sha256 of its artifacts).
+- `run` (:func:`inspect_done`, then :func:`set_aside` once it holds the root): every planned
+  committed job gets the cheap check (its result file's footer reads; each recorded artifact
+  exists with its recorded size), and every committed input of a job about to run also the full
+  one (row groups read, sha256 of its artifacts).
 - `status`: the cheap check only.
 - `verify`: the full check of every committed job under the root, planned or not.
 
 A damaged job's result file and artifact folder are moved to ``<root>/quarantine/<time>/``
 (never deleted) and it counts as not done: the next `run` recomputes it, then what waits on it.
+Files are moved only by whoever holds the root's driver lock: `run` once it holds it, `verify` and
+`status` only while no driver does (else they report the damage and leave the files in place).
 """
 
 from __future__ import annotations
@@ -33,16 +36,27 @@ def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bo
               "recomputed by the next run", file=out, flush=True)
 
 
-def trusted_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True, out=sys.stderr) -> set[str]:
-    """`done` without the jobs found damaged (which are reported and quarantined)."""
-    trusted, damaged = inspect_done(layout, jobs, done, full_inputs)
-    set_aside(layout, jobs, damaged, out)
-    return trusted
-
-
 def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr) -> None:
-    """Report the damaged jobs and move their files to quarantine."""
+    """Report the damaged jobs and move their files to quarantine (the caller holds the root)."""
     _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
+
+
+def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: str, out=sys.stderr) -> bool:
+    """Move the damaged jobs aside holding the root for `command`; while a driver holds it (or the root
+    is read-only to us) only report them. True when they were moved."""
+    from store.lock import LockHeld, held
+    if not damaged:
+        return True
+    try:
+        with held(layout.root, command):
+            set_aside(layout, jobs, damaged, out)
+        return True
+    except (LockHeld, OSError) as exc:
+        _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=False)
+        why = "a driver holds the root" if isinstance(exc, LockHeld) else f"the root's lock: {exc}"
+        print(f"asyncwm: not moved ({why}): the next `asyncwm run` there sets them aside and recomputes them",
+              file=out, flush=True)
+        return False
 
 
 def inspect_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True) -> tuple[set[str], list[Damage]]:
@@ -105,8 +119,9 @@ def cmd_verify(args) -> int:
     index = committed_index(layout)
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]
-    _report(layout, damaged, {}, sys.stdout, moved=not args.dry_run)
+    moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, "asyncwm verify", sys.stdout)
+    if args.dry_run:
+        _report(layout, damaged, {}, sys.stdout, moved=False)
     print(f"verified {len(index)} committed jobs under {layout.display}: "
-          + (f"{len(damaged)} damaged" + (" (dry run: nothing moved)" if args.dry_run else "") if damaged
-             else "all intact"))
+          + (f"{len(damaged)} damaged" + ("" if moved else " (nothing moved)") if damaged else "all intact"))
     return 1 if damaged else 0

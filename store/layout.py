@@ -32,6 +32,15 @@ def store_umask() -> int:
     return value
 
 
+def local_path(root: str | os.PathLike) -> str:
+    """A local root as a path: ``file:///x/y`` -> ``/x/y`` (percent-escapes decoded); a path as it is."""
+    root = str(root)
+    if root.startswith("file://"):
+        from urllib.parse import unquote, urlparse
+        return unquote(urlparse(root).path)
+    return root
+
+
 @dataclass(frozen=True)
 class Layout:
     """Where everything a profile writes lives.
@@ -63,12 +72,8 @@ class Layout:
         if self.remote is not None:
             object.__setattr__(self, "root", self.remote.cache)
             return
-        root = str(self.root)
-        if root.startswith("file://"):
-            from urllib.parse import unquote, urlparse
-            root = unquote(urlparse(root).path)
         # Absolute, so that a sqlite URI and file URIs stay valid whatever the worker's cwd.
-        object.__setattr__(self, "root", Path(root).expanduser().resolve())
+        object.__setattr__(self, "root", Path(local_path(self.root)).expanduser().resolve())
 
     @property
     def location(self) -> str:

@@ -89,6 +89,17 @@ class DriverLock:
         self.release()
 
 
+@contextlib.contextmanager
+def held(root: Path, command: str):
+    """The root's lock for a command other than `run` that changes the root (invalidate, verify,
+    status moving damaged files), held for the block; :class:`LockHeld` when a driver holds it."""
+    lock = DriverLock(root).acquire({"command": command})
+    try:
+        yield lock
+    finally:
+        lock.release()
+
+
 def holder(root: Path) -> dict[str, Any] | None:
     """The live driver's body (host, pid, since), or None when no driver holds the root."""
     path = lock_path(root)

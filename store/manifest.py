@@ -81,6 +81,18 @@ def end_run(layout: Layout, run_id: str, outcome: str, counts: dict[str, int] | 
     _write(layout, runs)
 
 
+def close_open_runs(layout: Layout) -> int:
+    """Mark `interrupted` every entry that never recorded its end; call it holding the root (a local
+    one): their drivers are gone (killed, or their machine died). Returns how many."""
+    runs = read_runs(layout)
+    open_ = [e for e in runs if "outcome" not in e]
+    for entry in open_:
+        entry.update(outcome="interrupted", noticed_at=_now())
+    if open_:
+        _write(layout, runs)
+    return len(open_)
+
+
 def latest_root(base: Path) -> Path | None:
     """The root under ``base`` (e.g. ``./asyncwm-runs``) whose manifest records the latest run start."""
     best: tuple[str, Path] | None = None

@@ -116,6 +116,9 @@ def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
             "--set", "resources.toy_data.num_cpus=99", check=False)
     assert p.returncode == 1 and "0 ran, 0 skipped, 1 failed, 2 blocked" in p.stderr, p.stderr
     assert "2 jobs blocked by failed dependencies" in p.stderr and "in flight -" not in p.stderr
+    # a refusal for resources is no failed computation: the next run with settings that fit runs it
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS[:-2])
+    assert "3 ran, 0 skipped, 0 failed, 0 blocked" in p.stderr, p.stderr
 
 
 def test_logs_of_a_failed_nan_job(nan_run):

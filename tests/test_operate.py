@@ -212,6 +212,50 @@ def test_a_refused_run_changes_nothing_under_the_root(tmp_path):
     assert not (tmp_path / "quarantine").exists()
 
 
+def test_while_a_driver_holds_the_root_nothing_else_moves_or_removes_files(tmp_path, capsys):
+    """invalidate refuses and removes nothing; status and verify report damage but leave it in place;
+    once the root is free, they act. And a --filter value no cell can have is bad input."""
+    root = tmp_path / "root"
+    flags = ["--root", str(root), "--profile", "smoke", "--set", "seeds=[0]", "--set", "act3.worlds=[reveal]",
+             "--set", "act3.schedules=[periodic]", "--set", "rungs=[F]"]
+    layout = Layout(root)
+    layout.ensure()
+    jobs = plan(load_profile("smoke", ["seeds=[0]", "act3.worlds=[reveal]", "act3.schedules=[periodic]",
+                                       "rungs=[F]"]), "act3")
+    toy, train = (next(j for j in jobs if j.stage == stage) for stage in ("toy_data", "train"))
+    from store.integrity import artifact_folder
+    resume_point = artifact_folder(layout, train.stage, train.key)   # a dependent of the toy data
+    resume_point.mkdir(parents=True)
+    damaged = layout.result_path(toy.study, toy.stage, toy.key)
+    damaged.parent.mkdir(parents=True, exist_ok=True)
+    damaged.write_bytes(b"not parquet")
+    invalidate = ["invalidate", *flags, "--study", "act3", "--stage", "toy_data", "--yes"]
+    with DriverLock(root):
+        assert main(invalidate) == 1
+        assert "another driver is running" in capsys.readouterr().err and resume_point.is_dir()
+        assert main(["status", *flags]) == 0
+        assert "not moved (a driver holds the root)" in capsys.readouterr().err and damaged.is_file()
+        assert main(["verify", "--root", str(root)]) == 1
+        assert "(nothing moved)" in capsys.readouterr().out and damaged.is_file()
+    assert main(["invalidate", *flags[:2], "--study", "act3", "--stage", "probe", "--filter", "rung=X"]) == 2
+    assert "unknown rung 'X'; allowed:" in capsys.readouterr().err
+    assert main(["status", *flags]) == 0                         # free now: the damage is moved aside
+    assert "moved 1 damaged job(s) aside" in capsys.readouterr().err and not damaged.exists()
+    assert main([*invalidate, "--filter", "seed=00"]) == 0        # 00 is seed 0: the resume point goes
+    assert "removed 1 jobs" in capsys.readouterr().out and not resume_point.exists()
+
+
+def test_a_file_uri_root_is_the_local_folder_it_names(tmp_path, monkeypatch):
+    from orchestrator.query import tracking_uri_of
+    from orchestrator.selection import root_arg
+    monkeypatch.chdir(tmp_path)
+    uri = f"file://{tmp_path}/a%20b"
+    assert root_arg(argparse.Namespace(root=uri)) == tmp_path / "a b"
+    assert Layout(uri).root == tmp_path / "a b"
+    assert tracking_uri_of(argparse.Namespace(root=uri, tracking_uri=None, profile="smoke")) == \
+        f"sqlite:///{tmp_path}/a b/mlflow.db"
+
+
 def test_cli_polish_and_missing_root(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
@@ -330,6 +374,10 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         second = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, check=False)
         assert second.returncode == 1
         assert f"pid {first.pid}" in second.stderr and "since" in second.stderr and "host" in second.stderr
+        done_now = result_files(root)
+        inv = cli("invalidate", "--root", str(root), "--study", "act3", "--stage", "toy_data", "--yes", check=False)
+        assert inv.returncode == 1 and f"pid {first.pid}" in inv.stderr and "nothing removed" in inv.stderr
+        assert set(done_now) <= set(result_files(root))         # nothing removed under the live driver
         os.killpg(first.pid, signal.SIGKILL)                   # the driver and its cluster die at once
         first.wait(timeout=60)
     finally:
@@ -345,6 +393,7 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         assert {r["key"] for r in status_json["interrupted"]} == left and status_json["running"] == []
     p = cli("run", "--root", str(root))                         # takes the dead driver's lock over
     assert "0 failed, 0 blocked" in p.stderr
+    assert [r.get("outcome") for r in manifest.read_runs(Layout(root))] == ["interrupted", "finished"]
     assert set(result_files(root)) == planned_keys(root, *GRID28)
     assert not list(running.glob("*.json"))
     assert all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in mlflow_runs(root).values())

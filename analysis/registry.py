@@ -211,13 +211,31 @@ VERDICTS_CAPTION = ("One row per prediction of the method: the statistic (estima
                     "is too wide to decide) or not run. The rules are in analysis/verdicts.py.")
 
 
+def verdict_tally(table: pd.DataFrame) -> str:
+    """One line counting the verdicts per study (the prediction's leading "Act N" or "fine-tuning"), in
+    table order: ``Act 3: 6 holds, 2 fails · Act 1: …``; "" for an empty table."""
+    if table.empty:
+        return ""
+    studies = table["prediction"].astype(str).str.extract(r"^(Act \d+|fine-tuning)", expand=False)
+    studies = studies.fillna(table["prediction"].astype(str).str.split(":").str[0])
+    parts = []
+    for study in dict.fromkeys(studies):
+        counts = table.loc[studies == study, "verdict"].value_counts()
+        parts.append(f"{study}: " + ", ".join(f"{int(counts[v])} {v}" for v in VERDICT_ORDER if v in counts))
+    return "**Tally** — " + " · ".join(parts) + "."
+
+
+VERDICT_ORDER = ("holds", "fails", "undecided", "not run")
+
+
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec) -> Section:
     """The verdicts table from the built tables (``out``) and the Act 1 / Act 3 rows (per-seed statistics)."""
     rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act3", ACT3)) if read in inputs}
     table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds)
     write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION)
     out["verdicts"] = (table, pd.DataFrame())
-    return table_section(VERDICTS_TITLE, table, None, VERDICTS_CAPTION)
+    tally = verdict_tally(table)
+    return table_section(VERDICTS_TITLE, table, None, VERDICTS_CAPTION + (f"\n\n{tally}" if tally else ""))
 
 
 def write_study_reports(report_dir: Path, studies: Sequence[StudyReport], inputs: Mapping[Read, StageResults],

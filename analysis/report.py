@@ -129,12 +129,19 @@ def embedded(alt: str, src: str | Path, report_dir: Path) -> dict[str, str]:
     return {"alt": alt, "src": f"data:{mime};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"}
 
 
+VERDICT_CLASSES = {"holds": "v-holds", "fails": "v-fails", "undecided": "v-undecided", "not run": "v-not-run"}
+
+
 def _cell_open(self, tokens, idx, options, env) -> str:
-    """Table cells: right-aligned columns become ``class="num"`` (data) or plain (headers)."""
+    """Table cells: right-aligned columns become ``class="num"`` (data) or plain (headers); a data cell
+    that is a verdict word alone (holds, fails, undecided, not run) gets that verdict's class (colour)."""
     token = tokens[idx]
     right = (token.attrs or {}).pop("style", None) == "text-align:right"
     if right and token.type == "td_open":
         token.attrSet("class", "num")
+    content = tokens[idx + 1].content.strip() if idx + 1 < len(tokens) and tokens[idx + 1].type == "inline" else ""
+    if token.type == "td_open" and content in VERDICT_CLASSES:
+        token.attrSet("class", f"verdict {VERDICT_CLASSES[content]}")
     return self.renderToken(tokens, idx, options, env)
 
 

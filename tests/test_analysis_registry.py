@@ -40,3 +40,15 @@ def test_each_table_reads_only_its_declared_results(tmp_path: Path) -> None:
             assert out[table.name][0].columns.tolist()
         assert not (tmp_path / study.study / "figures").exists()   # no results, no figures
         assert out["paths"]["md"].is_file()
+
+
+def test_verdict_tally_counts_per_study_in_table_order():
+    import pandas as pd
+
+    from analysis.registry import verdict_tally
+    table = pd.DataFrame({"prediction": ["Act 3 P1: a", "Act 3 P2a: b", "Act 3 dose-response: c", "Act 1: d",
+                                         "fine-tuning: e", "Act 1: f", "other thing: g"],
+                          "verdict": ["holds", "fails", "holds", "not run", "undecided", "undecided", "holds"]})
+    assert verdict_tally(table) == ("**Tally** — Act 3: 2 holds, 1 fails · Act 1: 1 undecided, 1 not run · "
+                                    "fine-tuning: 1 undecided · other thing: 1 holds.")
+    assert verdict_tally(table.iloc[:0]) == ""

@@ -124,6 +124,18 @@ def test_write_report(tmp_path: Path) -> None:
         "figures", "report.html", "report.md"]
 
 
+def test_verdict_cells_carry_their_verdict_class(tmp_path: Path) -> None:
+    """A data cell that is a verdict word alone is coloured by its class; other cells, headers and a
+    word inside a longer text are not."""
+    table = pd.DataFrame({"prediction": ["a", "b", "c", "d"], "verdict": ["holds", "fails", "undecided", "not run"],
+                          "reason": ["it holds here", "x", "y", "z"], "n": [3, 3, 1, 0]})
+    page = write_report(tmp_path, [table_section("Verdicts", table)])["html"].read_text(encoding="utf-8")
+    for word, cls in (("holds", "v-holds"), ("fails", "v-fails"), ("undecided", "v-undecided"),
+                      ("not run", "v-not-run")):
+        assert f'<td class="verdict {cls}">{word}</td>' in page and f"td.{cls}{{" in page
+    assert "<td>it holds here</td>" in page and "<th>verdict</th>" in page and page.count('class="verdict ') == 4
+
+
 HOSTILE = "![x](/etc/passwd) <img src=\"/etc/passwd\"> `rm -rf` a|b **bold**\n![y](../secret.png)"
 
 

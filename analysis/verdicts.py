@@ -7,6 +7,7 @@ bound (a profile field, ``verdicts``) and the test, and says ``holds``, ``fails`
 kind            holds when                                   fails when
 ==============  ===========================================  ================================================
 positive        interval above 0                             interval below 0, or TOST: equivalent to 0
+nonzero         interval excludes 0 (either side)            TOST: equivalent to 0
 equivalent      TOST: equivalent to 0 within +-bound         interval entirely above +bound or below -bound
 vanishes        TOST equivalent and interval not above 0     interval above 0, or entirely below -bound
 not_positive    one-sided t: below +bound, interval not > 0  interval above 0
@@ -89,6 +90,19 @@ def positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
         return FAILS, p, "interval below 0"
     if p < alpha:
         return FAILS, p, "equivalent to 0 within +-bound (TOST)"
+    return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
+
+
+def nonzero(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean != 0``: the intervention did something, either way (the fine-tuning gate)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0 or iv.high < 0:
+        return HOLDS, p, f"interval {'above' if iv.low > 0 else 'below'} 0" + (
+            ", but inside +-bound (a small effect)" if p < alpha else "")
+    if p < alpha:
+        return FAILS, p, "equivalent to 0 within +-bound (TOST): the arms cannot be told apart"
     return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
 
 
@@ -344,8 +358,10 @@ def _none_above(act: _Act, base: Verdict) -> Verdict:
 
 
 def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
-    """Per protocol and arm (slow-tier ZOH skill, pooled envs): the gate above 0 and delta(ttr) after fine-tuning
-    (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent to 0."""
+    """Per protocol and arm (slow-tier ZOH skill, pooled envs): the gate away from 0 (the method: it "asks
+    whether the intervention did anything at all", so a gate below 0 passes it too) and delta(ttr) after
+    fine-tuning (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent
+    to 0."""
     act = _Act("finetune", table, spec)
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
     level = _level(spec.alpha)
@@ -361,9 +377,10 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Ver
             row = act.row(metric="zoh_skill", protocol=protocol, env=POOLED, **({"arm": arm} if arm else {}))
             setting = f"{protocol} / {arm + ' / ' if arm else ''}pooled"
             for col in gates:
-                out.append(act.verdict(Verdict(f"fine-tuning: the gate is positive ({col})", setting,
+                out.append(act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
                                                f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
-                                               f"paired t {level} > 0", bound, rule), act.interval(row, col), positive))
+                                               f"paired t {level} excludes 0; TOST +-bound", bound, rule),
+                                       act.interval(row, col), nonzero))
             for col in after:
                 out.append(act.verdict(Verdict(f"fine-tuning: no ttr effect after ({col})", setting,
                                                f"{col}: F - F-blind after fine-tuning, ZOH skill",

@@ -53,6 +53,8 @@ def test_interval_levels() -> None:
 CASES = {   # kind -> {expected verdict: paired differences}
     "positive": {"holds": [0.5, 0.6, 0.55, 0.52], "fails": [-0.5, -0.6, -0.55, -0.52],
                  "undecided": [1.0, -0.8, 0.3, 0.1]},
+    "nonzero": {"holds": [-0.5, -0.6, -0.55, -0.52], "fails": [0.01, -0.01, 0.0, 0.005],
+                "undecided": [1.0, -0.8, 0.3, 0.1]},
     "equivalent": {"holds": [0.01, -0.01, 0.0, 0.02], "fails": [0.5, 0.6, 0.55, 0.52],
                    "undecided": [1.0, -0.8, 0.3, 0.1]},
     "vanishes": {"holds": [0.01, -0.01, 0.0, -0.02], "fails": [0.05, 0.06, 0.055, 0.052],
@@ -190,17 +192,20 @@ def test_finetune_gate_and_after_per_arm() -> None:
                 "gate_half_width": 0.01, "gate_n": 18, "dttr_jitter50": 0.3, "dttr_jitter50_half_width": 0.01,
                 "dttr_jitter50_n": 9, "dttr_after": after, "dttr_after_half_width": 0.002, "dttr_after_n": 18,
                 "dttr_before": 0.3, "dttr_before_half_width": 0.01, "dttr_before_n": 18}
-    table = pd.DataFrame([row("aligned", 0.05, 0.0), row("aligned_cutoff", -0.05, 0.05)])
+    # the gate: +0.05 and -0.05 (each +-0.01) both pass it (the arms differ); 0.0 +- 0.001 within the
+    # bound 0.01 is equivalent to 0: it fails (the arms cannot be told apart)
+    table = pd.DataFrame([row("aligned", 0.05, 0.0), row("aligned_cutoff", -0.05, 0.05),
+                          {**row("other", 0.0, 0.0), "gate_half_width": 0.001}])
     out = {(v.prediction, v.setting): v.verdict for v in V.finetune_verdicts(table, SPEC)}
-    assert out == {("fine-tuning: the gate is positive (gate)", "cutoff / aligned / pooled"): "holds",
-                   ("fine-tuning: no ttr effect after (dttr_after)", "cutoff / aligned / pooled"): "holds",
-                   ("fine-tuning: the gate is positive (gate)", "cutoff / aligned_cutoff / pooled"): "fails",
-                   ("fine-tuning: no ttr effect after (dttr_after)", "cutoff / aligned_cutoff / pooled"): "fails",
-                   ("fine-tuning: the gate is positive (gate)", "sensor_faithful / aligned / pooled"): "not run",
-                   ("fine-tuning: no ttr effect after (dttr_after)", "sensor_faithful / aligned / pooled"): "not run",
-                   ("fine-tuning: the gate is positive (gate)", "sensor_faithful / aligned_cutoff / pooled"): "not run",
-                   ("fine-tuning: no ttr effect after (dttr_after)", "sensor_faithful / aligned_cutoff / pooled"):
-                       "not run"}
+    gate, after = "fine-tuning: the arms differ (gate)", "fine-tuning: no ttr effect after (dttr_after)"
+    assert out == {(gate, "cutoff / aligned / pooled"): "holds", (after, "cutoff / aligned / pooled"): "holds",
+                   (gate, "cutoff / aligned_cutoff / pooled"): "holds",
+                   (after, "cutoff / aligned_cutoff / pooled"): "fails",
+                   (gate, "cutoff / other / pooled"): "fails", (after, "cutoff / other / pooled"): "holds",
+                   **{(what, f"sensor_faithful / {arm} / pooled"): "not run" for what in (gate, after)
+                      for arm in ("aligned", "aligned_cutoff", "other")}}
+    reasons = {v.setting: v.reason for v in V.finetune_verdicts(table, SPEC) if v.prediction == gate}
+    assert reasons["cutoff / aligned_cutoff / pooled"] == "interval below 0"
 
 
 def test_table_lists_every_prediction_and_not_run(tmp_path: Path) -> None:

@@ -143,10 +143,14 @@ def _build(df: pd.DataFrame, group_cols: Sequence[str], pair_col: str, rungs: Se
     data["value"] = df["value"].to_numpy(dtype=float)[data.index]
     present = data[data["value"].notna()]
 
-    means = (present.groupby(["group", "rung"])["value"].agg(lambda s: float(np.mean(s.to_numpy())))
-             .unstack("rung").reindex(index=range(len(groups)), columns=list(rungs)))
     complete = (present.pivot(index=["group", "pair"], columns="rung", values="value")
                 .reindex(columns=list(contrast)).dropna().sort_index())
+    # the contrast rungs' means over the complete pairs delta is computed from (their difference is
+    # delta); another rung's over all its values. Rows kept in input order: the same sums as before
+    in_pair = pd.MultiIndex.from_frame(present[["group", "pair"]]).isin(complete.index)
+    used = present[~present["rung"].isin(list(contrast)) | in_pair]
+    means = (used.groupby(["group", "rung"])["value"].agg(lambda s: float(np.mean(s.to_numpy())))
+             .unstack("rung").reindex(index=range(len(groups)), columns=list(rungs)))
     intervals = {g: paired_t_interval(p[contrast[0]].to_numpy(), p[contrast[1]].to_numpy())
                  for g, p in complete.groupby(level="group")}
     row_index = data.groupby("group").groups

@@ -53,9 +53,10 @@ def test_hand_worked_table_and_missing() -> None:
     assert per["delta"] == pytest.approx(2.0)
     assert per["half_width"] == pytest.approx(T_975_2 / math.sqrt(3))
     assert per["n"] == 3
-    # jitter50: F absent for seed 2 -> F mean over seeds 0, 1; d = [0.5, 0.0] on complete pairs
-    assert (jit["A-ZOH"], jit["F-blind"], jit["F"]) == pytest.approx((1.5, 2.0, 1.75))
-    assert jit["delta"] == pytest.approx(0.25)
+    # jitter50: F absent for seed 2 -> F and F-blind means over the complete pairs (seeds 0, 1), so
+    # F - F-blind of the means is delta; d = [0.5, 0.0]; A-ZOH, outside the contrast, over all its seeds
+    assert (jit["A-ZOH"], jit["F-blind"], jit["F"]) == pytest.approx((1.5, 1.5, 1.75))
+    assert jit["delta"] == pytest.approx(0.25) == pytest.approx(jit["F"] - jit["F-blind"])
     assert jit["half_width"] == pytest.approx(T_975_1 * math.sqrt(0.125) / math.sqrt(2))
     assert jit["n"] == 2
     assert table["n"].dtype == np.int64
@@ -95,7 +96,7 @@ def test_nan_value_counts_as_missing() -> None:
         np.nan
     table, missing = rung_contrast_table(df, ["env", "schedule"], "seed")
     assert table.iloc[0]["n"] == 2
-    assert table.iloc[0]["F"] == pytest.approx(6.0)
+    assert (table.iloc[0]["F"], table.iloc[0]["F-blind"]) == pytest.approx((6.0, 3.5))   # seeds 1, 2
     assert {"schedule": "periodic", "rung": "F", "seed": 0}.items() <= \
         missing.to_dict("records")[0].items()
 

@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 import pandas as pd
 
 from analysis import figures
-from analysis.act1 import horizon_table, prediction_table
+from analysis.act1 import dose_response_table, horizon_table, prediction_table
 from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
@@ -122,6 +122,12 @@ REPORTS: tuple[StudyReport, ...] = (
                       lambda r, table, path: figures.sac_returns_figure(r.curve(*ACT1_POLICY), path)),
                Figure("act1_model_loss",
                       lambda r, table, path: figures.model_loss_figure(r.curve(*ACT1_TRAIN), path)))),
+        Table("act1_dose_response", "Act 1 — dose-response: Δ(ttr) from periodic to jitter50",
+              "Act 1 dose-response: delta(ttr) in slow-tier ZOH skill at k=50 per protocol and schedule, pooling "
+              "the (env, seed) pairs of each, periodic -> jitter10 -> jitter50; the slope row: the least-squares "
+              "slope of delta on the jitter (periodic 0, jitter10 0.2, jitter50 1) per (env, seed), its mean and "
+              "95% t half-width over the (env, seed) slopes.",
+              lambda r: dose_response_table(*r[ACT1])),
         Table("act1_horizon", "Act 1 — Δ(ttr) by rollout horizon",
               "Act 1 delta(ttr) in slow-tier ZOH skill by rollout horizon, pooling the (env, seed) pairs of each "
               "protocol and schedule.",

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from analysis.act1 import HEADLINE
+from analysis.act1 import HEADLINE, dose_slopes
 from analysis.act3 import GROUP as ACT3_GROUP
 from analysis.stats import PairedInterval, at_confidence, interval_from_half_width, p_less, paired_t_interval, tost
 from analysis.tables import CONTRAST, POOLED, rung_contrast_table
@@ -40,7 +40,6 @@ from jobs.names import PROTOCOLS, RUNGS
 
 HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
 TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
-JITTER = {"periodic": 0.0, "jitter10": 0.2, "jitter50": 1.0}  # dose: jitter as a fraction of jitter50's ±50 %
 COLUMNS = ["prediction", "setting", "verdict", "estimate", "low", "high", "n", "bound", "statistic", "bound_rule",
            "test", "p_bound", "reason"]   # the verdict right after what it is about: readable without scrolling
 NO_INTERVAL = "fewer than 2 pairs: no interval"
@@ -303,17 +302,11 @@ def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
 
 
 def _slopes(seeds: pd.DataFrame, alpha: float) -> PairedInterval:
-    """Interval of the least-squares slopes of delta on :data:`JITTER`, one per (env, seed) with >= 2 schedules."""
-    slopes = []
-    complete = seeds[seeds["n"] == 1]
-    for _, g in complete.groupby(["env", "seed"]):
-        x = np.array([JITTER[s] for s in g["schedule"]], dtype=float)
-        if len(set(x)) >= 2:
-            xc = x - x.mean()
-            slopes.append(float(np.dot(xc, g["delta"].to_numpy(float)) / np.dot(xc, xc)))
-    if not slopes:
+    """Interval of the least-squares slopes of delta on `analysis.act1.JITTER`, one per (env, seed) with >= 2 schedules."""
+    slopes = dose_slopes(seeds)
+    if not len(slopes):
         return EMPTY
-    return at_confidence(paired_t_interval(np.array(slopes), np.zeros(len(slopes))), 1.0 - alpha)
+    return at_confidence(paired_t_interval(slopes, np.zeros(len(slopes))), 1.0 - alpha)
 
 
 def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:

@@ -60,3 +60,28 @@ def test_horizon_table_pools_env_and_seed():
     assert missing.empty
     assert len(table) == 2 * 2 * 3 and (table["n"] == 6).all()     # 2 envs x 3 seeds per cell
     assert np.allclose(table["delta"].astype(float), 0.02)
+
+
+def test_dose_response_table_pools_env_and_seed_per_schedule_and_adds_the_slope_row():
+    """delta = 0.005 + b * dose per (env, seed), with b known: the schedule rows pool the 6 (env, seed) pairs,
+    the slope row recovers the b's exactly (3 points on a line), with scipy's t half-width over the 6."""
+    from analysis.act1 import JITTER, SLOPE, dose_response_table
+    b = {(env, seed): 0.01 * (1 + seed) * (2 if env == "Ant-v4" else 1) for env in ENVS for seed in (0, 1, 2)}
+    out = []
+    for prot, env, sch, rung, seed in itertools.product(["cutoff", "sensor_faithful"], ENVS, list(JITTER),
+                                                        ["A-ZOH", "F-blind", "F"], [0, 1, 2]):
+        v = {"A-ZOH": 0.1, "F-blind": 0.3, "F": 0.3 + 0.005 + b[(env, seed)] * JITTER[sch]}[rung]
+        out.append({"stage": "evaluate", "protocol": prot, "env": env, "schedule": sch, "rung": rung, "seed": seed,
+                    "tier": "slow", "horizon": 50, "metric": "zoh_skill", "value": v})
+    table, missing = dose_response_table(pd.DataFrame(out))
+    assert missing.empty
+    assert table[["protocol", "schedule"]].values.tolist() == [
+        [p, s] for p in ("cutoff", "sensor_faithful") for s in ("periodic", "jitter10", "jitter50", SLOPE)]
+    bs = np.array(list(b.values()))
+    for sch, dose in JITTER.items():
+        row = table[(table.protocol == "cutoff") & (table.schedule == sch)].iloc[0]
+        assert row["delta"] == pytest.approx(0.005 + bs.mean() * dose) and row["n"] == 6
+        assert (row["A-ZOH"], row["F-blind"]) == pytest.approx((0.1, 0.3))
+    slope = table[(table.protocol == "sensor_faithful") & (table.schedule == SLOPE)].iloc[0]
+    assert slope["delta"] == pytest.approx(bs.mean()) and slope["n"] == 6 and np.isnan(slope["F"])
+    assert slope["half_width"] == pytest.approx(stats.t.ppf(0.975, 5) * bs.std(ddof=1) / np.sqrt(6))

@@ -15,7 +15,7 @@ COLS = ["key", "study", "stage", "env", "world", "schedule", "rung", "seed", "ev
 
 def test_registry_names_and_reads() -> None:
     names = [t.name for study in REPORTS for t in study.tables]
-    assert names == ["act1_prediction", "act1_horizon", "act2_control", "act3_probe", "finetune"]
+    assert names == ["act1_prediction", "act1_dose_response", "act1_horizon", "act2_control", "act3_probe", "finetune"]
     for study in REPORTS:
         assert study.study in STUDIES and study.reads[0][0] == study.study
         assert all(s in STUDIES and stage in STAGES for s, stage in study.reads)

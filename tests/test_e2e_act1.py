@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
+import pytest
 from conftest import copy_root
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
@@ -51,6 +52,11 @@ def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
     assert (t[t.env == "pooled"]["n"] == 27).all()
     h = pd.read_csv(root / "report" / "tables" / "act1_horizon.csv")
     assert len(h) == 2 * 2 * 3 and (h["n"] == 9).all()
+    dose = pd.read_csv(root / "report" / "tables" / "act1_dose_response.csv")
+    assert len(dose) == 2 * (3 + 1) and (dose["n"] == 9).all()        # 3 schedules + the slope row per protocol
+    for (prot, sch), row in dose[dose.schedule != "slope (per jitter50)"].set_index(["protocol", "schedule"]).iterrows():
+        cells = t[(t.protocol == prot) & (t.schedule == sch) & (t.env != "pooled")]
+        assert row["delta"] == pytest.approx(cells["delta"].mean(), rel=1e-9)   # 3 envs x 3 pairs, equal weights
     for name in ("act1_dose_response.png", "act1_skill_horizon.png"):
         assert (root / "report" / "figures" / name).stat().st_size > 1000
     md = (root / "report" / "report.md").read_text()

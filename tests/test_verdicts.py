@@ -12,7 +12,7 @@ import pytest
 from statsmodels.stats.weightstats import ttost_paired
 
 from analysis import verdicts as V
-from analysis.act1 import prediction_table
+from analysis.act1 import JITTER, prediction_table
 from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.registry import REPORTS, StageResults, write_study_reports
@@ -140,7 +140,7 @@ def act1_rows(slope: dict[str, float], noise: float = 0.001) -> pd.DataFrame:
     rows, rng = [], np.random.default_rng(0)
     for protocol, s in slope.items():
         for env in ("Ant-v4", "Walker2d-v4"):
-            for schedule, x in V.JITTER.items():
+            for schedule, x in JITTER.items():
                 for seed in range(3):
                     d = s * x + rng.normal(0, noise)
                     for rung, value in (("A-ZOH", 0.5), ("F-blind", 0.6), ("F", 0.6 + d)):

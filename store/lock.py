@@ -28,7 +28,9 @@ class LockHeld(RuntimeError):
     def __init__(self, path: Path, holder: dict[str, Any]) -> None:
         self.path, self.holder = path, holder
         who = f"host {holder.get('host', '?')} pid {holder.get('pid', '?')} since {holder.get('since', '?')}"
-        super().__init__(f"another driver is running on this root ({who}; lock {path})")
+        from store.redact import redact
+        what = f": {redact(str(holder['command']))}" if holder.get("command") else ""   # e.g. a brief `asyncwm status`
+        super().__init__(f"another driver is running on this root ({who}{what}; lock {path})")
 
 
 def lock_path(root: Path) -> Path:

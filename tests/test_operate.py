@@ -374,6 +374,7 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         second = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, check=False)
         assert second.returncode == 1
         assert f"pid {first.pid}" in second.stderr and "since" in second.stderr and "host" in second.stderr
+        assert ": asyncwm run --profile smoke --study act3" in second.stderr     # what the holder runs
         done_now = result_files(root)
         inv = cli("invalidate", "--root", str(root), "--study", "act3", "--stage", "toy_data", "--yes", check=False)
         assert inv.returncode == 1 and f"pid {first.pid}" in inv.stderr and "nothing removed" in inv.stderr

@@ -147,7 +147,17 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
     for j in chosen:
         remove_job(layout, j)
     print(f"removed {len(chosen)} jobs; `asyncwm run --root {layout.display}` recomputes them")
+    from store.reconcile import retire_in_root  # MLflow mirrors the store: their runs stop saying FINISHED
+    retire_in_root(layout, by_study([j for j in chosen if j.key in committed]), "invalidated", sys.stdout)
     return 0
+
+
+def by_study(jobs: list[Job]) -> dict[str, set[str]]:
+    """``{study: keys}`` of ``jobs``."""
+    out: dict[str, set[str]] = {}
+    for j in jobs:
+        out.setdefault(j.study, set()).add(j.key)
+    return out
 
 
 def stale_code(layout, jobs: list[Job], current: str) -> dict[tuple[str, str], Counter]:

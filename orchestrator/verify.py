@@ -36,9 +36,17 @@ def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bo
               "recomputed by the next run", file=out, flush=True)
 
 
-def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr) -> None:
-    """Report the damaged jobs and move their files to quarantine (the caller holds the root)."""
+def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, mlflow: bool = False) -> None:
+    """Report the damaged jobs and move their files to quarantine (the caller holds the root);
+    `mlflow`: also retire their FINISHED MLflow runs (`verify`, `status`; a `run` re-runs them, and
+    the new run's finish supersedes the old ones, without the driver importing MLflow)."""
     _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
+    if mlflow and damaged:
+        from store.reconcile import retire_in_root
+        keys: dict[str, set[str]] = {}
+        for d in damaged:
+            keys.setdefault(d.study, set()).add(d.key)
+        retire_in_root(layout, keys, "quarantined", out)
 
 
 def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: str, out=sys.stderr) -> bool:
@@ -49,7 +57,7 @@ def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: s
         return True
     try:
         with held(layout.root, command):
-            set_aside(layout, jobs, damaged, out)
+            set_aside(layout, jobs, damaged, out, mlflow=True)
         return True
     except (LockHeld, OSError) as exc:
         _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=False)

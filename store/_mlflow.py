@@ -38,6 +38,7 @@ KEY_TAG = "asyncwm.key"
 ERROR_TAG = "asyncwm.error"
 ATTEMPT_TAG = "asyncwm.attempt"
 SUPERSEDED_TAG = "asyncwm.superseded_by"
+RETIRED_TAG = "asyncwm.retired"      # why a FINISHED run no longer stands for a committed result
 TERMINAL = ("FINISHED", "FAILED", "KILLED")
 
 _T = TypeVar("_T")

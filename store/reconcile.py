@@ -4,13 +4,20 @@ A killed worker leaves its run RUNNING. Before a sweep resumes, every RUNNING ru
 against the committed results (the single truth of "done"): a run whose key is committed (killed
 after the commit) becomes FINISHED unless its key already has a FINISHED run; any other becomes
 KILLED. Nothing is written when there is nothing to repair.
+
+When results are removed (`invalidate`) or set aside (quarantine), :func:`retire_runs` marks the
+FINISHED runs of those keys KILLED with tag ``asyncwm.retired``, so MLflow never shows a job as
+done whose result is gone.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
+
 from mlflow import MlflowClient
 
-from store._mlflow import KEY_TAG, all_runs, retry
+from store._mlflow import KEY_TAG, RETIRED_TAG, all_runs, experiment_name, retry
 
 
 def reconcile_runs(tracking_uri: str, experiment_ids: list[str], committed: set[str],
@@ -34,3 +41,38 @@ def reconcile_runs(tracking_uri: str, experiment_ids: list[str], committed: set[
             finished.add(key)
         counts["finished" if status == "FINISHED" else "killed"] += 1
     return counts
+
+
+def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: str) -> int:
+    """Mark KILLED, tagged ``asyncwm.retired = why``, the FINISHED runs of these jobs, whose results
+    were just removed (invalidated) or set aside (quarantined): the committed result file is what
+    "done" means, and MLflow mirrors it. Returns how many runs changed (0 when there is no such
+    experiment). A re-run then finishes a new run for the key, as after any re-run."""
+    client = MlflowClient(tracking_uri=tracking_uri)
+    n = 0
+    for study, keys in keys_by_study.items():
+        exp = retry(lambda s=study: client.get_experiment_by_name(experiment_name(s)))
+        if exp is None or not keys:
+            continue
+        for run in all_runs(client, [exp.experiment_id], "attributes.status = 'FINISHED'"):
+            if run.data.tags.get(KEY_TAG) in keys:
+                rid = run.info.run_id
+                retry(lambda r=rid: client.set_tag(r, RETIRED_TAG, why))
+                retry(lambda r=rid: client.set_terminated(r, "KILLED"))
+                n += 1
+    return n
+
+
+def retire_in_root(layout, keys_by_study: Mapping[str, set[str]], why: str, out) -> None:
+    """:func:`retire_runs` on the root's own MLflow database, when it has one (a tracking server
+    named with ``run --tracking-uri`` is not known here: said on ``out``)."""
+    keys_by_study = {s: set(k) for s, k in keys_by_study.items() if k}
+    if not keys_by_study:
+        return
+    db = None if layout.remote is not None else Path(layout.root) / "mlflow.db"
+    if db is None or not db.is_file():
+        print(f"asyncwm: note: no MLflow database under {layout.display}; the MLflow runs of these jobs (on a "
+              f"tracking server?) still say FINISHED until they are re-run", file=out)
+        return
+    n = retire_runs(layout.mlflow_uri, keys_by_study, why)
+    print(f"asyncwm: MLflow: {n} FINISHED runs of these jobs marked KILLED (tag {RETIRED_TAG}={why})", file=out)

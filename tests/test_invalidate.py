@@ -56,6 +56,7 @@ def test_invalidate_lists_dependents_asks_then_removes(tmp_path):
     assert len(committed_keys(layout)) == len(jobs)
     p = cli(*args, "--yes")
     assert committed_keys(layout) == {j.key for j in jobs} - trains - probes
+    assert "no MLflow database under" in p.stdout                 # a root without one: said, nothing to change
     for job in jobs:
         assert artifact_folder(layout, job.stage, job.key).exists() == (job.key not in trains | probes)
     assert "nothing to invalidate" in cli(*args, "--yes").stdout
@@ -83,7 +84,25 @@ def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_gr
             "--filter", "schedule=periodic", "--yes")
     assert "would remove 7 committed results" in p.stdout
     assert committed_keys(Layout(root)) == set(before.key) - removed   # the dependents went, nothing else
+    # MLflow mirrors the store: the removed jobs' runs no longer say FINISHED
+    assert "MLflow: 7 FINISHED runs of these jobs marked KILLED (tag asyncwm.retired=invalidated)" in p.stdout
+    runs = mlflow_runs(root)
+    assert {k for k, st in runs.items() if ("FINISHED", None) in st} == set(before.key) - removed
+    assert all(runs[k] == [("KILLED", "invalidated")] for k in removed)
     p = cli("run", "--root", root)
     assert "7 ran" in p.stderr
     after = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
     pd.testing.assert_frame_equal(after, before)
+    runs = mlflow_runs(root)                                          # one FINISHED run per key again
+    assert all([st for st, _ in v].count("FINISHED") == 1 for v in runs.values()) and set(runs) == set(before.key)
+
+
+def mlflow_runs(root: str) -> dict[str, list[tuple[str, str | None]]]:
+    """key -> [(status, asyncwm.retired tag)] of every run of the root's act3 experiment."""
+    from mlflow import MlflowClient
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act3")
+    out: dict = {}
+    for r in client.search_runs([exp.experiment_id], max_results=1000):
+        out.setdefault(r.data.tags["asyncwm.key"], []).append((r.info.status, r.data.tags.get("asyncwm.retired")))
+    return out

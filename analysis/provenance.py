@@ -16,7 +16,8 @@ from analysis.render import md_code, md_text, to_markdown
 from analysis.report import Section
 from analysis.tables import sort_rows
 
-JOB_COLUMNS = ["study", "stage", "key", "config_hash", "code_version", "started_at", "finished_at"]
+JOB_COLUMNS = ["study", "stage", "key", "config_hash", "code_version", "started_at", "finished_at", "device",
+               "precision", "hardware"]
 STATE_COLUMNS = ["study", "stage", "key", "state"]
 
 
@@ -36,6 +37,22 @@ def _versions(jobs: pd.DataFrame, column: str) -> str:
         return "none yet"
     text = ", ".join(f"{md_code(v)} ({n} jobs)" for v, n in counts.items())
     return f"**{len(counts)} different**: {text}" if len(counts) > 1 else text
+
+
+def _computed_on(jobs: pd.DataFrame) -> str:
+    """Where the committed jobs ran (device, precision, hardware) with job counts, and in bold every stage
+    whose jobs ran in more than one way: a job's key names what it computes, not the arithmetic, so
+    such a stage's numbers mix precisions (or machines)."""
+    cols = [c for c in ("device", "precision", "hardware") if c in jobs.columns]
+    if jobs.empty or not cols:
+        return "not recorded"
+    how = jobs[cols].fillna("?").astype(str).agg(" ".join, axis=1)
+    text = ", ".join(f"{md_code(v)} ({n} jobs)" for v, n in how.value_counts().items())
+    per_stage = how.groupby([jobs["study"].astype(str), jobs["stage"].astype(str)]).nunique()
+    mixed = [f"{st}/{sg}" for (st, sg), n in per_stage.items() if n > 1]
+    if mixed:
+        text += f" — **mixed within a stage: {', '.join(mixed)}** (its numbers come from more than one arithmetic)"
+    return text
 
 
 def _dates(jobs: pd.DataFrame) -> str:
@@ -80,6 +97,7 @@ def provenance_section(prov: Provenance) -> Section:
     lines = [f"- Profile: {md_code(prov.profile)}; overrides: {overrides}",
              f"- Config hash: {hash_text}",
              f"- Code version: {_versions(jobs, 'code_version') if not jobs.empty else 'none yet'}",
+             f"- Computed on: {_computed_on(jobs) if not jobs.empty else 'no job finished yet'}",
              f"- Dates: {_dates(jobs) if not jobs.empty else 'no job finished yet'}",
              f"- Jobs: {summary}"]
     if prov.runs:

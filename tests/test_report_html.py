@@ -9,6 +9,7 @@ import itertools
 import os
 import re
 import shutil
+from dataclasses import replace
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -237,3 +238,19 @@ def test_saved_files_read_from_the_artifact_folders(tmp_path: Path) -> None:
     good.write_text('{"protocols": {}}')
     (layout.artifacts_dir("probe", "k2") / TRAJECTORIES).write_text("{not json")
     assert saved_files(layout, {"k1", "k2", "k3"}, "probe", TRAJECTORIES) == {"k1": {"protocols": {}}}
+
+
+def test_provenance_names_where_jobs_ran_and_flags_a_stage_that_mixes_precisions() -> None:
+    """SAC in fp32 beside bf16 trainings is normal (a stage without a model); one stage whose jobs ran
+    in bf16 and fp32 is flagged, since a key names what a job computes, not its arithmetic."""
+    base = _provenance()
+    jobs = pd.DataFrame({"study": "act1", "stage": ["train_policy", "train", "train", "train"],
+                         "key": list("pqrs"), "config_hash": "h1", "code_version": "v1",
+                         "started_at": pd.to_datetime(["2026-01-01T10:00Z"] * 4),
+                         "finished_at": pd.to_datetime(["2026-01-01T10:30Z"] * 4), "device": "cpu",
+                         "precision": ["fp32", "bf16", "bf16", "bf16"], "hardware": "Xeon"})
+    text = provenance_section(replace(base, jobs=jobs)).body
+    assert "- Computed on: `cpu bf16 Xeon` (3 jobs), `cpu fp32 Xeon` (1 jobs)\n" in text and "mixed" not in text
+    jobs.loc[3, "precision"] = "fp32"
+    text = provenance_section(replace(base, jobs=jobs)).body
+    assert "**mixed within a stage: act1/train**" in text and "act1/train_policy" not in text

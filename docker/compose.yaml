@@ -11,6 +11,8 @@
 #   printf 'MLFLOW_TRACKING_USERNAME=admin\nMLFLOW_TRACKING_PASSWORD=%s\nMLFLOW_FLASK_SERVER_SECRET_KEY=%s\n' \
 #     "$(python3 -c 'import secrets; print(secrets.token_hex(16))')" \
 #     "$(python3 -c 'import secrets; print(secrets.token_hex(16))')" > docker/.env && chmod 600 docker/.env docker/secrets/ray_token
+# and build and start with your uid and gid (APP_UID=$(id -u) APP_GID=$(id -g) docker compose ... up --build):
+# the token is mounted with its host owner and mode, so the containers' user must be its owner.
 # * Ray: token auth (RAY_AUTH_MODE=token) on every node and the driver; the token is the Docker
 #   secret `ray_token` (RAY_AUTH_TOKEN_PATH). From the host: RAY_AUTH_MODE=token
 #   RAY_AUTH_TOKEN_PATH=docker/secrets/ray_token asyncwm run --address ray://127.0.0.1:10001 ...;
@@ -27,7 +29,7 @@
 # Hardening: no-new-privileges, every capability dropped, a read-only root file system (tmpfs
 # for /tmp, Ray's session folder, and $HOME); writable state lives on the named volumes only.
 #
-#   docker compose -f docker/compose.yaml up -d --build              # head, 1 worker, mlflow
+#   APP_UID=$(id -u) APP_GID=$(id -g) docker compose -f docker/compose.yaml up -d --build   # head, 1 worker, mlflow
 #   docker compose -f docker/compose.yaml up -d --scale ray-worker=3 # more workers
 #   docker compose -f docker/compose.yaml --profile driver run --rm driver   # run the paper grid
 #   docker compose -f docker/compose.yaml --profile driver run --rm driver \
@@ -55,7 +57,9 @@ x-asyncwm: &asyncwm
   build:
     context: ..
     dockerfile: docker/Dockerfile
-    args: {KIND: cpu}
+    # the image user's uid/gid: set them to the host user's (APP_UID=$(id -u) APP_GID=$(id -g)), who owns
+    # docker/secrets/ray_token: compose mounts a file secret with its host owner and mode (600)
+    args: {KIND: cpu, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}"}
   init: true             # reap Ray's child processes, forward SIGTERM
   restart: unless-stopped
   environment: &asyncwm-env
@@ -110,7 +114,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-      args: {KIND: cuda}
+      args: {KIND: cuda, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}"}
     # No hostname, container_name or published port: replicas must be interchangeable.
     # Start-up check: torch is the image's CUDA build and can use the reserved GPU with this host's
     # driver (else the container exits with the reason instead of joining with GPUs torch cannot use).

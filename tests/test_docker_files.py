@@ -130,6 +130,13 @@ def test_ray_token_auth_everywhere(compose: dict[str, Any]) -> None:
         assert "ray_token" in service["secrets"], name
     source = compose["secrets"]["ray_token"]["file"]
     assert not _in_image(str((COMPOSE.parent / source).resolve().relative_to(REPO))), "the token stays out of the image"
+    # a file secret is mounted with its host owner and mode (600): every image's user takes the host
+    # user's uid/gid from the environment, which the Dockerfile's useradd uses
+    for name in RAY_SERVICES:
+        args = compose["services"][name]["build"]["args"]
+        assert args["APP_UID"] == "${APP_UID:-1000}" and args["APP_GID"] == "${APP_GID:-1000}", name
+    dockerfile = (REPO / "docker" / "Dockerfile").read_text()
+    assert 'useradd --uid "${APP_UID}" --gid "${APP_GID}"' in dockerfile
 
 
 def test_mlflow_behind_basic_auth_with_credentials_from_the_environment(compose: dict[str, Any]) -> None:

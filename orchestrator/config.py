@@ -203,7 +203,9 @@ def _describe(err: dict) -> str:
     if kind in _SIMPLE:
         return f"{loc} must be {_SIMPLE[kind]}, got {shown}"
     if kind in ("too_short", "too_long"):
-        return f"{loc} must be a list of 1 to {ctx.get('max_length', '?')} values, got {shown}"
+        low, high = ctx.get("min_length"), ctx.get("max_length")
+        size = f"at least {low} value{'s' * (low != 1)}" if kind == "too_short" else f"at most {high} values"
+        return f"{loc} must be a list of {size}, got {shown}"
     if kind in ("list_type", "dict_type", "model_type", "model_attributes_type"):
         return f"{loc} must be a {'list' if kind == 'list_type' else 'section'}, got {shown}"
     if kind == "string_pattern_mismatch":

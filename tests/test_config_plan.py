@@ -96,6 +96,7 @@ def test_cli_plan_json(tmp_path):
     (["train.epochs=true"], "train.epochs must be an integer"),
     (["train.epochs=2.5"], "train.epochs must be an integer"),
     (["seeds=[0, 0]"], "duplicates"),
+    (["seeds=[]"], "seeds must be a list of at least 1 value, got []"),
     (["seeds=[{a: 1}]"], "seeds must be an integer"),
     (["act1.collect.deterministic=3"], "act1.collect.deterministic must be true or false"),
     (["train.lr=[unclosed"], "not valid YAML"),

@@ -13,15 +13,13 @@ nothing.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import shlex
-import shutil
 import sys
 from collections import Counter
 
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
-from store.integrity import artifact_folder
+from store.integrity import artifact_folder, remove_job
 from store.lock import DriverLock, LockHeld
 from store.results import committed_keys, read_results
 from workers.job import Job
@@ -65,22 +63,6 @@ def parse_filters(items: list[str]) -> dict[str, str]:
             value = str(int(value))
         out[field] = value
     return out
-
-
-def remove_job(layout, job: Job) -> None:
-    """Delete one job's artifacts (resume points first: a crash midway leaves it visibly damaged), then its result."""
-    folder = artifact_folder(layout, job.stage, job.key)
-    if folder.exists():
-        shutil.rmtree(folder)
-    result = layout.result_path(job.study, job.stage, job.key)
-    if layout.remote is not None:
-        prefix = layout.rel(folder)
-        for rel in layout.remote.list_files(prefix, recursive=True):
-            layout.remote.delete(f"{prefix}/{rel}")
-        with contextlib.suppress(FileNotFoundError):
-            layout.remote.delete(layout.rel(result))
-        return
-    result.unlink(missing_ok=True)
 
 
 def _confirm(n: int) -> bool | None:
@@ -145,7 +127,7 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
             print("nothing removed")
             return 1
     for j in chosen:
-        remove_job(layout, j)
+        remove_job(layout, j.study, j.stage, j.key)
     print(f"removed {len(chosen)} jobs; `asyncwm run --root {layout.display}` recomputes them")
     from store.reconcile import retire_in_root  # MLflow mirrors the store: their runs stop saying FINISHED
     retire_in_root(layout, by_study([j for j in chosen if j.key in committed]), "invalidated", sys.stdout)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -25,26 +24,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _stages_on_disk(root: Path) -> dict[str, str]:
-    """key -> stage of every artifacts/<stage>/<key>/ folder."""
-    out: dict[str, str] = {}
-    base = root / "artifacts"
-    try:
-        stages = [d for d in base.iterdir() if d.is_dir()]
-    except OSError:
-        return out
-    for stage_dir in stages:
-        for key_dir in stage_dir.iterdir():
-            if key_dir.is_dir():
-                out.setdefault(key_dir.name, stage_dir.name)
-    return out
-
-
 def cmd_logs(args) -> int:
     from orchestrator.selection import open_selection
     from orchestrator.states import job_states
     from store import ledger
     from store.joblog import LOG_NAME, attempts, read_log
+    from store.layout import stages_on_disk
     from store.results import committed_index
     if args.tail is not None and args.tail < 0:
         print("asyncwm: error: --tail must be a non-negative number of lines", file=sys.stderr)
@@ -57,7 +42,7 @@ def cmd_logs(args) -> int:
     failures = {f["key"]: f for f in ledger.failures(layout)}
     running = {r["key"]: r for r in ledger.running(layout)}
     committed = committed_index(layout)
-    on_disk = _stages_on_disk(layout.root)
+    on_disk = stages_on_disk(layout.root)
     known = set(planned) | set(failures) | set(running) | set(committed) | set(on_disk)
     matches = sorted(k for k in known if k.startswith(prefix)) if prefix else []
     if not matches:

@@ -242,12 +242,12 @@ def cmd_query(args: argparse.Namespace) -> int:
     except QueryError as exc:
         print(f"asyncwm query: error: {exc}", file=sys.stderr)
         return 2
-    from mlflow.exceptions import MlflowException
+    from store.tracking import TRACKING_ERRORS
 
     try:
         df = query_runs(tracking_uri, None if args.study == "all" else args.study, filters, args.metrics,
                         None if status == "any" else status)
-    except (MlflowException, OSError, ValueError) as exc:
+    except (*TRACKING_ERRORS, OSError, ValueError) as exc:
         from store.redact import display_uri, redact
         print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
         return 2

@@ -6,7 +6,6 @@ the provenance of the planned jobs, and the budgets; `analysis` turns them into 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 
 import pandas as pd
@@ -18,6 +17,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash, load_tree
 from orchestrator.selection import describe
 from orchestrator.states import job_states
+from store.integrity import saved_files
 from store.layout import Layout
 from store.manifest import read_runs
 from store.results import read_results
@@ -36,18 +36,6 @@ def planned_results(layout: Layout, jobs: list[Job], study: str, stage: str) -> 
     """Committed rows of the planned jobs only: a root may also hold results of older configs."""
     df = read_results(layout, study=study, stage=stage)
     return df[df["key"].isin(_keys(jobs, study, stage))] if not df.empty else df
-
-
-def saved_files(layout: Layout, keys: set[str], stage: str, name: str) -> dict[str, dict]:
-    """``{key: parsed JSON}`` of the jobs of ``keys`` whose artifact folder holds ``name`` (unreadable: skipped)."""
-    out = {}
-    for key in sorted(keys):
-        path = layout.artifacts_dir(stage, key, create=False) / name
-        try:
-            out[key] = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-    return out
 
 
 def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,

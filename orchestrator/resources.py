@@ -8,10 +8,9 @@ smoke profile's sizes, rounded up: a floor for bigger profiles), plus :data:`JOB
 
 from __future__ import annotations
 
-import json
 import sys
 
-from store.results import ARTIFACTS_KEY
+from store.integrity import committed_sizes
 from store.space import free_bytes, store_error
 
 STAGE_BYTES = {"toy_data": 200_000, "train": 350_000, "probe": 10_000, "train_policy": 4_000_000,
@@ -29,27 +28,9 @@ class WorkerStoreError(OSError):
     """A worker's report that the store is full or unwritable (``args[0]`` says what and where)."""
 
 
-def _committed_sizes(layout, stage_of: dict[str, tuple[str, str]], sample: int = 20) -> dict[str, list[int]]:
-    """Bytes (result file + recorded artifacts) of up to `sample` committed jobs per stage."""
-    import pyarrow.parquet as pq
-    sizes: dict[str, list[int]] = {}
-    for key, (study, stage) in stage_of.items():
-        if len(sizes.get(stage, ())) >= sample:
-            continue
-        path = layout.result_path(study, stage, key)
-        try:
-            meta = pq.read_schema(path).metadata or {}
-            if ARTIFACTS_KEY in meta:
-                artifacts = json.loads(meta[ARTIFACTS_KEY])
-                sizes.setdefault(stage, []).append(path.stat().st_size + sum(s for _, s in artifacts.values()))
-        except (OSError, ValueError):
-            continue
-    return sizes
-
-
 def estimate_bytes(layout, todo, done_index: dict[str, tuple[str, str]]) -> int:
     """Rough bytes the jobs `todo` will write (see the module docstring)."""
-    measured = _committed_sizes(layout, done_index) if layout.remote is None else {}
+    measured = committed_sizes(layout, done_index) if layout.remote is None else {}
     total = 0 if layout.mlflow_db.exists() else BASE_BYTES
     for job in todo:
         seen = measured.get(job.stage)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import time
 from pathlib import Path
@@ -68,3 +69,11 @@ def clean_temp_files(directory: Path | str, older_than_s: float = 3600.0, recurs
                 path.unlink()
                 removed.append(path)
     return removed
+
+
+def read_json(path: Path | str, default=None):
+    """The JSON document at ``path``, or ``default`` when there is no such file."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return default

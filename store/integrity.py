@@ -14,9 +14,11 @@ before checksums were recorded are checked for readability only. On a URI root (
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -138,3 +140,48 @@ def quarantine(layout: Layout, damaged: list[Damage]) -> Path | None:
         moved.append({"study": d.study, "stage": d.stage, "key": d.key, "problems": list(d.problems), "moved": paths})
     atomic_write_json(target / "reasons.json", moved, indent=1)
     return target
+
+
+def remove_job(layout: Layout, study: str, stage: str, key: str) -> None:
+    """Delete one job's artifacts (resume points first: a crash midway leaves it visibly damaged), then its result."""
+    folder = artifact_folder(layout, stage, key)
+    if folder.exists():
+        shutil.rmtree(folder)
+    result = layout.result_path(study, stage, key)
+    if layout.remote is not None:
+        prefix = layout.rel(folder)
+        for rel in layout.remote.list_files(prefix, recursive=True):
+            layout.remote.delete(f"{prefix}/{rel}")
+        with contextlib.suppress(FileNotFoundError):
+            layout.remote.delete(layout.rel(result))
+        return
+    result.unlink(missing_ok=True)
+
+
+def committed_sizes(layout, stage_of: dict[str, tuple[str, str]], sample: int = 20) -> dict[str, list[int]]:
+    """Bytes (result file + recorded artifacts) of up to `sample` committed jobs per stage."""
+    sizes: dict[str, list[int]] = {}
+    for key, (study, stage) in stage_of.items():
+        if len(sizes.get(stage, ())) >= sample:
+            continue
+        path = layout.result_path(study, stage, key)
+        try:
+            meta = pq.read_schema(path).metadata or {}
+            if ARTIFACTS_KEY in meta:
+                artifacts = json.loads(meta[ARTIFACTS_KEY])
+                sizes.setdefault(stage, []).append(path.stat().st_size + sum(s for _, s in artifacts.values()))
+        except (OSError, ValueError):
+            continue
+    return sizes
+
+
+def saved_files(layout: Layout, keys: set[str], stage: str, name: str) -> dict[str, dict]:
+    """``{key: parsed JSON}`` of the jobs of ``keys`` whose artifact folder holds ``name`` (unreadable: skipped)."""
+    out = {}
+    for key in sorted(keys):
+        path = layout.artifacts_dir(stage, key, create=False) / name
+        try:
+            out[key] = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+    return out

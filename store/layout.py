@@ -169,3 +169,18 @@ class Layout:
             path.mkdir(parents=True, exist_ok=True)
         (self.root / "artifacts").mkdir(parents=True, exist_ok=True)
         return self
+
+
+def stages_on_disk(root: Path) -> dict[str, str]:
+    """key -> stage of every artifacts/<stage>/<key>/ folder."""
+    out: dict[str, str] = {}
+    base = root / "artifacts"
+    try:
+        stages = [d for d in base.iterdir() if d.is_dir()]
+    except OSError:
+        return out
+    for stage_dir in stages:
+        for key_dir in stage_dir.iterdir():
+            if key_dir.is_dir():
+                out.setdefault(key_dir.name, stage_dir.name)
+    return out

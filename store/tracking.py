@@ -259,6 +259,14 @@ class JobRun:
             self.finish("FAILED", error=f"{type(exc).__name__}: {exc}")
 
 
+TRACKING_ERRORS = (MlflowException,)   # what a tracking call raises besides OSError / ValueError
+
+
+def warm_imports() -> None:
+    """Import what a worker's first MLflow call would (the SQL store: about a second)."""
+    import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
+
+
 # -- queries (driver / CLI side) -------------------------------------------------------------
 def finished_keys(tracking_uri: str, experiment_id: str) -> set[str]:
     """Keys with a FINISHED run in one experiment."""

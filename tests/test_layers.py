@@ -1,7 +1,8 @@
 """Layering rules, read from the source with `ast`.
 
 Data flows one way: jobs (pure science) -> workers -> orchestrator; store is plumbing that jobs
-never import; analysis reads the store and never runs jobs. No package imports one above it, no
+never import, and the only package that imports MLflow, pyarrow or shutil (files, Parquet and
+runs are touched through it); analysis reads the store and never runs jobs. No package imports one above it, no
 two modules import each other (directly or through a longer circle), and no module is over 400
 lines.
 """
@@ -20,7 +21,10 @@ ALLOWED = {
     "analysis": {"jobs", "store"},
     "orchestrator": {"jobs", "store", "workers", "analysis", "configs"},
 }
-THIRD_PARTY_FORBIDDEN = {"jobs": {"ray", "mlflow", "pyarrow"}}
+# store is the only code that touches the store's files, Parquet and MLflow (DESIGN's layer rule)
+STORE_ONLY = {"mlflow", "pyarrow", "shutil"}
+THIRD_PARTY_FORBIDDEN = {"jobs": {"ray", "mlflow", "pyarrow"}, "workers": STORE_ONLY, "orchestrator": STORE_ONLY,
+                         "analysis": STORE_ONLY}
 MAX_LINES = 400
 
 

@@ -230,7 +230,7 @@ def test_smoke_root_report(tmp_path: Path) -> None:
 
 
 def test_saved_files_read_from_the_artifact_folders(tmp_path: Path) -> None:
-    from orchestrator.reports import saved_files
+    from store.integrity import saved_files
     from store.layout import Layout
 
     layout = Layout(tmp_path)

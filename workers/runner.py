@@ -60,11 +60,12 @@ def warm_up() -> int:
     which the first optimizer of a process imports: about 1.5 s) so the first jobs do not wait for
     it. The driver starts one per slot as soon as the cluster is up. Returns the worker's pid."""
     try:
-        import mlflow.store.tracking.sqlalchemy_store  # noqa: F401
         import torch  # noqa: F401
         import torch._dynamo  # noqa: F401
 
         import workers.stages  # noqa: F401
+        from store.tracking import warm_imports
+        warm_imports()
     except Exception:  # noqa: BLE001 - a broken import fails the first real job, with its reason
         pass
     return os.getpid()

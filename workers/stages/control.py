@@ -28,11 +28,11 @@ def _episodes(job: Job, layout: Layout, ctx: StageContext, run_episode: Callable
     """Run the job's episodes, committing each one's outcome to `episodes.json` in the job's
     folder, so a killed control job resumes at its first unfinished episode (each episode is a
     function of (eval_seed, episode) alone, so resumed and uninterrupted runs give equal rows)."""
-    from store.atomic import atomic_write_text
+    from store.atomic import atomic_write_text, read_json
 
     workdir = layout.artifacts_dir(job.stage, job.key)
     log_path = workdir / "episodes.json"
-    done: list[dict] = json.loads(log_path.read_text()) if log_path.exists() else []
+    done: list[dict] = read_json(log_path, [])
     resumed_from = len(done)
     for e in range(len(done), job.typed_spec().control.episodes):
         out = run_episode(e)

@@ -146,9 +146,11 @@ def _build(df: pd.DataFrame, group_cols: Sequence[str], pair_col: str, rungs: Se
     complete = (present.pivot(index=["group", "pair"], columns="rung", values="value")
                 .reindex(columns=list(contrast)).dropna().sort_index())
     # the contrast rungs' means over the complete pairs delta is computed from (their difference is
-    # delta); another rung's over all its values. Rows kept in input order: the same sums as before
+    # delta; a group with no complete pair yet: over all its values); another rung's over all its
+    # values. Rows kept in input order: the same sums as before
     in_pair = pd.MultiIndex.from_frame(present[["group", "pair"]]).isin(complete.index)
-    used = present[~present["rung"].isin(list(contrast)) | in_pair]
+    unpaired = ~present["group"].isin(complete.index.get_level_values("group"))   # no pair yet: every value
+    used = present[~present["rung"].isin(list(contrast)) | in_pair | unpaired]
     means = (used.groupby(["group", "rung"])["value"].agg(lambda s: float(np.mean(s.to_numpy())))
              .unstack("rung").reindex(index=range(len(groups)), columns=list(rungs)))
     intervals = {g: paired_t_interval(p[contrast[0]].to_numpy(), p[contrast[1]].to_numpy())

@@ -92,13 +92,16 @@ def profile_split(step: Callable[[], None], device: torch.device, steps: int = 5
             step()
         sync(device)
     events = prof.key_averages()
-    attr = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
-    total = sum(getattr(e, attr) for e in events)
-    return events, sum(getattr(e, attr) for e in events if e.key in MATMULS) / max(total, 1e-9)
+    if device.type == "cuda":   # a CPU op's device time already holds its kernels', which count again: not split
+        return events, float("nan")
+    total = sum(e.self_cpu_time_total for e in events)
+    return events, sum(e.self_cpu_time_total for e in events if e.key in MATMULS) / max(total, 1e-9)
 
 
 def split_line(name: str, step_s: float, share: float, plain_s: float, goal: float) -> str:
     """The measured step split by the profiled matmul share, and what that leaves for the rest."""
+    if not share > 0:   # NaN (CUDA) or no matmul op seen
+        return f"{name}: no matmul/rest split (measured on CPU only)"
     mm, rest = share * step_s, (1 - share) * step_s
     budget = plain_s / goal - mm
     return (f"{name}: matmuls {mm * 1e3:.1f} ms ({share:.0%}) + the rest {rest * 1e3:.1f} ms; with the rest free it "

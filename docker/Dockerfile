@@ -51,10 +51,13 @@ ENV MUJOCO_GL=egl \
 # the code it runs. /runs (results, artifacts, checkpoints shared by every node), /mlflow (the
 # tracking DB) and /mlflow-artifacts exist and belong to the user, so named volumes mounted there
 # start out writable by it (Docker copies the mount point's ownership into a new volume).
+# APP_UID / APP_GID: the host user who owns docker/secrets/ray_token (compose passes them); a gid
+# the base image already uses (20 on macOS, 100 "users") is shared (-o); root is refused.
 ARG APP_UID=1000
 ARG APP_GID=1000
-RUN groupadd --gid "${APP_GID}" app \
- && useradd --uid "${APP_UID}" --gid "${APP_GID}" --create-home --shell /bin/bash app \
+RUN if [ "${APP_UID}" = 0 ]; then echo "APP_UID=0: build with a non-root host user's uid" >&2; exit 1; fi \
+ && groupadd -o --gid "${APP_GID}" app \
+ && useradd -o --uid "${APP_UID}" --gid "${APP_GID}" --create-home --shell /bin/bash app \
  && mkdir -p /app /runs /mlflow /mlflow-artifacts \
  && chown app:app /runs /mlflow /mlflow-artifacts \
  && chmod 0700 /runs /mlflow /mlflow-artifacts

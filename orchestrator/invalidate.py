@@ -20,7 +20,7 @@ from collections import Counter
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
 from store.integrity import artifact_folder, remove_job
-from store.lock import DriverLock, LockHeld
+from store.lock import DriverLock, LockHeld, holder, lock_path
 from store.results import committed_keys, read_results
 from workers.job import Job
 
@@ -94,20 +94,21 @@ def cmd_invalidate(args) -> int:
         print(f"nothing to invalidate: no committed {args.target_study}/{args.stage} job matches "
               f"({len(targets)} planned match) under {layout.display}")
         return 0
-    try:   # a driver at work there would commit into folders removed under it, from inputs removed
-        lock = DriverLock(layout.root).acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
-    except LockHeld as exc:
-        print(f"asyncwm: error: {exc}; nothing removed (invalidate once that run has finished, or stop it first)",
-              file=sys.stderr)
-        return 1
-    try:
-        return _remove(args, layout, targets, chosen, committed)
-    finally:
-        lock.release()
+    # a driver at work there would commit into folders removed under it, from inputs removed: refuse
+    # at once, then hold the root from the confirmation to the last removal (not while asking)
+    if (driver := holder(layout.root)) is not None:
+        return _refuse(LockHeld(lock_path(layout.root), driver))
+    return _remove(args, layout, targets, chosen, committed)
+
+
+def _refuse(exc: LockHeld) -> int:
+    print(f"asyncwm: error: {exc}; nothing removed (invalidate once that run has finished, or stop it first)",
+          file=sys.stderr)
+    return 1
 
 
 def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[str]) -> int:
-    """List `chosen`, ask (unless --yes), remove; the caller holds the root."""
+    """List `chosen`, ask (unless --yes), then remove them holding the root."""
     target_keys = {j.key for j in targets}
     n_results = sum(j.key in committed for j in chosen)
     print(f"would remove {n_results} committed results ({sum(j.key in committed for j in targets)} of "
@@ -126,8 +127,15 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
         if not ok:
             print("nothing removed")
             return 1
-    for j in chosen:
-        remove_job(layout, j.study, j.stage, j.key)
+    try:
+        lock = DriverLock(layout.root).acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
+    except LockHeld as exc:   # a run started while we asked
+        return _refuse(exc)
+    try:
+        for j in chosen:
+            remove_job(layout, j.study, j.stage, j.key)
+    finally:
+        lock.release()
     print(f"removed {len(chosen)} jobs; `asyncwm run --root {layout.display}` recomputes them")
     from store.reconcile import retire_in_root  # MLflow mirrors the store: their runs stop saying FINISHED
     retire_in_root(layout, by_study([j for j in chosen if j.key in committed]), "invalidated", sys.stdout)

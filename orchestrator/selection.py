@@ -6,8 +6,9 @@ else ``./asyncwm-runs/local``.
 
 Jobs: with none of ``--profile``/``--set``/``--study`` given, a root with a manifest plans every
 recorded (profile, sets, study) from its recorded config and takes the union, one job per (study,
-stage, cell): where runs planned a cell differently, the later run's job, with a one-line note
-(``run``: the last recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
+stage, cell); a later run that plans a study differently replaces the earlier runs' jobs of that
+study, and jobs computed from replaced ones are left out, with a one-line note (``run``: the last
+recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
 profile is the last recorded one; on a root with no manifest, the root's folder name when it is a
 built-in profile, else local), with a one-line warning when that differs from the record.
 """
@@ -27,6 +28,7 @@ from configs import PROFILES
 from jobs.config import Profile
 from orchestrator.config import ConfigError, is_profile_file, load_profile, profile_label, validate
 from orchestrator.grid import STUDY_CHOICES, plan
+from orchestrator.schedule import dependents
 from workers.job import Job
 
 DEFAULT_PROFILE = "local"
@@ -141,10 +143,11 @@ def select(args, command: str, layout, warn=None) -> Selection:
             profile, sets, study = _record_of(entry)
             distinct.pop((profile, tuple(sets), study), None)
             distinct[(profile, tuple(sets), study)] = entry
-        # one job per (study, stage, cell): where runs planned the same cell differently (other
-        # --set values), the latest run's job stands for it, as a table holds one value per cell
+        # one job per (study, stage, cell). A later run that plans a study differently (other --set
+        # values: some cell with another key) replaces every earlier job of that study it does not
+        # plan itself, so no table mixes two settings; then any job computed from a replaced one goes
         jobs: dict[tuple, Job] = {}
-        cfg, runs, superseded, owner = None, [], Counter(), {}
+        cfg, runs, owner, replaced, notes = None, [], {}, set(), Counter()
         for entry in distinct.values():
             try:
                 cfg, planned = _entry_plan(entry)
@@ -152,18 +155,28 @@ def select(args, command: str, layout, warn=None) -> Selection:
                 print(f"asyncwm: warning: skipping a recorded run ({describe(*_record_of(entry))}): {exc}",
                       file=warn)
                 continue
+            keys = {j.key for j in planned}
+            changed = {j.study for j in planned if (e := jobs.get(cell_id(j))) is not None and e.key != j.key}
+            for cid, job in list(jobs.items()):
+                if job.study in changed and job.key not in keys:
+                    replaced.add(job.key)
+                    notes[describe(*_record_of(entry))] += 1
+                    del jobs[cid]
+                    owner.pop(cid, None)
             for job in planned:
-                earlier = jobs.get(cell_id(job))
-                if earlier is not None and earlier.key != job.key:
-                    superseded[describe(*_record_of(entry))] += 1
                 jobs[cell_id(job)] = job
                 owner[cell_id(job)] = len(runs)
             runs.append(_record_of(entry))
-        runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose cells all came later: gone
-        for latest, n in superseded.items():
-            print(f"asyncwm: note: {n} cells of {layout.display} were planned differently by an earlier recorded "
-                  f"run; shown as the later run [{latest}] plans them (pass --profile/--set/--study to pick a run)",
-                  file=warn)
+        stale = {j.key for j in dependents(list(jobs.values()), replaced)} if replaced else set()
+        for cid, job in list(jobs.items()):
+            if job.key in stale:
+                del jobs[cid]
+                owner.pop(cid, None)
+        runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose jobs all went: gone
+        for latest, n in notes.items():
+            print(f"asyncwm: note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
+                  f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
+                  "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", file=warn)
         if cfg is not None:
             if command == "run":
                 print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",

@@ -40,6 +40,8 @@ def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, ml
     """Report the damaged jobs and move their files to quarantine (the caller holds the root);
     `mlflow`: also retire their FINISHED MLflow runs (`verify`, `status`; a `run` re-runs them, and
     the new run's finish supersedes the old ones, without the driver importing MLflow)."""
+    # found before the lock was taken: a run may have set it aside and recomputed it meanwhile
+    damaged = [d for d in damaged if check_job(layout, d.study, d.stage, d.key, full=True) is not None]
     _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
     if mlflow and damaged:
         from store.reconcile import retire_in_root
@@ -56,15 +58,19 @@ def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: s
     if not damaged:
         return True
     try:
-        with held(layout.root, command):
-            set_aside(layout, jobs, damaged, out, mlflow=True)
-        return True
+        lock = held(layout.root, command)
+        lock.__enter__()
     except (LockHeld, OSError) as exc:
         _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=False)
         why = "a driver holds the root" if isinstance(exc, LockHeld) else f"the root's lock: {exc}"
         print(f"asyncwm: not moved ({why}): the next `asyncwm run` there sets them aside and recomputes them",
               file=out, flush=True)
         return False
+    try:
+        set_aside(layout, jobs, damaged, out, mlflow=True)
+    finally:
+        lock.__exit__(None, None, None)
+    return True
 
 
 def inspect_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = True) -> tuple[set[str], list[Damage]]:

@@ -3,8 +3,9 @@
 ``{"runs": [entry, ...]}``, oldest first; an entry holds ``id``, ``profile`` (a name or a file
 path), ``sets`` (the ``--set`` list), ``study``, ``config`` (the resolved profile as JSON),
 ``code_version``, ``host``, ``pid``, ``started_at``, and once the run ends ``ended_at`` and
-``outcome`` (finished, failed, cancelled, crashed). An entry without ``ended_at`` belongs to a
-driver that is running or died. Only the driver holding the root's lock writes it; every
+``outcome`` (finished, failed, cancelled, crashed, stopped). An entry without ``outcome`` belongs
+to a driver that is running or died; the next driver to hold a local root marks such entries
+``interrupted`` (with ``noticed_at``, and no ``ended_at``: when it died is not known). Only the driver holding the root's lock writes it; every
 write replaces the whole file atomically.
 """
 

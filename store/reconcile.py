@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
 
 from store._mlflow import KEY_TAG, RETIRED_TAG, all_runs, experiment_name, retry
 
@@ -74,5 +75,11 @@ def retire_in_root(layout, keys_by_study: Mapping[str, set[str]], why: str, out)
         print(f"asyncwm: note: no MLflow database under {layout.display}; the MLflow runs of these jobs (on a "
               f"tracking server?) still say FINISHED until they are re-run", file=out)
         return
-    n = retire_runs(layout.mlflow_uri, keys_by_study, why)
+    try:
+        n = retire_runs(layout.mlflow_uri, keys_by_study, why)
+    except (MlflowException, OSError, ValueError) as exc:   # e.g. a database of another MLflow version
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        print(f"asyncwm: warning: the MLflow runs of these jobs were not updated ({first}); they still say "
+              f"FINISHED until the jobs are re-run", file=out)
+        return
     print(f"asyncwm: MLflow: {n} FINISHED runs of these jobs marked KILLED (tag {RETIRED_TAG}={why})", file=out)

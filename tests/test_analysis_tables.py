@@ -174,3 +174,12 @@ def test_pooled_over_everything_counts_all_pairs() -> None:
 def test_pool_over_must_be_group_col() -> None:
     with pytest.raises(ValueError, match="pool_over"):
         pooled_rows(_frame(), ["env"], ["schedule"], "seed")
+
+
+def test_a_group_without_a_complete_pair_still_shows_its_rung_means() -> None:
+    """F present for seeds 0 and 1, F-blind not yet: F's mean over its values, no delta (n 0)."""
+    df = pd.DataFrame([_row("Ant-v4", "periodic", "F", s, v) for s, v in ((0, 0.5), (1, 0.7))], columns=COLS)
+    table, missing = rung_contrast_table(df, ["env", "schedule"], "seed")
+    row = table.iloc[0]
+    assert row["F"] == pytest.approx(0.6) and math.isnan(row["F-blind"]) and math.isnan(row["delta"]) and row["n"] == 0
+    assert len(missing) == 4                                   # A-ZOH and F-blind of both seeds

@@ -136,7 +136,8 @@ def test_ray_token_auth_everywhere(compose: dict[str, Any]) -> None:
         args = compose["services"][name]["build"]["args"]
         assert args["APP_UID"] == "${APP_UID:-1000}" and args["APP_GID"] == "${APP_GID:-1000}", name
     dockerfile = (REPO / "docker" / "Dockerfile").read_text()
-    assert 'useradd --uid "${APP_UID}" --gid "${APP_GID}"' in dockerfile
+    assert 'useradd -o --uid "${APP_UID}" --gid "${APP_GID}"' in dockerfile and "groupadd -o" in dockerfile
+    assert '[ "${APP_UID}" = 0 ]' in dockerfile                      # root is refused, with a message
 
 
 def test_mlflow_behind_basic_auth_with_credentials_from_the_environment(compose: dict[str, Any]) -> None:

@@ -181,15 +181,48 @@ def test_manifest_union_takes_each_cell_from_the_latest_run(tmp_path, capsys):
     none = argparse.Namespace(profile=None, sets=None, study=None, root=str(tmp_path))
     capsys.readouterr()
     sel = select(none, "report", layout)
-    assert [j.key for j in sel.jobs] == [j.key for j in second]               # the plan's order, the later probes
+    assert sorted(j.key for j in sel.jobs) == sorted(j.key for j in second)   # the later probes
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and f"{len(changed)} cells" in err and "act3.probe.pairs=3" in err
+    assert err.count("\n") == 1 and f"{len(changed)} jobs of earlier recorded runs" in err
+    assert "act3.probe.pairs=3" in err
     from orchestrator.reports import provenance
     one = provenance(layout, first, load_profile("smoke", base), planned=[("smoke", base, "act3")])
     assert list(one.overrides) == base and "(1 other recorded run not in this report)" in one.runs
     assert sel.runs == [("smoke", later, "act3")]                              # the first run adds no job
     shown = provenance(layout, sel.jobs, sel.cfg, planned=sel.runs)
     assert list(shown.overrides) == later and shown.runs[1] == "(1 other recorded run not in this report)"
+
+
+def test_a_later_run_replaces_its_study_whole_and_what_was_computed_from_it(tmp_path, capsys):
+    """No table mixes settings: seeds [0, 1] then seeds [0] with other probe pairs shows the later run's
+    seed 0 only; a later act1 run with other epochs leaves out the earlier act2 and fine-tuning jobs
+    computed from the earlier act1 models (and says so)."""
+    def record(layout, study, sets):
+        manifest.start_run(layout, "smoke", sets, study, load_profile("smoke", sets).model_dump(mode="json"), "v1")
+
+    none = argparse.Namespace(profile=None, sets=None, study=None, root=None)
+    one = Layout(tmp_path / "one")
+    record(one, "act3", ["seeds=[0, 1]"])
+    record(one, "act3", ["seeds=[0]", "act3.probe.pairs=3"])
+    capsys.readouterr()
+    sel = select(none, "report", one)
+    assert sorted(j.key for j in sel.jobs) == sorted(j.key for j in plan(load_profile(
+        "smoke", ["seeds=[0]", "act3.probe.pairs=3"]), "act3"))
+    assert {j.cell["seed"] for j in sel.jobs} == {0} and "not shown" in capsys.readouterr().err
+    two = Layout(tmp_path / "two")
+    record(two, "all", [])
+    record(two, "act1", ["act1.train.epochs=3"])
+    sel = select(none, "report", two)
+    later = {j.key for j in plan(load_profile("smoke", ["act1.train.epochs=3"]), "act1")}
+    act1 = {j.key for j in sel.jobs if j.study == "act1"}
+    assert act1 == later
+    trains = {j.key for j in sel.jobs if j.stage == "train" and j.study == "act1"}
+    assert all(d in {j.key for j in sel.jobs} for j in sel.jobs for d in j.dep_keys())   # no input left out
+    assert not [j for j in sel.jobs if j.study in ("act2", "finetune") and not set(j.dep_keys()) & trains
+                and j.stage in ("control", "finetune")]
+    assert {j.study for j in sel.jobs} == {"act1", "act2", "act3"}   # act3 untouched; act2's reference stays
+    err = capsys.readouterr().err
+    assert "jobs computed from them are left out too" in err
 
 
 def test_a_refused_run_changes_nothing_under_the_root(tmp_path):

@@ -205,7 +205,7 @@ class StoreUnavailable(RuntimeError):
 def cmd_run(args, sel: Selection) -> int:
     from orchestrator.driver import code_version, run_grid
     from store import ledger, manifest
-    from store.lock import DriverLock, LockHeld
+    from store.lock import DriverLock, LockHeld, command_info
     from store.redact import check_uri, redact
     from workers.runner import TrackingUnavailable
     layout, jobs = sel.layout, sel.jobs
@@ -227,7 +227,7 @@ def cmd_run(args, sel: Selection) -> int:
             layout.ensure()
         except OSError as exc:
             raise StoreUnavailable(f"cannot create the store at {layout.display}: {exc.strerror or exc}") from None
-        lock.acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
+        lock.acquire(command_info())
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.remote is None or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])

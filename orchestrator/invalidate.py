@@ -13,14 +13,13 @@ nothing.
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 from collections import Counter
 
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
 from store.integrity import artifact_folder, remove_job
-from store.lock import DriverLock, LockHeld, holder, lock_path
+from store.lock import DriverLock, LockHeld, command_info, holder, lock_path
 from store.results import committed_keys, read_results
 from workers.job import Job
 
@@ -128,7 +127,7 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
             print("nothing removed")
             return 1
     try:
-        lock = DriverLock(layout.root).acquire({"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]})
+        lock = DriverLock(layout.root).acquire(command_info())
     except LockHeld as exc:   # a run started while we asked
         return _refuse(exc)
     try:
@@ -138,16 +137,8 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
         lock.release()
     print(f"removed {len(chosen)} jobs; `asyncwm run --root {layout.display}` recomputes them")
     from store.reconcile import retire_in_root  # MLflow mirrors the store: their runs stop saying FINISHED
-    retire_in_root(layout, by_study([j for j in chosen if j.key in committed]), "invalidated", sys.stdout)
+    retire_in_root(layout, [j for j in chosen if j.key in committed], "invalidated", sys.stdout)
     return 0
-
-
-def by_study(jobs: list[Job]) -> dict[str, set[str]]:
-    """``{study: keys}`` of ``jobs``."""
-    out: dict[str, set[str]] = {}
-    for j in jobs:
-        out.setdefault(j.study, set()).add(j.key)
-    return out
 
 
 def stale_code(layout, jobs: list[Job], current: str) -> dict[tuple[str, str], Counter]:

@@ -24,7 +24,7 @@ def cmd_status(args, sel) -> int:
     from store.results import committed_keys
     cfg, jobs, layout = sel.cfg, sel.jobs, sel.layout
     _, damaged = inspect_done(layout, jobs, committed_keys(layout) & {j.key for j in jobs}, full_inputs=False)
-    set_aside_if_free(layout, jobs, damaged, "asyncwm status", sys.stderr)
+    set_aside_if_free(layout, jobs, damaged, sys.stderr)
     states = job_states(jobs, layout)
     names = {j.key: j.name for j in jobs}
     cov: dict = {}

@@ -45,21 +45,17 @@ def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, ml
     _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
     if mlflow and damaged:
         from store.reconcile import retire_in_root
-        keys: dict[str, set[str]] = {}
-        for d in damaged:
-            keys.setdefault(d.study, set()).add(d.key)
-        retire_in_root(layout, keys, "quarantined", out)
+        retire_in_root(layout, damaged, "quarantined", out)
 
 
-def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: str, out=sys.stderr) -> bool:
-    """Move the damaged jobs aside holding the root for `command`; while a driver holds it (or the root
-    is read-only to us) only report them. True when they were moved."""
-    from store.lock import LockHeld, held
+def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr) -> bool:
+    """Move the damaged jobs aside holding the root; while a driver holds it (or the root is read-only
+    to us) only report them. True when they were moved."""
+    from store.lock import DriverLock, LockHeld, command_info
     if not damaged:
         return True
     try:
-        lock = held(layout.root, command)
-        lock.__enter__()
+        lock = DriverLock(layout.root).acquire(command_info())
     except (LockHeld, OSError) as exc:
         _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=False)
         why = "a driver holds the root" if isinstance(exc, LockHeld) else f"the root's lock: {exc}"
@@ -69,7 +65,7 @@ def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], command: s
     try:
         set_aside(layout, jobs, damaged, out, mlflow=True)
     finally:
-        lock.__exit__(None, None, None)
+        lock.release()
     return True
 
 
@@ -133,7 +129,7 @@ def cmd_verify(args) -> int:
     index = committed_index(layout)
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]
-    moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, "asyncwm verify", sys.stdout)
+    moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, sys.stdout)
     if args.dry_run:
         _report(layout, damaged, {}, sys.stdout, moved=False)
     print(f"verified {len(index)} committed jobs under {layout.display}: "

@@ -14,7 +14,9 @@ import contextlib
 import fcntl
 import json
 import os
+import shlex
 import socket
+import sys
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -91,15 +93,9 @@ class DriverLock:
         self.release()
 
 
-@contextlib.contextmanager
-def held(root: Path, command: str):
-    """The root's lock for a command other than `run` that changes the root (invalidate, verify,
-    status moving damaged files), held for the block; :class:`LockHeld` when a driver holds it."""
-    lock = DriverLock(root).acquire({"command": command})
-    try:
-        yield lock
-    finally:
-        lock.release()
+def command_info() -> dict[str, str]:
+    """The lock body's ``command``: this process's asyncwm command line (shown to whoever is refused)."""
+    return {"command": shlex.join(["asyncwm", *sys.argv[1:]])[:500]}
 
 
 def holder(root: Path) -> dict[str, Any] | None:

@@ -12,7 +12,7 @@ done whose result is gone.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from mlflow import MlflowClient
@@ -64,10 +64,13 @@ def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: s
     return n
 
 
-def retire_in_root(layout, keys_by_study: Mapping[str, set[str]], why: str, out) -> None:
-    """:func:`retire_runs` on the root's own MLflow database, when it has one (a tracking server
-    named with ``run --tracking-uri`` is not known here: said on ``out``)."""
-    keys_by_study = {s: set(k) for s, k in keys_by_study.items() if k}
+def retire_in_root(layout, jobs: Iterable, why: str, out) -> None:
+    """:func:`retire_runs` of ``jobs`` (anything with ``study`` and ``key``: jobs, damage records) on the
+    root's own MLflow database, when it has one (a tracking server named with ``run --tracking-uri``
+    is not known here: said on ``out``)."""
+    keys_by_study: dict[str, set[str]] = {}
+    for job in jobs:
+        keys_by_study.setdefault(job.study, set()).add(job.key)
     if not keys_by_study:
         return
     db = None if layout.remote is not None else Path(layout.root) / "mlflow.db"

@@ -84,7 +84,7 @@ def dose_response_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> 
         c["pair"] = c["env"].astype(str) + "/" + c["seed"].astype(str)
         exp = _expected(c, {"protocol": PROTOCOLS})
     table, missing = rung_contrast_table(d, ["protocol", "schedule"], "pair", RUNGS, CONTRAST, exp)
-    per_seed, _ = rung_contrast_table(_select(df), ["protocol", "env", "schedule", "seed"], "seed", RUNGS, CONTRAST)
+    per_seed, _ = rung_contrast_table(d, ["protocol", "env", "schedule", "seed"], "seed", RUNGS, CONTRAST)
     rows = []
     for protocol in dict.fromkeys([*table["protocol"], *PROTOCOLS]):
         slopes = dose_slopes(per_seed[per_seed["protocol"] == protocol])

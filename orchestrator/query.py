@@ -39,6 +39,15 @@ BASE_COLUMNS: tuple[str, ...] = ("run_name", "key", "study", "stage", *CELL_FIEL
 class QueryError(ValueError):
     """Bad query input (exit status 2); the message names the allowed values."""
 
+    status = 2
+
+
+class NoDatabase(QueryError):
+    """The root has no MLflow database: nothing has run there (exit status 1, as `status`,
+    `report` and `verify` exit for a root with no store)."""
+
+    status = 1
+
 
 def cell_values() -> dict[str, tuple[str, ...]]:
     """Allowed values of the enumerated cell fields and of ``stage``."""
@@ -142,7 +151,7 @@ def check_database(tracking_uri: str) -> None:
 
     db = sqlite_path(tracking_uri)
     if db is not None and not db.is_file():
-        raise QueryError(f"no MLflow database at {db}: run `asyncwm run` for this profile first, "
+        raise NoDatabase(f"no MLflow database at {db}: run `asyncwm run` for this profile first, "
                          "or point --root / --tracking-uri at an existing store")
 
 
@@ -230,7 +239,8 @@ def write_output(df: pd.DataFrame, fmt: str, out: TextIO) -> None:
 
 
 def cmd_query(args: argparse.Namespace) -> int:
-    """Run ``asyncwm query`` for parsed ``args``; 0 on success, 2 on bad input or a missing DB."""
+    """Run ``asyncwm query`` for parsed ``args``; 0 on success, 2 on bad input, 1 for a missing DB
+    or one that cannot be read."""
     try:
         _choice("profile", args.profile, PROFILES)
         _choice("study", args.study, (*QUERY_STUDIES, "all"))
@@ -241,7 +251,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         check_database(tracking_uri)
     except QueryError as exc:
         print(f"asyncwm query: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.status
     from store.tracking import TRACKING_ERRORS
 
     try:
@@ -250,7 +260,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     except (*TRACKING_ERRORS, OSError, ValueError) as exc:
         from store.redact import display_uri, redact
         print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
-        return 2
+        return 1
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)
         return 0

@@ -143,12 +143,22 @@ def test_bad_input_exits_2(root: Path, capsys: pytest.CaptureFixture[str], argv:
     assert "asyncwm query: error:" in err and needle in err
 
 
-def test_missing_database_exits_2_and_creates_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert query("--root", str(tmp_path / "nowhere")) == 2
+def test_missing_database_exits_1_and_creates_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A root where nothing ran exits 1, as `status` and `report` do; bad arguments exit 2."""
+    assert query("--root", str(tmp_path / "nowhere")) == 1
     assert "no MLflow database" in capsys.readouterr().err
     assert not (tmp_path / "nowhere").exists()
-    assert query("--tracking-uri", f"sqlite:///{tmp_path}/x.db") == 2
+    assert query("--tracking-uri", f"sqlite:///{tmp_path}/x.db") == 1
     assert not (tmp_path / "x.db").exists()
+
+
+def test_unreachable_server_exits_1(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A tracking server nobody answers on (port 9, discard): the store is unavailable, not the input bad."""
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "2")
+    assert query("--tracking-uri", "http://127.0.0.1:9") == 1
+    err = capsys.readouterr().err
+    assert "asyncwm query: error: cannot query http://127.0.0.1:9" in err and "Traceback" not in err
 
 
 def test_help(capsys: pytest.CaptureFixture[str]) -> None:

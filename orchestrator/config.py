@@ -97,6 +97,10 @@ class _UniqueKeys(yaml.SafeLoader):
     def construct_mapping(self, node, deep=False):
         seen: dict = {}
         for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                raise ConfigError(f"{self.name}: line {key_node.start_mark.line + 1}: YAML merge keys (<<) are not "
+                                  "allowed; write the fields out (a profile file changes its `base:` profile field "
+                                  "by field)")
             key = self.construct_object(key_node, deep=deep)
             if isinstance(key, str) and key in seen:
                 raise ConfigError(f"{self.name}: key {key!r} appears twice in one mapping (lines {seen[key]} and "

@@ -131,6 +131,7 @@ def test_profile_file_is_a_delta_on_its_base(tmp_path):
     ("base: smoke\nx: &a [1]\ny: *a\n", "anchors and aliases"),
     ("base: smoke\ntrain: {epochs: 2}\nact3: {}\ntrain: {lr: 0.001}\n", "key 'train' appears twice in one mapping (lines 2 and 4)"),
     ("base: smoke\ntrain: {epochs: 2, epochs: 3}\n", "key 'epochs' appears twice"),
+    ("base: smoke\ntrain:\n  <<: {epochs: 2}\n", "line 3: YAML merge keys (<<) are not allowed"),
     ("- just\n- a list\n", "must be a mapping"),
 ])
 def test_bad_profile_file_fails_naming_the_field(tmp_path, text, needle):

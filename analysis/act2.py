@@ -15,11 +15,12 @@ COLUMNS = ["env", "schedule", *RUNGS, "delta", "half_width", "n", "reference"]
 
 
 def seed_means(df: pd.DataFrame, stage: str, by: list[str]) -> pd.DataFrame:
-    """Mean `return` over the episodes of each (by..., eval_seed), from one stage's rows."""
+    """Mean `return` over the episodes of each (by..., eval_seed), from one stage's rows; a NaN episode
+    makes its seed's mean NaN, which the table then lists as missing (not averaged away)."""
     d = df[(df["stage"] == stage) & (df["metric"] == "return")] if not df.empty else df
     if d.empty:
         return pd.DataFrame(columns=[*by, "eval_seed", "value"])
-    return d.groupby([*by, "eval_seed"], as_index=False, dropna=False)["value"].mean()
+    return d.groupby([*by, "eval_seed"], as_index=False, dropna=False)["value"].mean(skipna=False)
 
 
 def control_table(control: pd.DataFrame, reference: pd.DataFrame, cells: pd.DataFrame | None = None,
@@ -39,7 +40,8 @@ def control_table(control: pd.DataFrame, reference: pd.DataFrame, cells: pd.Data
     ref_mean = ref.groupby("env")["value"].mean().to_dict() if not ref.empty else {}
     table["reference"] = [ref_mean.get(e, math.nan) if e != POOLED else math.nan for e in table["env"]]
     if reference_cells is not None and not reference_cells.empty:
-        have = set(zip(ref["env"].astype(str), ref["eval_seed"].astype(int), strict=True)) if not ref.empty else set()
+        scored = ref[ref["value"].notna()]   # a seed with a NaN episode counts as missing, like a control cell
+        have = set(zip(scored["env"].astype(str), scored["eval_seed"].astype(int), strict=True))
         ref_missing = [{"stage": "reference_control", "env": e, "eval_seed": int(s)}
                        for e, s in zip(reference_cells["env"], reference_cells["eval_seed"], strict=True)
                        if (str(e), int(s)) not in have]

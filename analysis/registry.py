@@ -237,7 +237,8 @@ VERDICT_ORDER = ("holds", "fails", "undecided", "not run")
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec) -> Section:
     """The verdicts table from the built tables (``out``) and the Act 1 / Act 3 rows (per-seed statistics)."""
     rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act3", ACT3)) if read in inputs}
-    table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds)
+    table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds,
+                           {name: m for name, (_, m) in out.items()})
     write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION)
     out["verdicts"] = (table, pd.DataFrame())
     tally = verdict_tally(table)

@@ -146,11 +146,15 @@ def _build(df: pd.DataFrame, group_cols: Sequence[str], pair_col: str, rungs: Se
     complete = (present.pivot(index=["group", "pair"], columns="rung", values="value")
                 .reindex(columns=list(contrast)).dropna().sort_index())
     # the contrast rungs' means over the complete pairs delta is computed from (their difference is
-    # delta; a group with no complete pair yet: over all its values); another rung's over all its
-    # values. Rows kept in input order: the same sums as before
+    # delta). A group with no complete pair: a contrast rung's mean over all its values only while the
+    # other contrast rung has none there (two means of different pairs side by side would read as a
+    # contrast). Another rung's over all its values. Rows kept in input order: the same sums as before
     in_pair = pd.MultiIndex.from_frame(present[["group", "pair"]]).isin(complete.index)
-    unpaired = ~present["group"].isin(complete.index.get_level_values("group"))   # no pair yet: every value
-    used = present[~present["rung"].isin(list(contrast)) | in_pair | unpaired]
+    contrasted = present[present["rung"].isin(list(contrast))]
+    one_sided = contrasted.groupby("group")["rung"].nunique() == 1                  # only one contrast rung yet
+    alone = present["group"].map(one_sided).fillna(False).astype(bool) & \
+        ~present["group"].isin(complete.index.get_level_values("group"))
+    used = present[~present["rung"].isin(list(contrast)) | in_pair | alone]
     means = (used.groupby(["group", "rung"])["value"].agg(lambda s: float(np.mean(s.to_numpy())))
              .unstack("rung").reindex(index=range(len(groups)), columns=list(rungs)))
     intervals = {g: paired_t_interval(p[contrast[0]].to_numpy(), p[contrast[1]].to_numpy())

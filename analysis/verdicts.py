@@ -12,14 +12,22 @@ equivalent      TOST: equivalent to 0 within +-bound         interval entirely a
 vanishes        TOST equivalent and interval not above 0     interval above 0, or entirely below -bound
 not_positive    one-sided t: below +bound, interval not > 0  interval above 0
 below           every rung: one-sided t: mean below bound    some rung's interval above the bound
-none_above      every cell has an interval, none above 0     some cell's interval above 0
+none_above      every cell and pooled row has an interval,   some cell's or pooled row's interval above 0
+                none above 0
 ==============  ===========================================  ================================================
 
 TOST: two one-sided paired t-tests at alpha (the ``1 - 2 alpha`` interval inside +-bound), ``p_bound`` its p; for
 ``below``/``not_positive`` ``p_bound`` is the one-sided test against the bound. Anything else is ``undecided`` (the
 interval is too wide to decide), as is a row with fewer than 2 pairs. A prediction whose table or cell is absent
 from the plan, or has no complete pair yet, is ``not run``. ``holds`` for an equivalence with an interval that
-excludes 0 says so in ``reason``: a small effect inside the bound, not a null.
+excludes 0 says so in ``reason``: a small effect inside the bound, not a null; an undecided one names the sign
+its interval shows. A TOST decision names the ``1 - 2 alpha`` interval it decided on (narrower than low..high).
+
+Two rules on top of the table: a ``holds`` or ``fails`` whose scope (its protocol / world / schedule / env /
+arm) has planned cells without a result becomes ``undecided`` (a verdict on part of the grid is not one on the
+grid; the reason keeps what the complete pairs alone say and names the missing-cells file); and the fine-tuning
+"no ttr effect after" row is judged only where that setting's gate holds (the method: with the gate at zero
+"no conclusion about ttr can be drawn"), else ``undecided``, the estimate still shown.
 """
 
 from __future__ import annotations
@@ -78,6 +86,21 @@ def _undecidable(iv: PairedInterval, bound: float) -> Decision | None:
     return None
 
 
+def _tost_interval(iv: PairedInterval, alpha: float) -> str:
+    """The interval TOST at ``alpha`` decides on (1 - 2 alpha, narrower than the printed low..high)."""
+    tight = at_confidence(iv, 1.0 - 2.0 * alpha)
+    return f"its {100 * (1 - 2 * alpha):g} % interval {tight.low:.4g}..{tight.high:.4g}"
+
+
+def _sign(iv: PairedInterval) -> str:
+    """For an undecided equivalence: an interval that excludes 0 still shows an effect of that sign."""
+    if iv.low > 0:
+        return "interval above 0 (an effect of that sign) but reaching past +bound: its size is undecided"
+    if iv.high < 0:
+        return "interval below 0 (an effect of that sign) but reaching past -bound: its size is undecided"
+    return "interval reaches past +-bound"
+
+
 def positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     """Prediction ``mean > 0``."""
     if (early := _undecidable(iv, bound)) is not None:
@@ -88,7 +111,7 @@ def positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     if iv.high < 0:
         return FAILS, p, "interval below 0"
     if p < alpha:
-        return FAILS, p, "equivalent to 0 within +-bound (TOST)"
+        return FAILS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})"
     return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
 
 
@@ -101,7 +124,8 @@ def nonzero(iv: PairedInterval, bound: float, alpha: float) -> Decision:
         return HOLDS, p, f"interval {'above' if iv.low > 0 else 'below'} 0" + (
             ", but inside +-bound (a small effect)" if p < alpha else "")
     if p < alpha:
-        return FAILS, p, "equivalent to 0 within +-bound (TOST): the arms cannot be told apart"
+        return FAILS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)}): the arms cannot be " \
+            "told apart"
     return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
 
 
@@ -112,11 +136,11 @@ def equivalent(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     p = tost(iv, -bound, bound)
     if p < alpha:
         small = iv.low > 0 or iv.high < 0
-        return HOLDS, p, "equivalent to 0 within +-bound (TOST)" + (
+        return HOLDS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})" + (
             "; the interval excludes 0: a small nonzero effect inside the bound, not a null" if small else "")
     if iv.low > bound or iv.high < -bound:
         return FAILS, p, "interval entirely beyond " + ("+bound" if iv.low > bound else "-bound")
-    return UNDECIDED, p, "interval reaches past +-bound"
+    return UNDECIDED, p, _sign(iv)
 
 
 def vanishes(iv: PairedInterval, bound: float, alpha: float) -> Decision:
@@ -127,7 +151,7 @@ def vanishes(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     if iv.low > 0:
         return FAILS, p, "interval above 0: an advantage remains"
     if p < alpha:
-        return HOLDS, p, "not above 0 and equivalent to 0 within +-bound (TOST)" + (
+        return HOLDS, p, f"not above 0 and equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})" + (
             "; the interval is below 0 (inside the bound)" if iv.high < 0 else "")
     if iv.high < -bound:
         return FAILS, p, "interval entirely below -bound"
@@ -153,8 +177,35 @@ def _not_run(base: Verdict, reason: str) -> Verdict:
 class _Act:
     """Verdict rows of one table: ``table`` None means its study is not in the plan."""
 
-    def __init__(self, name: str, table: pd.DataFrame | None, spec: VerdictSpec):
-        self.name, self.table, self.spec = name, table, spec
+    def __init__(self, name: str, table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None,
+                 table_name: str | None = None):
+        self.name, self.table, self.spec, self.table_name = name, table, spec, table_name or name
+        self.missing = missing if missing is not None else pd.DataFrame()
+
+    def gaps(self, scope: Mapping[str, str]) -> int:
+        """Planned cells without a result inside ``scope`` ({column: value}; a missing row with no value in a
+        scope column, e.g. a reference run that serves every schedule, is inside it)."""
+        if self.missing.empty:
+            return 0
+        mask = np.ones(len(self.missing), dtype=bool)
+        for col, value in scope.items():
+            if col in self.missing.columns and value != POOLED:
+                column = self.missing[col]
+                mask &= (column.isna() | (column.astype(object) == value)).to_numpy()
+        return int(mask.sum())
+
+    def complete(self, v: Verdict, scope: Mapping[str, str]) -> Verdict:
+        """``v``, undecided when planned cells of its scope have no result: a verdict on part of the grid is
+        not one on the grid (what the complete pairs alone say stays in the reason)."""
+        k = self.gaps(scope)
+        if not k or v.verdict == NOT_RUN:
+            return v
+        where = f"tables/{self.table_name}_missing.csv"
+        if v.verdict in (HOLDS, FAILS):
+            reason = f"{k} planned cells of its scope have no result ({where}); on the complete pairs alone it " \
+                     f"{v.verdict}: {v.reason}"
+            return Verdict(**{**asdict(v), "verdict": UNDECIDED, "reason": reason})
+        return Verdict(**{**asdict(v), "reason": f"{v.reason}; {k} planned cells of its scope have no result ({where})"})
 
     def row(self, **keys: str) -> pd.Series | None:
         if self.table is None or self.table.empty:
@@ -177,12 +228,12 @@ class _Act:
     def absent(self) -> str:
         return f"{self.name} is not in this plan"
 
-    def verdict(self, base: Verdict, iv: PairedInterval, decide: Decide) -> Verdict:
+    def verdict(self, base: Verdict, iv: PairedInterval, decide: Decide, scope: Mapping[str, str]) -> Verdict:
         if self.table is None:
             return _not_run(base, self.absent)
         verdict, p, reason = decide(iv, base.bound, self.spec.alpha)
-        return Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high, "n": iv.n,
-                          "p_bound": p, "verdict": verdict, "reason": reason})
+        return self.complete(Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high,
+                                        "n": iv.n, "p_bound": p, "verdict": verdict, "reason": reason}), scope)
 
 
 def _level(alpha: float) -> str:
@@ -197,9 +248,11 @@ def _per_seed(rows: pd.DataFrame | None, group: list[str]) -> pd.DataFrame:
     return table
 
 
-def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
-    """P1-P4 and the dose-response from the ``act3_probe`` table and its probe rows (per-seed statistics)."""
-    act = _Act("act3", table, spec)
+def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
+                  missing: pd.DataFrame | None = None) -> list[Verdict]:
+    """P1-P4 and the dose-response from the ``act3_probe`` table and its probe rows (per-seed statistics);
+    ``missing`` the table's missing cells."""
+    act = _Act("act3", table, spec, missing, "act3_probe")
     frac = spec.act3_bound_frac
 
     def bound(protocol: str, schedule: str) -> tuple[float, str]:
@@ -216,29 +269,31 @@ def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
     b, rule = bound("cutoff", "jitter50")
     out.append(act.verdict(Verdict("Act 3 P1: ttr helps under causal jitter", "cutoff / causal / jitter50",
                                    "delta(ttr) peak separation", f"paired t {level} interval > 0", b, rule),
-                           act.interval(act.row(protocol="cutoff", world="causal", schedule="jitter50")), positive))
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="jitter50")), positive,
+                           dict(protocol="cutoff", world="causal", schedule="jitter50")))
     for schedule in ("periodic", "jitter50"):
         b, rule = bound("cutoff", schedule)
         setting = f"cutoff / reveal / {schedule}"
         sub = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "reveal") & (seeds["schedule"] == schedule)]
         out.append(_below(act, Verdict("Act 3 P2a: no separation under reveal", setting,
                                        "peak separation (highest rung)", "one-sided t: every rung < bound", b, rule),
-                          sub, spec.alpha))
+                          sub, spec.alpha, dict(protocol="cutoff", world="reveal", schedule=schedule)))
         out.append(act.verdict(Verdict("Act 3 P2b: no ttr effect under reveal", setting, "delta(ttr) peak separation",
                                        f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
                                act.interval(act.row(protocol="cutoff", world="reveal", schedule=schedule)),
-                               equivalent))
+                               equivalent, dict(protocol="cutoff", world="reveal", schedule=schedule)))
     b, rule = bound("cutoff", "periodic")
     out.append(act.verdict(Verdict("Act 3 P3: no ttr effect when timing is inferable from phase",
                                    "cutoff / causal / periodic", "delta(ttr) peak separation",
                                    f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
-                           act.interval(act.row(protocol="cutoff", world="causal", schedule="periodic")), equivalent))
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="periodic")), equivalent,
+                           dict(protocol="cutoff", world="causal", schedule="periodic")))
     b, rule = bound("sensor_faithful", "jitter50")
     out.append(act.verdict(Verdict("Act 3 P4: the advantage vanishes sensor-faithful",
                                    "sensor_faithful / causal / jitter50", "delta(ttr) peak separation",
                                    f"not above 0 ({level}) and TOST +-bound", b, rule),
                            act.interval(act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")),
-                           vanishes))
+                           vanishes, dict(protocol="sensor_faithful", world="causal", schedule="jitter50")))
     b, rule = bound("cutoff", "jitter50")
     causal = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "causal") & (seeds["n"] == 1)]
     by_schedule = {s: causal[causal["schedule"] == s].set_index("seed")["delta"] for s in ("jitter50", "periodic")}
@@ -248,11 +303,17 @@ def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
           if len(both) else EMPTY)
     out.append(act.verdict(Verdict("Act 3 dose-response: more jitter, more ttr advantage",
                                    "cutoff / causal / jitter50 - periodic", "delta(ttr) difference, paired by seed",
-                                   f"paired t {level} interval > 0", b, rule), iv, positive))
+                                   f"paired t {level} interval > 0", b, rule), iv, positive,
+                           dict(protocol="cutoff", world="causal")))
     return out
 
 
-def _below(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float) -> Verdict:
+def _below(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float, scope: Mapping[str, str]) -> Verdict:
+    """``below`` (see `_below_decided`), undecided while cells of ``scope`` lack results."""
+    return act.complete(_below_decided(act, base, seeds, alpha), scope)
+
+
+def _below_decided(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float) -> Verdict:
     """``below``: every rung's mean separation over seeds shown below the bound (one-sided t at alpha)."""
     if act.table is None:
         return _not_run(base, act.absent)
@@ -278,9 +339,10 @@ def _below(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float) -> Verdi
     return Verdict(**{**asdict(base), **fields, "p_bound": p, "verdict": verdict, "reason": reason})
 
 
-def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
+                  missing: pd.DataFrame | None = None) -> list[Verdict]:
     """Per protocol: the pooled delta(ttr) equivalent to 0 and the dose-response slope over schedules not positive."""
-    act = _Act("act1", table, spec)
+    act = _Act("act1", table, spec, missing, "act1_prediction")
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
     if rows is not None and not rows.empty:
         rows = rows[(rows["stage"] == "evaluate") & (rows["metric"] == HEADLINE["metric"])
@@ -293,11 +355,13 @@ def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
         out.append(act.verdict(Verdict("Act 1: no ttr effect (pooled)", f"{protocol} / pooled",
                                        "delta(ttr) slow-tier ZOH skill k=50", f"TOST +-bound, alpha={spec.alpha:g}",
                                        bound, rule),
-                               act.interval(act.row(protocol=protocol, env=POOLED, schedule=POOLED)), equivalent))
+                               act.interval(act.row(protocol=protocol, env=POOLED, schedule=POOLED)), equivalent,
+                               {"protocol": protocol}))
         out.append(act.verdict(Verdict("Act 1: no dose-response", f"{protocol} / per (env, seed)",
                                        "slope of delta(ttr) over periodic -> jitter10 -> jitter50 (per jitter50)",
                                        f"not above 0 ({level}), one-sided t < +bound", bound, rule),
-                               _slopes(seeds[seeds["protocol"] == protocol], spec.alpha), not_positive))
+                               _slopes(seeds[seeds["protocol"] == protocol], spec.alpha), not_positive,
+                               {"protocol": protocol}))
     return out
 
 
@@ -309,14 +373,15 @@ def _slopes(seeds: pd.DataFrame, alpha: float) -> PairedInterval:
     return at_confidence(paired_t_interval(slopes, np.zeros(len(slopes))), 1.0 - alpha)
 
 
-def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
-    """No cell with delta(ttr) above 0, and the pooled delta(ttr) per schedule equivalent to 0."""
-    act = _Act("act2", table, spec)
+def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
+    """No cell or pooled row with delta(ttr) above 0, and the pooled delta(ttr) per schedule equivalent to 0."""
+    act = _Act("act2", table, spec, missing, "act2_control")
     frac = spec.act2_bound_frac
     level = _level(spec.alpha)
-    base = Verdict("Act 2: no cell where ttr helps", "every (env, schedule)", "delta(ttr) mean return (largest)",
-                   f"no cell's paired t {level} interval > 0", math.nan, "")
-    out = [_none_above(act, base)]
+    base = Verdict("Act 2: no cell where ttr helps", "every (env, schedule) and pooled schedule",
+                   "delta(ttr) mean return (largest)", f"no cell's or pooled row's paired t {level} interval > 0",
+                   math.nan, "")
+    out = [act.complete(_none_above(act, base), {})]
     schedules = [] if table is None else [s for s in dict.fromkeys(table["schedule"])]
     for schedule in schedules or ["periodic", "jitter50"]:
         cells = table[(table["schedule"] == schedule) & (table["env"] != POOLED)] if table is not None else None
@@ -325,17 +390,19 @@ def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict
         out.append(act.verdict(Verdict("Act 2: no ttr effect (pooled)", f"pooled / {schedule}",
                                        "delta(ttr) mean return", f"TOST +-bound, alpha={spec.alpha:g}",
                                        frac * abs(ref), f"act2_bound_frac={frac:g} x reference return {ref:.4g}"),
-                               act.interval(act.row(env=POOLED, schedule=schedule)), equivalent))
+                               act.interval(act.row(env=POOLED, schedule=schedule)), equivalent,
+                               {"schedule": schedule}))
     return out
 
 
 def _none_above(act: _Act, base: Verdict) -> Verdict:
     if act.table is None:
         return _not_run(base, act.absent)
-    cells = act.table[(act.table["env"] != POOLED) & (act.table["n"] > 0)]
+    cells = act.table[act.table["n"] > 0]   # the pooled rows too: a pooled interval above 0 is ttr helping
     if cells.empty:
         return _not_run(base, NOT_DONE)
     ivs = {f"{r['env']} / {r['schedule']}": act.interval(r) for _, r in cells.iterrows()}
+    n_cells = sum(1 for name in ivs if not name.startswith(f"{POOLED} /"))
     name, top = max(ivs.items(), key=lambda kv: kv[1].mean)
     fields = {"setting": f"{base.setting} (largest: {name})", "estimate": top.mean, "low": top.low,
               "high": top.high, "n": top.n}
@@ -344,18 +411,19 @@ def _none_above(act: _Act, base: Verdict) -> Verdict:
     if above:
         verdict, reason = FAILS, f"interval above 0 in {', '.join(above)}"
     elif lacking:
-        verdict, reason = UNDECIDED, f"{len(lacking)} of {len(ivs)} cells have fewer than 2 pairs"
+        verdict, reason = UNDECIDED, f"{len(lacking)} of {len(ivs)} rows have fewer than 2 pairs"
     else:
-        verdict, reason = HOLDS, f"no interval above 0 in {len(ivs)} cells"
+        verdict, reason = HOLDS, f"no interval above 0 in {n_cells} cells and {len(ivs) - n_cells} pooled rows"
     return Verdict(**{**asdict(base), **fields, "verdict": verdict, "reason": reason})
 
 
-def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Verdict]:
+def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
     """Per protocol and arm (slow-tier ZOH skill, pooled envs): the gate away from 0 (the method: it "asks
     whether the intervention did anything at all", so a gate below 0 passes it too) and delta(ttr) after
     fine-tuning (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent
-    to 0."""
-    act = _Act("finetune", table, spec)
+    to 0, judged only where the gate holds (the method: with the gate at zero "no conclusion about ttr can
+    be drawn"; the estimate is still shown)."""
+    act = _Act("finetune", table, spec, missing)
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
     level = _level(spec.alpha)
     cols = [] if table is None else [c for c in table.columns
@@ -369,27 +437,39 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec) -> list[Ver
         for arm in arms or [None]:
             row = act.row(metric="zoh_skill", protocol=protocol, env=POOLED, **({"arm": arm} if arm else {}))
             setting = f"{protocol} / {arm + ' / ' if arm else ''}pooled"
-            for col in gates:
-                out.append(act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
-                                               f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
-                                               f"paired t {level} excludes 0; TOST +-bound", bound, rule),
-                                       act.interval(row, col), nonzero))
+            scope = {"metric": "zoh_skill", "protocol": protocol, **({"arm": arm} if arm else {})}
+            gate_rows = [act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
+                                             f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
+                                             f"paired t {level} excludes 0; TOST +-bound", bound, rule),
+                                     act.interval(row, col), nonzero, scope) for col in gates]
+            out += gate_rows
             for col in after:
-                out.append(act.verdict(Verdict(f"fine-tuning: no ttr effect after ({col})", setting,
-                                               f"{col}: F - F-blind after fine-tuning, ZOH skill",
-                                               f"TOST +-bound, alpha={spec.alpha:g}", bound, rule),
-                                       act.interval(row, col), equivalent))
+                v = act.verdict(Verdict(f"fine-tuning: no ttr effect after ({col})", setting,
+                                        f"{col}: F - F-blind after fine-tuning, ZOH skill",
+                                        f"TOST +-bound, alpha={spec.alpha:g}, where the gate holds", bound, rule),
+                                act.interval(row, col), equivalent, scope)
+                unpassed = [g for g in gate_rows if g.verdict != HOLDS]
+                if unpassed and v.verdict != NOT_RUN:
+                    g = unpassed[0]
+                    v = Verdict(**{**asdict(v), "verdict": UNDECIDED,
+                                   "reason": f"not judged: the gate {'fails' if g.verdict == FAILS else 'is ' + g.verdict}"
+                                             f" ({g.prediction.split('(')[-1].rstrip(')')}), so no conclusion about "
+                                             f"ttr can be drawn from these arms (the data alone: {v.verdict}, "
+                                             f"{v.reason})"})
+                out.append(v)
     return out
 
 
 def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.DataFrame],
-                   spec: VerdictSpec) -> pd.DataFrame:
+                   spec: VerdictSpec, missing: Mapping[str, pd.DataFrame] | None = None) -> pd.DataFrame:
     """Every verdict, in prediction order. ``tables``: the report's built tables by name (an absent one: its study is
-    not planned); ``rows``: the result rows of ``act1`` and ``act3`` for the per-seed statistics."""
-    verdicts = [*act3_verdicts(tables.get("act3_probe"), rows.get("act3"), spec),
-                *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec),
-                *act2_verdicts(tables.get("act2_control"), spec),
-                *finetune_verdicts(tables.get("finetune"), spec)]
+    not planned); ``rows``: the result rows of ``act1`` and ``act3`` for the per-seed statistics; ``missing``: each
+    table's missing cells by the same name (a verdict whose scope lacks some is undecided)."""
+    missing = missing or {}
+    verdicts = [*act3_verdicts(tables.get("act3_probe"), rows.get("act3"), spec, missing.get("act3_probe")),
+                *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec, missing.get("act1_prediction")),
+                *act2_verdicts(tables.get("act2_control"), spec, missing.get("act2_control")),
+                *finetune_verdicts(tables.get("finetune"), spec, missing.get("finetune"))]
     frame = pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS)
     frame["n"] = frame["n"].astype("int64")
     return frame

@@ -74,3 +74,18 @@ def test_empty_store_gives_planned_rows_and_lists_everything():
     t, missing = control_table(empty, empty, cells, None)
     assert set(t.env) == {"Ant-v4", "Walker2d-v4", "pooled"} and (t["n"] == 0).all()
     assert len(missing) == len(CONTROL)
+
+
+def test_a_nan_episode_makes_its_seed_missing_not_averaged_away():
+    """One NaN episode return of Ant F seed 1 (and of Ant's reference seed 1): those seeds are listed as
+    missing, and the Ant contrast is seed 0's alone (28 - 21 = 7), not a mean over the finite episode."""
+    control = {**CONTROL, ("Ant-v4", "jitter50", "F", 1): [20.0, math.nan]}
+    reference = {**REFERENCE, ("Ant-v4", None, None, 1): [90.0, math.nan]}
+    cells = pd.DataFrame([{"env": e, "schedule": s, "rung": r, "eval_seed": x} for e, s, r, x in CONTROL])
+    ref_cells = pd.DataFrame([{"env": e, "eval_seed": x} for e, _, _, x in REFERENCE])
+    t, missing = control_table(rows("control", control), rows("reference_control", reference), cells, ref_cells)
+    ant = t[t.env == "Ant-v4"].iloc[0]
+    assert ant["n"] == 1 and ant["delta"] == 7.0 and ant["reference"] == 105.0
+    got = {(m["stage"], m["env"], None if pd.isna(m.get("rung")) else m["rung"], int(m["eval_seed"]))
+           for _, m in missing.iterrows()}
+    assert got == {("control", "Ant-v4", "F", 1), ("reference_control", "Ant-v4", None, 1)}

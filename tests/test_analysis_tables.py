@@ -183,3 +183,15 @@ def test_a_group_without_a_complete_pair_still_shows_its_rung_means() -> None:
     row = table.iloc[0]
     assert row["F"] == pytest.approx(0.6) and math.isnan(row["F-blind"]) and math.isnan(row["delta"]) and row["n"] == 0
     assert len(missing) == 4                                   # A-ZOH and F-blind of both seeds
+
+
+def test_a_group_whose_contrast_rungs_come_from_different_pairs_shows_neither_mean() -> None:
+    """F-blind of seed 0 and F of seed 1 only: no complete pair, so no contrast, and the two means (5 and 9,
+    of different seeds) are not printed side by side as if they were one; A-ZOH keeps its mean."""
+    df = pd.DataFrame([_row("Ant-v4", "periodic", "F-blind", 0, 5.0), _row("Ant-v4", "periodic", "F", 1, 9.0),
+                       _row("Ant-v4", "periodic", "A-ZOH", 0, 2.0)], columns=COLS)
+    table, missing = rung_contrast_table(df, ["env", "schedule"], "seed")
+    row = table.iloc[0]
+    assert math.isnan(row["F"]) and math.isnan(row["F-blind"]) and math.isnan(row["delta"]) and row["n"] == 0
+    assert row["A-ZOH"] == 2.0
+    assert sorted(map(tuple, missing[["rung", "seed"]].to_numpy().tolist())) == [("A-ZOH", 1), ("F", 0), ("F-blind", 1)]

@@ -201,11 +201,16 @@ def test_finetune_gate_and_after_per_arm() -> None:
     assert out == {(gate, "cutoff / aligned / pooled"): "holds", (after, "cutoff / aligned / pooled"): "holds",
                    (gate, "cutoff / aligned_cutoff / pooled"): "holds",
                    (after, "cutoff / aligned_cutoff / pooled"): "fails",
-                   (gate, "cutoff / other / pooled"): "fails", (after, "cutoff / other / pooled"): "holds",
+                   # the method: with the gate at zero no conclusion about ttr can be drawn, so the "after"
+                   # row is not judged there, although its interval alone is equivalent to 0
+                   (gate, "cutoff / other / pooled"): "fails", (after, "cutoff / other / pooled"): "undecided",
                    **{(what, f"sensor_faithful / {arm} / pooled"): "not run" for what in (gate, after)
                       for arm in ("aligned", "aligned_cutoff", "other")}}
     reasons = {v.setting: v.reason for v in V.finetune_verdicts(table, SPEC) if v.prediction == gate}
     assert reasons["cutoff / aligned_cutoff / pooled"] == "interval below 0"
+    after_reason = {v.setting: v.reason for v in V.finetune_verdicts(table, SPEC) if v.prediction == after}
+    assert after_reason["cutoff / other / pooled"].startswith("not judged: the gate fails (gate)")
+    assert "the data alone: holds" in after_reason["cutoff / other / pooled"]
 
 
 def test_table_lists_every_prediction_and_not_run(tmp_path: Path) -> None:
@@ -227,3 +232,59 @@ def test_table_lists_every_prediction_and_not_run(tmp_path: Path) -> None:
     md = (tmp_path / "report.md").read_text()
     assert md.index("## Verdicts") < md.index("## Act 3")
     assert (tmp_path / "tables" / "verdicts.tex").is_file()
+
+
+def test_an_undecided_equivalence_names_the_sign_of_an_interval_that_excludes_0() -> None:
+    """Differences 1.2..2.2 against bound 0.2 are handled as 'entirely beyond +bound' (fails); 0.15..0.45
+    straddles the bound and excludes 0: undecided, but the reason says the effect's sign is shown."""
+    verdict, _, reason = V.equivalent(iv([0.15, 0.45, 0.3, 0.2]), BOUND, 0.05)
+    assert verdict == "undecided" and reason.startswith("interval above 0 (an effect of that sign)")
+    verdict, _, reason = V.equivalent(iv([1.0, -0.8, 0.3, 0.1]), BOUND, 0.05)
+    assert verdict == "undecided" and reason == "interval reaches past +-bound"
+
+
+def test_tost_decisions_print_the_interval_tost_decides_on() -> None:
+    """The table's low..high is the 95 % interval; TOST at alpha 0.05 decides on the 90 % one, named in the reason."""
+    pi = iv([0.01, -0.01, 0.0, 0.02])
+    tight = at_confidence(pi, 0.90)
+    verdict, _, reason = V.equivalent(pi, BOUND, 0.05)
+    assert verdict == "holds" and f"its 90 % interval {tight.low:.4g}..{tight.high:.4g}" in reason
+    assert tight.low > pi.low and tight.high < pi.high
+
+
+def test_act2_a_pooled_interval_above_0_refutes_no_cell_where_ttr_helps() -> None:
+    """No single cell's interval is above 0, but the pooled one is: ttr helps on average, so the screen fails."""
+    table, _ = control_table(*control_rows({"Ant-v4": [1.0, 1.6, 0.4], "Walker2d-v4": [1.2, 0.5, 1.5]}))
+    cells = table[table["env"] != "pooled"]
+    assert ((cells["delta"] - cells["half_width"]) <= 0).all()     # each cell's interval reaches 0
+    out = V.act2_verdicts(table, SPEC)
+    assert out[0].verdict == "fails" and "pooled / periodic" in out[0].reason
+
+
+def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:
+    """Act 1: HalfCheetah planned but not run, so both protocols' pooled rows (2 of 3 envs) hold on their complete
+    pairs but are undecided, naming the count and the missing-cells file. Act 3: seed 3 of cutoff / causal /
+    jitter50 planned but not run: P1 is undecided, while P3 (cutoff / causal / periodic, complete) is judged."""
+    rows = act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0})
+    cells = rows[["env", "schedule", "rung", "seed"]].drop_duplicates()
+    planned = pd.concat([cells, cells[cells["env"] == "Ant-v4"].assign(env="HalfCheetah-v4")], ignore_index=True)
+    table, missing = prediction_table(rows, planned)
+    assert len(missing) == 2 * 27                              # per protocol: 3 schedules x 3 rungs x 3 seeds
+    out = {(v.prediction, v.setting.split(" / ")[0]): v
+           for v in V.verdicts_table({"act1_prediction": table}, {"act1": rows}, SPEC,
+                                     {"act1_prediction": missing}).itertuples()}
+    for protocol in ("cutoff", "sensor_faithful"):
+        pooled = out[("Act 1: no ttr effect (pooled)", protocol)]
+        assert pooled.verdict == "undecided" and pooled.reason.startswith(
+            "27 planned cells of its scope have no result (tables/act1_prediction_missing.csv); "
+            "on the complete pairs alone it holds")
+        assert out[("Act 1: no dose-response", protocol)].verdict == "undecided"
+    deltas = {("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55], ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01]}
+    probe = probe_rows(deltas)
+    planned3 = pd.DataFrame([{"world": w, "schedule": sch, "seed": seed} for (_, w, sch), ds in deltas.items()
+                             for seed in range(len(ds) + (sch == "jitter50"))])
+    table3, missing3 = act3_probe_table(probe, planned3)
+    out3 = {v.prediction: v for v in V.act3_verdicts(table3, probe, SPEC, missing3)}
+    p1, p3 = out3["Act 3 P1: ttr helps under causal jitter"], out3["Act 3 P3: no ttr effect when timing is inferable from phase"]
+    assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
+    assert p3.verdict == "holds"

@@ -1,8 +1,17 @@
 """Random streams: every generator the project uses is derived here from named tags.
 
-A stream is a `numpy.random.SeedSequence` over integers `[owner seed, TAG, ...]`; distinct tags
-keep streams of one seed from colliding. Changing a tag's value changes every number downstream
-(and the tags are part of the results' meaning), so they are fixed constants, never reused.
+A stream is a `numpy.random.SeedSequence` over integers `[owner seed, TAG, ...]`. Changing a tag's
+value changes every number downstream (and the tags are part of the results' meaning), so they are
+fixed constants, never reused.
+
+Streams are not all disjoint. `SeedSequence` pads entropy shorter than four words with zeros, so
+`[a, b]`, `[a, b, 0]` and `[a, b, 0, 0]` are one stream, and the two untagged streams below
+(`train_windows`, `probe_pair`: `[seed, epoch]`, `[probe seed, k]`) meet tagged ones, e.g.
+`train_windows(s, 5)` is `[s, CONTROL_CEM, 0]` and `train_windows(s, 1)` is `[s, POLICY_TRAIN, 0]`.
+Where they meet they feed draws of different kinds in different jobs (a training epoch's window
+permutation; a control episode's CEM noise, or SAC's reseed); no statistic compares the two, so
+the overlap biases no result. Tagging those two streams now would change every trained model, so
+it is left as it is.
 """
 
 from __future__ import annotations

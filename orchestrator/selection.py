@@ -223,10 +223,14 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
     except ValueError as exc:   # credentials in a URI, an unreadable filesystem URI, a bad umask
         print(f"asyncwm: error: {redact(str(exc))}", file=err)
         return None, 2
-    if must_exist and layout.remote is None and not layout.root.is_dir():
-        print(f"asyncwm: error: no store at {layout.display}: nothing has run there (start one with "
-              f"`asyncwm run --root {layout.display} --profile …`, or pass --root / set {ROOT_ENV})", file=err)
-        return None, 1
+    if layout.remote is None:
+        from store.layout import root_problem
+        # `run` writes there; `plan` only reads, but a file as root cannot be planned against either
+        problem = root_problem(layout.root, must_exist) if must_exist or command == "run" else \
+            (root_problem(layout.root, False) if layout.root.is_file() else None)
+        if problem is not None:
+            print(f"asyncwm: error: {problem[1]}", file=err)
+            return None, problem[0]
     try:
         return select(args, command, layout, warn=err), None
     except ConfigError as exc:

@@ -123,9 +123,10 @@ def cmd_verify(args) -> int:
         print("asyncwm verify: error: a filesystem URI root is not verified (checksums are checked on local "
               "roots only)", file=sys.stderr)
         return 2
-    if not layout.root.is_dir():
-        print(f"asyncwm: error: no store at {layout.display}", file=sys.stderr)
-        return 1
+    from store.layout import root_problem
+    if (problem := root_problem(layout.root, must_exist=True)) is not None:
+        print(f"asyncwm: error: {problem[1]}", file=sys.stderr)
+        return problem[0]
     index = committed_index(layout)
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]

@@ -171,6 +171,50 @@ class Layout:
         return self
 
 
+STORE_MARKS: tuple[str, ...] = ("manifest.json", "results", "ledger", "mlflow.db")   # what a store holds
+
+
+def is_store(root: Path) -> bool:
+    """Whether the local folder ``root`` holds an asyncwm store (any of `STORE_MARKS`)."""
+    return any((Path(root) / mark).exists() for mark in STORE_MARKS)
+
+
+def stores_under(base: Path, limit: int = 8) -> list[Path]:
+    """The stores among ``base``'s immediate subfolders (e.g. ``asyncwm-runs/`` holds one per profile)."""
+    try:
+        children = sorted(p for p in Path(base).iterdir() if p.is_dir())
+    except OSError:
+        return []
+    return [p for p in children if is_store(p)][:limit]
+
+
+def root_problem(root: Path, must_exist: bool) -> tuple[int, str] | None:
+    """(exit status, message) when the local path ``root`` cannot be a store root for a command, else None.
+
+    A file is never a root (2). A folder that holds no store: an error for a command that reads one
+    (``must_exist``: 1, naming any stores one level down), and for one that would write there when it
+    holds other files (2: a store never mixes with them); an empty or absent folder is a new store."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        return 2, f"--root {root} is a file, not a store folder"
+    if root.is_dir() and is_store(root):
+        return None
+    if must_exist:
+        if not root.is_dir():
+            return 1, (f"no store at {root}: nothing has run there (start one with `asyncwm run --root {root} "
+                       f"--profile …`, or pass --root / set ASYNCWM_ROOT)")
+        inner = stores_under(root)
+        hint = (f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else
+                "; nothing has run there")
+        return 1, f"no store at {root}: the folder holds no asyncwm store (no manifest.json, results/ or ledger/){hint}"
+    if root.is_dir() and any(root.iterdir()):
+        inner = stores_under(root)
+        hint = f" (the stores under it: {', '.join(str(p) for p in inner)})" if inner else ""
+        return 2, (f"{root} holds other files and no asyncwm store{hint}: pass a new or empty folder, or an "
+                   "existing store, as --root")
+    return None
+
+
 def stages_on_disk(root: Path) -> dict[str, str]:
     """key -> stage of every artifacts/<stage>/<key>/ folder."""
     out: dict[str, str] = {}

@@ -310,6 +310,30 @@ def test_cli_polish_and_missing_root(tmp_path, capsys, monkeypatch):
     assert not missing.exists()
 
 
+def test_a_root_that_is_a_file_or_a_folder_without_a_store(tmp_path, capsys):
+    """A file as --root is refused (2) before anything reads or writes it; a folder without a store is no store
+    for status/report/logs/verify/invalidate (1; the stores one level down are named), and `run` refuses one that
+    holds other files (2) but takes an empty one. Nothing is written into either folder."""
+    afile = tmp_path / "ok.yaml"
+    afile.write_text("base: smoke\n")
+    for cmd in ("run", "plan", "status", "report"):
+        assert main([cmd, "--profile", "smoke", "--study", "act3", "--root", str(afile)]) == 2, cmd
+        assert f"--root {afile} is a file, not a store folder" in capsys.readouterr().err
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine\n")
+    store = other / "local"
+    Layout(store).ensure()
+    for argv in (["status"], ["report"], ["logs", "abc"], ["verify"], ["invalidate", "--study", "act3", "--stage",
+                                                                       "train", "--yes"]):
+        assert main([*argv, "--root", str(other)]) == 1, argv
+        assert f"no store at {other}: the folder holds no asyncwm store" in (err := capsys.readouterr().err)
+        assert f"the stores under it: {store}" in err
+    assert main(["run", "--profile", "smoke", "--study", "act3", "--root", str(other)]) == 2
+    assert "holds other files and no asyncwm store" in capsys.readouterr().err
+    assert sorted(p.name for p in other.iterdir()) == ["local", "notes.txt"]      # no report/, nothing written
+
+
 # -- Ray ----------------------------------------------------------------------------------------------------
 def test_manifest_defaults_logs_and_union(tmp_path):
     """Two runs with different --set, then plain status/plan/report/query/logs see both as they ran."""

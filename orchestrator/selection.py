@@ -9,8 +9,9 @@ recorded (profile, sets, study) from its recorded config and takes the union, on
 stage, cell); a later run that plans a study differently replaces the earlier runs' jobs of that
 study, and jobs computed from replaced ones are left out, with a one-line note (``run``: the last
 recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
-profile is the last recorded one; on a root with no manifest, the root's folder name when it is a
-built-in profile, else local), with a one-line warning when that differs from the record.
+profile is the last recorded one, and so is an omitted study unless --profile is given; on a root
+with no manifest, the root's folder name when it is a built-in profile, else local, and all
+studies), with a one-line warning when that differs from the record.
 """
 
 from __future__ import annotations
@@ -183,8 +184,11 @@ def select(args, command: str, layout, warn=None) -> Selection:
                       file=warn)
             return Selection(layout, cfg, list(jobs.values()), runs, recorded)
     legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
+    # an omitted flag comes from the last recorded run, the study as well as the profile: so the
+    # `--set …` a failure suggests re-plans that run, not every study of the profile
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
-    sets, study = list(args.sets or []), args.study or "all"
+    sets = list(args.sets or [])
+    study = args.study or (str(recorded[-1].get("study", "all")) if recorded and not args.profile else "all")
     cfg = load_profile(profile, sets)
     jobs_list = plan(cfg, study)
     if recorded:

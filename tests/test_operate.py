@@ -488,3 +488,16 @@ def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its
     status = {r.data.tags["asyncwm.key"]: r.info.status
               for r in MlflowClient(tracking_uri=uri).search_runs(list(exp_ids.values()))}
     assert status == {done.key: "FINISHED", cut.key: "KILLED"}
+
+
+def test_an_omitted_study_comes_from_the_record_with_other_flags(tmp_path):
+    """The fix a failure suggests (`asyncwm run --set resources…`) re-plans the recorded run's study, not every
+    study of the profile; `--profile` given alone still means all studies."""
+    layout = Layout(tmp_path / "root").ensure()
+    manifest.start_run(layout, "smoke", [], "act3", load_profile("smoke").model_dump(mode="json"), "test")
+    only_set = argparse.Namespace(profile=None, sets=["resources.train.num_gpus=0"], study=None)
+    sel = select(only_set, "run", layout)
+    assert {j.study for j in sel.jobs} == {"act3"} and sel.runs == [("smoke", ["resources.train.num_gpus=0"], "act3")]
+    assert {j.study for j in plan(load_profile("smoke"), "all")} > {"act3"}
+    with_profile = argparse.Namespace(profile="smoke", sets=None, study=None)
+    assert {j.study for j in select(with_profile, "plan", layout).jobs} == {j.study for j in plan(load_profile("smoke"), "all")}

@@ -215,6 +215,16 @@ def cmd_run(args, sel: Selection) -> int:
     except ValueError as exc:
         print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
         return 2
+    from orchestrator.endpoints import http_endpoint, ray_endpoint, unreachable
+    from store.redact import display_uri
+    if args.address and (why := unreachable(ray_endpoint(args.address))):
+        print(f"asyncwm: error: no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
+              "--head`) or leave out --address to run on a local cluster", file=sys.stderr)
+        return 1
+    if args.tracking_uri and (why := unreachable(http_endpoint(args.tracking_uri))):
+        print(f"asyncwm: error: no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
+              "(`mlflow server --host …`) or leave out --tracking-uri to use the root's own database", file=sys.stderr)
+        return 1
     if layout.remote is not None and not args.tracking_uri:
         print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
               "the default sqlite file lives under a local root)", file=sys.stderr)

@@ -163,9 +163,9 @@ def cmd_query(args) -> int:
 
 
 def cmd_plan(args, sel: Selection) -> int:
-    from orchestrator.states import job_states
+    from orchestrator.states import job_states, mark_blocked
     jobs, layout = sel.jobs, sel.layout
-    states = job_states(jobs, layout)
+    states = mark_blocked(jobs, job_states(jobs, layout))
     counts = Counter((j.study, j.stage) for j in jobs)
     if args.json:
         by_study: dict = {}

@@ -38,3 +38,15 @@ def job_states(jobs, layout) -> dict[str, str]:
     running, interrupted = {r["key"] for r in live}, {r["key"] for r in gone}
     return {j.key: "done" if j.key in done else "failed" if j.key in failed else "running" if j.key in running
             else "interrupted" if j.key in interrupted else "pending" for j in jobs}
+
+
+STATES: tuple[str, ...] = ("done", "failed", "running", "interrupted", "blocked", "pending")
+
+
+def mark_blocked(jobs, states: dict[str, str]) -> dict[str, str]:
+    """``states`` with every pending job that depends on a failed one (directly or through others) as
+    ``blocked``: `run` skips those until the failure is retried, so they are not simply to do."""
+    from orchestrator.schedule import dependents
+    failed = {k for k, v in states.items() if v == "failed"}
+    blocked = {j.key for j in dependents(list(jobs), failed)} if failed else set()
+    return {k: "blocked" if v == "pending" and k in blocked else v for k, v in states.items()}

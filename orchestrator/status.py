@@ -12,7 +12,7 @@ from collections import Counter
 
 from orchestrator.progress import fmt_s
 from orchestrator.schedule import stage_durations
-from orchestrator.states import job_states, live_running
+from orchestrator.states import STATES, job_states, live_running, mark_blocked
 from store import ledger
 
 
@@ -25,11 +25,11 @@ def cmd_status(args, sel) -> int:
     cfg, jobs, layout = sel.cfg, sel.jobs, sel.layout
     _, damaged = inspect_done(layout, jobs, committed_keys(layout) & {j.key for j in jobs}, full_inputs=False)
     set_aside_if_free(layout, jobs, damaged, sys.stderr)
-    states = job_states(jobs, layout)
+    states = mark_blocked(jobs, job_states(jobs, layout))
     names = {j.key: j.name for j in jobs}
     cov: dict = {}
     for j in jobs:
-        cov.setdefault((j.study, j.stage), Counter())[states[j.key]] += 1
+        cov.setdefault((j.study, j.stage), Counter({state: 0 for state in STATES}))[states[j.key]] += 1
     durations = stage_durations(layout, jobs)
     fails = [f for f in ledger.failures(layout) if f["key"] in names]
     live, gone = live_running(layout)
@@ -40,7 +40,7 @@ def cmd_status(args, sel) -> int:
     if args.json:
         json.dump({"profile": cfg.name, "root": layout.display, "driver": driver,
                    "runs": [{"profile": p, "sets": s, "study": st} for p, s, st in sel.runs],
-                   "coverage": [{"study": st, "stage": sg, **c, "total": sum(c.values()),
+                   "coverage": [{"study": st, "stage": sg, **{k: c[k] for k in STATES}, "total": sum(c.values()),
                                  **{f"{k}": v for k, v in durations.get((st, sg), {}).items()}}
                                 for (st, sg), c in sorted(cov.items())],
                    "running": runs, "interrupted": interrupted, "failures": fails}, sys.stdout, indent=1,
@@ -53,7 +53,8 @@ def cmd_status(args, sel) -> int:
     if driver:
         print(f"driver running: host {driver.get('host', '?')} pid {driver.get('pid', '?')} since "
               f"{driver.get('since', '?')}")
-    print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'intr':>5} {'pend':>5} {'total':>6}  "
+    print(f"{'study':<9} {'stage':<18} {'done':>5} {'fail':>5} {'run':>5} {'intr':>5} {'blk':>5} {'pend':>5} "
+          f"{'total':>6}  "
           f"{'mean':>8} {'max':>8} {'sum':>8} {'step':>8} {'outside':>7}")
     for (st, sg), c in sorted(cov.items()):
         d = durations.get((st, sg))
@@ -61,7 +62,7 @@ def cmd_status(args, sel) -> int:
         if d and "step_s" in d:
             dur += f" {d['step_s'] * 1e3:>6.1f}ms {d['outside']:>7.0%}"
         print(f"{st:<9} {sg:<18} {c['done']:>5} {c['failed']:>5} {c['running']:>5} {c['interrupted']:>5} "
-              f"{c['pending']:>5} "
+              f"{c['blocked']:>5} {c['pending']:>5} "
               f"{sum(c.values()):>6}  {dur}")
     for line in stale_code_lines(layout, jobs):
         print(line)

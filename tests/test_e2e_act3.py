@@ -144,6 +144,11 @@ def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path, nan_run)
     assert "non-finite training loss" in p.stderr and "1 jobs blocked" in p.stderr
     st = cli("status", "--profile", "smoke", "--root", str(root), *sets).stdout
     assert "NonFiniteLossError" in st
+    # the probe behind the failed training is blocked, not pending: every state is a key, zero or not
+    coverage = json.loads(cli("status", "--profile", "smoke", "--root", str(root), *sets, "--json").stdout)["coverage"]
+    cov = {c["stage"]: c for c in coverage}
+    assert cov["probe"]["blocked"] == 1 and cov["probe"]["pending"] == 0 and cov["train"]["failed"] == 1
+    assert all(set(c) >= {"done", "failed", "running", "interrupted", "blocked", "pending", "total"} for c in coverage)
     runs = runs_by_key(root)
     assert sorted(s for v in runs.values() for s in v) == ["FAILED", "FINISHED"]  # toy_data ok, train failed
     root = copy_root(root, tmp_path / "nan")

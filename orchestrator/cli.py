@@ -15,7 +15,7 @@ import shlex
 import sys
 from collections import Counter
 
-from orchestrator.config import is_profile_file
+from orchestrator.config import PROFILES, is_profile_file
 from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection, subcommand
 
 EXAMPLES = argparse.RawDescriptionHelpFormatter
@@ -68,7 +68,14 @@ def add_module_parser(sub, name: str, module: str) -> argparse.ArgumentParser:
     if name != "query":
         return mod.add_parser(sub)
     q = mod.add_query_parser(sub)
-    q.set_defaults(profile=None)
+    q.set_defaults(profile=None)   # the root as for every other command (`selection.root_arg`), so say so
+    for action in q._actions:
+        if action.dest == "profile":
+            action.help = (f"one of {', '.join(PROFILES)}, or a profile file; names the default root "
+                           "./asyncwm-runs/<profile>")
+        elif action.dest == "root":
+            action.help = ("store root (default $ASYNCWM_ROOT, else ./asyncwm-runs/<profile> when --profile is "
+                           "given, else the root under ./asyncwm-runs/ that ran last)")
     q.formatter_class = EXAMPLES
     q.epilog = ("examples:\n  asyncwm query --study act3 --filter rung=F --metric peak_separation --format csv\n"
                 "  asyncwm query --study act2 --stage control --filter env=Ant-v4 --metric mean_return\n"

@@ -35,8 +35,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "dependents, then delete their results, checkpoints and resume points after confirmation.")
     p.add_argument("--study", dest="target_study", required=True, choices=STUDIES, help="the study of the jobs")
     p.add_argument("--stage", required=True, choices=STAGES, help="the stage of the jobs")
-    p.add_argument("--filter", dest="filters", action="append", default=[], metavar="FIELD=VALUE",
-                   help=f"only cells with this value (repeatable); fields: {', '.join(CELL_FIELDS)}")
+    p.add_argument("--filter", dest="filters", action="extend", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help=f"only cells with this value (repeatable, or several after one --filter, as in `query`); "
+                        f"fields: {', '.join(CELL_FIELDS)}")
     p.add_argument("--yes", action="store_true", help="remove without asking")
     p.add_argument("--profile", default=None, help="plan with this profile (default: the root's recorded runs)")
     p.add_argument("--root", default=None, help="store root (default: as for `status`)")
@@ -89,6 +90,13 @@ def cmd_invalidate(args) -> int:
     committed = committed_keys(layout)
     chosen = [j for j in targets + downstream
               if j.key in committed or artifact_folder(layout, j.stage, j.key).exists()]
+    if not targets:   # a filter or stage no planned job has: a typo, not "nothing to do" (`… && asyncwm run`)
+        planned = sum(1 for j in jobs if j.study == args.target_study and j.stage == args.stage)
+        what = (f"of the {planned} planned {args.target_study}/{args.stage} jobs none matches "
+                f"{' '.join(args.filters)}" if planned else
+                f"the plan of {layout.display} has no {args.target_study}/{args.stage} jobs")
+        print(f"asyncwm: error: nothing to invalidate: {what}", file=sys.stderr)
+        return 2
     if not chosen:
         print(f"nothing to invalidate: no committed {args.target_study}/{args.stage} job matches "
               f"({len(targets)} planned match) under {layout.display}")

@@ -59,10 +59,21 @@ def test_invalidate_lists_dependents_asks_then_removes(tmp_path):
     assert "no MLflow database under" in p.stdout                 # a root without one: said, nothing to change
     for job in jobs:
         assert artifact_folder(layout, job.stage, job.key).exists() == (job.key not in trains | probes)
-    assert "nothing to invalidate" in cli(*args, "--yes").stdout
+    assert "nothing to invalidate" in cli(*args, "--yes").stdout        # planned, already removed: exit 0
     p = cli("invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "train", "--filter", "nope=1",
             check=False)
     assert p.returncode == 2 and "rung" in p.stderr
+    # a value the plan has no cell with (valid in another study), or a stage the study does not have: exit 2,
+    # so `invalidate … && asyncwm run` stops on the typo
+    p = cli("invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "train", "--filter", "env=Ant-v4",
+            "--yes", check=False)
+    assert p.returncode == 2 and "of the 12 planned act3/train jobs none matches env=Ant-v4" in p.stderr
+    p = cli("invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "collect", "--yes", check=False)
+    assert p.returncode == 2 and "has no act3/collect jobs" in p.stderr
+    # several filters after one --filter, as `query` takes them
+    p = cli("invalidate", "--root", root, *FLAGS, "--study", "act3", "--stage", "probe", "--filter", "world=causal",
+            "rung=F", check=False)
+    assert p.returncode == 1 and "would remove 2 committed results" in p.stdout      # listed; no --yes: kept
 
 
 def test_status_flags_stages_committed_by_other_code(tmp_path):

@@ -134,8 +134,12 @@ def _record_of(entry: dict) -> tuple[str, list[str], str]:
 def select(args, command: str, layout, warn=None) -> Selection:
     """The jobs `command` works on for parsed `args` on `layout` (ConfigError on bad flags)."""
     warn = warn or sys.stderr
-    from store.manifest import read_runs
+    from store.manifest import problem, read_runs
     recorded = read_runs(layout)
+    if (why := problem(layout)) is not None:
+        print(f"asyncwm: warning: {layout.display}/manifest.json cannot be read ({why}): the runs it recorded are "
+              "not known here, so the flags (or the defaults) plan the jobs; a `run` keeps that file as "
+              "manifest.json.unreadable-<time> before recording itself", file=warn)
     explicit = any(getattr(args, name, None) is not None for name in ("profile", "sets", "study"))
     if recorded and not explicit:
         entries = recorded[-1:] if command == "run" else recorded

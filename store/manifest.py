@@ -42,17 +42,43 @@ def _read_text(layout: Layout) -> str | None:
         return None
 
 
-def read_runs(layout: Layout) -> list[dict[str, Any]]:
-    """The recorded runs, oldest first ([] when there is no manifest or it is unreadable)."""
-    text = _read_text(layout)
-    if not text:
-        return []
+def _parse(text: str) -> tuple[list[dict[str, Any]], str | None]:
+    """(runs, None), or ([], why the text is not a manifest)."""
     try:
         data = json.loads(text)
-    except ValueError:
-        return []
+    except ValueError as exc:
+        return [], f"not JSON: {exc}"
     runs = data.get("runs") if isinstance(data, dict) else None
-    return [r for r in runs if isinstance(r, dict)] if isinstance(runs, list) else []
+    if not isinstance(runs, list):
+        return [], 'no "runs" list'
+    return [r for r in runs if isinstance(r, dict)], None
+
+
+def read_runs(layout: Layout) -> list[dict[str, Any]]:
+    """The recorded runs, oldest first ([] when there is no manifest or it is unreadable: see `problem`)."""
+    text = _read_text(layout)
+    return _parse(text)[0] if text else []
+
+
+def problem(layout: Layout) -> str | None:
+    """Why the root's manifest cannot be read (None: it reads, or there is none). Commands warn with it; the
+    next `run` keeps the file aside (`set_aside_unreadable`) rather than write over the history."""
+    text = _read_text(layout)
+    return _parse(text)[1] if text else None
+
+
+def set_aside_unreadable(layout: Layout) -> str | None:
+    """Holding the root: move an unreadable manifest to ``manifest.json.unreadable-<time>`` (nothing is
+    lost); returns that name, or None when the manifest reads (or is absent)."""
+    text = _read_text(layout)
+    if not text or _parse(text)[1] is None:
+        return None
+    name = f"{MANIFEST_NAME}.unreadable-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
+    if layout.remote is not None:
+        layout.remote.write_bytes(name, text.encode("utf-8"))
+    else:
+        os.replace(manifest_path(layout.root), Path(layout.root) / name)
+    return name
 
 
 def _write(layout: Layout, runs: list[dict[str, Any]]) -> None:
@@ -65,7 +91,8 @@ def _write(layout: Layout, runs: list[dict[str, Any]]) -> None:
 
 def start_run(layout: Layout, profile: str, sets: list[str], study: str, config: dict[str, Any],
               code_version: str) -> str:
-    """Append an entry for a run starting now; returns its id."""
+    """Append an entry for a run starting now (an unreadable manifest is kept aside first); returns its id."""
+    set_aside_unreadable(layout)
     run_id = uuid.uuid4().hex[:12]
     entry = {"id": run_id, "profile": profile, "sets": list(sets), "study": study, "config": config,
              "code_version": code_version, "host": socket.gethostname(), "pid": os.getpid(), "started_at": _now()}

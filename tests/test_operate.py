@@ -501,3 +501,16 @@ def test_an_omitted_study_comes_from_the_record_with_other_flags(tmp_path):
     assert {j.study for j in plan(load_profile("smoke"), "all")} > {"act3"}
     with_profile = argparse.Namespace(profile="smoke", sets=None, study=None)
     assert {j.study for j in select(with_profile, "plan", layout).jobs} == {j.study for j in plan(load_profile("smoke"), "all")}
+
+
+def test_an_unreadable_manifest_is_warned_about_and_kept_aside_not_overwritten(tmp_path, capsys):
+    layout = Layout(tmp_path / "root").ensure()
+    broken = '{"runs": [{"profile": "smoke", "study": "act3"'                  # cut off mid-write by hand
+    manifest.manifest_path(layout.root).write_text(broken)
+    assert manifest.read_runs(layout) == [] and manifest.problem(layout).startswith("not JSON")
+    sel = select(argparse.Namespace(profile=None, sets=None, study=None), "status", layout)
+    assert "manifest.json cannot be read (not JSON" in capsys.readouterr().err and sel.cfg.name == "local"
+    manifest.start_run(layout, "smoke", [], "act3", {}, "test")               # what `run` does, holding the root
+    kept = sorted(p.name for p in layout.root.glob("manifest.json.unreadable-*"))
+    assert len(kept) == 1 and (layout.root / kept[0]).read_text() == broken
+    assert [r["study"] for r in manifest.read_runs(layout)] == ["act3"] and manifest.problem(layout) is None

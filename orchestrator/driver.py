@@ -156,7 +156,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     if not runnable:   # only failed jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)
         summary.wall_s = time.perf_counter() - t_start
-        Progress(jobs, done, out=out).close(summary)
+        Progress(jobs, done, out=out, t0=t_start).close(summary)
         return summary
     tracking_uri = tracking_uri or layout.mlflow_uri
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
@@ -194,7 +194,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # max_calls, so GPU tasks go through their own remote function
     remote_gpu = ray.remote(max_calls=1)(execute)
     measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
-    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job), measured=measured)
+    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job), measured=measured, t0=t_start)
     pending: dict[ray.ObjectRef, Job] = {}
     # quick leaves, then most work downstream first (critical path), and only what fits now, so Ray's
     # queue keeps that order

@@ -18,9 +18,12 @@ class Progress:
     """Prints one line per finished job and a summary line at most every `every` seconds."""
 
     def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0,
-                 measured: dict[tuple[str, str], float] | None = None, clock=time.perf_counter) -> None:
+                 measured: dict[tuple[str, str], float] | None = None, clock=time.perf_counter,
+                 t0: float | None = None) -> None:
         """`measured`: mean job wall per (study, stage) from earlier runs of this plan (committed
-        jobs), used for the ETA until this run has timed that stage itself. `clock`: seconds."""
+        jobs), used for the ETA until this run has timed that stage itself. `clock`: seconds. `t0`:
+        when the run started on that clock (default now): "elapsed" counts from there, as the
+        closing line's run time does, cluster start-up included."""
         self.out, self.every, self.slots = out, every, slots
         self.total = Counter((j.study, j.stage) for j in jobs)
         self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
@@ -31,7 +34,8 @@ class Progress:
         self.remaining = Counter((j.study, j.stage) for j in jobs if j.key not in done)
         self.n_total, self.n_done0 = len(jobs), len(done)
         self.clock = clock
-        self.t0 = self.last = clock()
+        self.last = clock()
+        self.t0 = self.last if t0 is None else t0
         self.running = 0
         self.inflight: dict[str, tuple[tuple[str, str], float]] = {}   # key -> ((study, stage), started at)
         print(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run", file=out)

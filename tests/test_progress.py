@@ -66,3 +66,16 @@ def test_jobs_in_flight_count_for_what_their_mean_has_left():
     assert p.eta() == ((4 * 40.0 - 2 * 40.0) / 2, [])
     p.finished(jobs[1], {"status": "done", "wall_s": 60.0})           # mean 50 s; job 2 has run 60 s
     assert p.eta() == ((3 * 50.0 - 50.0) / 2, [])
+
+
+def test_elapsed_counts_from_the_run_start_as_the_closing_line_does():
+    """The cluster took 9 s to start before the first progress line: "elapsed" says 0m12s at 12 s into the run,
+    the same clock as the closing "stopped by SIGINT after 0m12s" (it said 0m03s, from the cluster's start)."""
+    from types import SimpleNamespace
+    now, out = [9.0], io.StringIO()
+    p = Progress([job("train", 0)], set(), out=out, clock=lambda: now[0], t0=0.0)
+    now[0] = 12.0
+    assert p.line().endswith("| elapsed 0m12s")
+    p.close(SimpleNamespace(cancelled="SIGINT", wall_s=12.0, done=[], skipped=0, failed={}, blocked=[]))
+    lines = out.getvalue().splitlines()[1:]                         # after the "plan: …" line
+    assert "elapsed 0m12s" in lines[0] and lines[1].startswith("stopped by SIGINT after 0m12s")

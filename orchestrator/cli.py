@@ -304,6 +304,11 @@ def cmd_report(args, sel: Selection) -> int:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
     for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
+        if name == "verdicts":   # its rows read the other tables: say how many wait for missing cells
+            waiting = int(table["reason"].astype(str).str.contains("planned cells of its scope have no result").sum())
+            print(f"verdicts: {len(table)} rows" + (f", {waiting} undecided until their missing cells are in"
+                                                     if waiting else ""))
+            continue
         print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
     print(f"report: {out['paths']['html']}")
     print(f"markdown: {out['paths']['md']}")

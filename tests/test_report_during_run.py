@@ -33,6 +33,11 @@ def test_report_and_status_while_a_run_writes(tmp_path):
                 reports += 1
             table = pd.read_csv(tmp_path / "r" / "report" / "tables" / "act3_probe.csv")
             seen_rows.append(int(table["n"].sum()))
+            verdicts = pd.read_csv(tmp_path / "r" / "report" / "tables" / "verdicts.csv")
+            waiting = verdicts["reason"].astype(str).str.contains("planned cells of its scope have no result")
+            assert not verdicts.loc[waiting, "verdict"].isin(["holds", "fails"]).any()   # partial: never decided
+            if waiting.any():
+                assert f"{int(waiting.sum())} undecided until their missing cells are in" in rep.stdout
             st = cli("status", *ARGS, "--root", root, "--json")
             assert st.returncode == 0, st.stderr
             time.sleep(1.0)   # a few reports overlap the run; back to back they would mostly slow it
@@ -45,5 +50,6 @@ def test_report_and_status_while_a_run_writes(tmp_path):
     assert reports >= 2, f"only {reports} reports overlapped the run"
     final = cli("report", *ARGS, "--root", root)
     assert "act3_probe: 8 rows, 0 missing cells" in final.stdout
+    assert "undecided until their missing cells" not in final.stdout
     assert seen_rows == sorted(seen_rows)                            # coverage only grows
     assert int(pd.read_csv(tmp_path / "r" / "report" / "tables" / "act3_probe.csv")["n"].sum()) == 8 * 2

@@ -1,0 +1,138 @@
+"""The decision rules of the verdicts (`analysis.verdicts`): one function per kind of prediction, each
+taking a paired interval, the bound and alpha and answering (verdict, p_bound, reason).
+
+See `analysis.verdicts` for the table of what each kind needs to hold or fail.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from analysis.stats import PairedInterval, at_confidence, p_less, tost
+
+HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
+TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
+COLUMNS = ["prediction", "setting", "verdict", "estimate", "low", "high", "n", "bound", "statistic", "bound_rule",
+           "test", "p_bound", "reason"]   # the verdict right after what it is about: readable without scrolling
+NO_INTERVAL = "fewer than 2 pairs: no interval"
+NOT_DONE = "no complete pairs (cell not planned, or not run yet)"
+EMPTY = PairedInterval(mean=math.nan, half_width=math.nan, low=math.nan, high=math.nan, n=0, sd=math.nan)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    prediction: str
+    setting: str
+    statistic: str
+    test: str
+    bound: float
+    bound_rule: str
+    estimate: float = math.nan
+    low: float = math.nan
+    high: float = math.nan
+    n: int = 0
+    p_bound: float = math.nan
+    verdict: str = NOT_RUN
+    reason: str = ""
+
+
+Decision = tuple[str, float, str]      # (verdict, p_bound, reason)
+Decide = Callable[[PairedInterval, float, float], Decision]
+
+
+def _undecidable(iv: PairedInterval, bound: float) -> Decision | None:
+    if iv.n == 0:
+        return NOT_RUN, math.nan, NOT_DONE
+    if iv.n < 2 or not math.isfinite(iv.low):
+        return UNDECIDED, math.nan, NO_INTERVAL
+    if not math.isfinite(bound):
+        return UNDECIDED, math.nan, "no bound (the bound's reference value is absent)"
+    return None
+
+
+def _tost_interval(iv: PairedInterval, alpha: float) -> str:
+    """The interval TOST at ``alpha`` decides on (1 - 2 alpha, narrower than the printed low..high)."""
+    tight = at_confidence(iv, 1.0 - 2.0 * alpha)
+    return f"its {100 * (1 - 2 * alpha):g} % interval {tight.low:.4g}..{tight.high:.4g}"
+
+
+def _sign(iv: PairedInterval) -> str:
+    """For an undecided equivalence: an interval that excludes 0 still shows an effect of that sign."""
+    if iv.low > 0:
+        return "interval above 0 (an effect of that sign) but reaching past +bound: its size is undecided"
+    if iv.high < 0:
+        return "interval below 0 (an effect of that sign) but reaching past -bound: its size is undecided"
+    return "interval reaches past +-bound"
+
+
+def positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean > 0``."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0:
+        return HOLDS, p, "interval above 0" + (", but inside +-bound (a small effect)" if p < alpha else "")
+    if iv.high < 0:
+        return FAILS, p, "interval below 0"
+    if p < alpha:
+        return FAILS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})"
+    return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
+
+
+def nonzero(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean != 0``: the intervention did something, either way (the fine-tuning gate)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0 or iv.high < 0:
+        return HOLDS, p, f"interval {'above' if iv.low > 0 else 'below'} 0" + (
+            ", but inside +-bound (a small effect)" if p < alpha else "")
+    if p < alpha:
+        return FAILS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)}): the arms cannot be " \
+            "told apart"
+    return UNDECIDED, p, "interval contains 0 and reaches past +-bound"
+
+
+def equivalent(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``|mean| < bound`` (no effect that matters)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if p < alpha:
+        small = iv.low > 0 or iv.high < 0
+        return HOLDS, p, f"equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})" + (
+            "; the interval excludes 0: a small nonzero effect inside the bound, not a null" if small else "")
+    if iv.low > bound or iv.high < -bound:
+        return FAILS, p, "interval entirely beyond " + ("+bound" if iv.low > bound else "-bound")
+    return UNDECIDED, p, _sign(iv)
+
+
+def vanishes(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean`` not above 0 and ``|mean| < bound`` (an advantage disappears)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = tost(iv, -bound, bound)
+    if iv.low > 0:
+        return FAILS, p, "interval above 0: an advantage remains"
+    if p < alpha:
+        return HOLDS, p, f"not above 0 and equivalent to 0 within +-bound (TOST: {_tost_interval(iv, alpha)})" + (
+            "; the interval is below 0 (inside the bound)" if iv.high < 0 else "")
+    if iv.high < -bound:
+        return FAILS, p, "interval entirely below -bound"
+    return UNDECIDED, p, "interval reaches past +-bound"
+
+
+def not_positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean <= 0``: refuted by an interval above 0, supported by a mean shown below +bound."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = p_less(iv, bound)
+    if iv.low > 0:
+        return FAILS, p, "interval above 0"
+    if p < alpha:
+        return HOLDS, p, "below +bound (one-sided t) and the interval is not above 0"
+    return UNDECIDED, p, "interval reaches past +bound"
+
+

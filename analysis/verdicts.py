@@ -299,10 +299,11 @@ def _none_above(act: _Act, base: Verdict) -> Verdict:
         return _not_run(base, NOT_DONE)
     ivs = {f"{r['env']} / {r['schedule']}": act.interval(r) for _, r in cells.iterrows()}
     n_cells = sum(1 for name in ivs if not name.startswith(f"{POOLED} /"))
-    name, top = max(ivs.items(), key=lambda kv: kv[1].mean)
-    fields = {"setting": f"{base.setting} (largest: {name})", "estimate": top.mean, "low": top.low,
-              "high": top.high, "n": top.n}
     above = [k for k, iv in ivs.items() if iv.n >= 2 and iv.low > 0]
+    # the row shown: the one that refutes it (the largest of those above 0), else the largest mean
+    name, top = max(((k, ivs[k]) for k in above) if above else ivs.items(), key=lambda kv: kv[1].mean)
+    fields = {"setting": f"{base.setting} ({'above 0' if above else 'largest'}: {name})", "estimate": top.mean,
+              "low": top.low, "high": top.high, "n": top.n}
     lacking = [k for k, iv in ivs.items() if iv.n < 2]
     if above:
         verdict, reason = FAILS, f"interval above 0 in {', '.join(above)}"

@@ -259,6 +259,9 @@ def test_act2_a_pooled_interval_above_0_refutes_no_cell_where_ttr_helps() -> Non
     assert ((cells["delta"] - cells["half_width"]) <= 0).all()     # each cell's interval reaches 0
     out = V.act2_verdicts(table, SPEC)
     assert out[0].verdict == "fails" and "pooled / periodic" in out[0].reason
+    pooled = table[(table["env"] == "pooled") & (table["schedule"] == "periodic")].iloc[0]
+    assert out[0].setting.endswith("(above 0: pooled / periodic)")      # the row shown is the one that refutes it
+    assert out[0].estimate == pytest.approx(pooled["delta"]) and out[0].low > 0
 
 
 def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:

@@ -20,7 +20,8 @@ def seed_means(df: pd.DataFrame, stage: str, by: list[str]) -> pd.DataFrame:
     d = df[(df["stage"] == stage) & (df["metric"] == "return")] if not df.empty else df
     if d.empty:
         return pd.DataFrame(columns=[*by, "eval_seed", "value"])
-    return d.groupby([*by, "eval_seed"], as_index=False, dropna=False)["value"].mean(skipna=False)
+    # mean(skipna=False) needs pandas 3; a lambda works on every pandas the project allows
+    return d.groupby([*by, "eval_seed"], as_index=False, dropna=False)["value"].agg(lambda v: v.mean(skipna=False))
 
 
 def control_table(control: pd.DataFrame, reference: pd.DataFrame, cells: pd.DataFrame | None = None,

@@ -152,7 +152,7 @@ def _build(df: pd.DataFrame, group_cols: Sequence[str], pair_col: str, rungs: Se
     in_pair = pd.MultiIndex.from_frame(present[["group", "pair"]]).isin(complete.index)
     contrasted = present[present["rung"].isin(list(contrast))]
     one_sided = contrasted.groupby("group")["rung"].nunique() == 1                  # only one contrast rung yet
-    alone = present["group"].map(one_sided).fillna(False).astype(bool) & \
+    alone = present["group"].map(lambda g: bool(one_sided.get(g, False))) & \
         ~present["group"].isin(complete.index.get_level_values("group"))
     used = present[~present["rung"].isin(list(contrast)) | in_pair | alone]
     means = (used.groupby(["group", "rung"])["value"].agg(lambda s: float(np.mean(s.to_numpy())))

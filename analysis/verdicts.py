@@ -78,16 +78,16 @@ class _Act:
         self.name, self.table, self.spec, self.table_name = name, table, spec, table_name or name
         self.missing = missing if missing is not None else pd.DataFrame()
 
-    def gaps(self, scope: Mapping[str, str]) -> int:
-        """Planned cells without a result inside ``scope`` ({column: value}; a missing row with no value in a
-        scope column, e.g. a reference run that serves every schedule, is inside it)."""
+    def gaps(self, scope: Mapping[str, str | tuple[str, ...]]) -> int:
+        """Planned cells without a result inside ``scope`` ({column: value, or a tuple of values}; a missing row
+        with no value in a scope column, e.g. a reference run that serves every schedule, is inside it)."""
         if self.missing.empty:
             return 0
         mask = np.ones(len(self.missing), dtype=bool)
         for col, value in scope.items():
             if col in self.missing.columns and value != POOLED:
-                column = self.missing[col]
-                mask &= (column.isna() | (column.astype(object) == value)).to_numpy()
+                column, values = self.missing[col], value if isinstance(value, tuple) else (value,)
+                mask &= (column.isna() | column.astype(object).isin(values)).to_numpy()
         return int(mask.sum())
 
     def complete(self, v: Verdict, scope: Mapping[str, str]) -> Verdict:
@@ -335,17 +335,22 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd
             row = act.row(metric="zoh_skill", protocol=protocol, env=POOLED, **({"arm": arm} if arm else {}))
             setting = f"{protocol} / {arm + ' / ' if arm else ''}pooled"
             scope = {"metric": "zoh_skill", "protocol": protocol, **({"arm": arm} if arm else {})}
-            gate_rows = [act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
-                                             f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
-                                             f"paired t {level} excludes 0; TOST +-bound", bound, rule),
-                                     act.interval(row, col), nonzero, scope) for col in gates]
-            out += gate_rows
+            # the gate is made of this arm's cells and teacher forcing's: a missing one of either counts
+            gate_scope = {**scope, **({"arm": (arm, "teacher_forced")} if arm else {})}
+            gate_rows = {col: act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
+                                                  f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
+                                                  f"paired t {level} excludes 0; TOST +-bound", bound, rule),
+                                          act.interval(row, col), nonzero, gate_scope) for col in gates}
+            out += gate_rows.values()
             for col in after:
                 v = act.verdict(Verdict(f"fine-tuning: no ttr effect after ({col})", setting,
                                         f"{col}: F - F-blind after fine-tuning, ZOH skill",
                                         f"TOST +-bound, alpha={spec.alpha:g}, where the gate holds", bound, rule),
                                 act.interval(row, col), equivalent, scope)
-                unpassed = [g for g in gate_rows if g.verdict != HOLDS]
+                # its own schedule's gate where the table has per-schedule gates (gate_jitter50 for
+                # dttr_jitter50), else every gate
+                own = f"gate_{col[len('dttr_'):]}"
+                unpassed = [g for c, g in gate_rows.items() if g.verdict != HOLDS and (own not in gate_rows or c == own)]
                 if unpassed and v.verdict != NOT_RUN:
                     g = unpassed[0]
                     v = Verdict(**{**asdict(v), "verdict": UNDECIDED,

@@ -222,6 +222,10 @@ def cmd_run(args, sel: Selection) -> int:
     except ValueError as exc:
         print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
         return 2
+    if layout.remote is not None and not args.tracking_uri:
+        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
+              "the default sqlite file lives under a local root)", file=sys.stderr)
+        return 2
     from orchestrator.endpoints import http_endpoint, ray_endpoint, unreachable
     from store.redact import display_uri
     if args.address and (why := unreachable(ray_endpoint(args.address))):
@@ -232,10 +236,6 @@ def cmd_run(args, sel: Selection) -> int:
         print(f"asyncwm: error: no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
               "(`mlflow server --host …`) or leave out --tracking-uri to use the root's own database", file=sys.stderr)
         return 1
-    if layout.remote is not None and not args.tracking_uri:
-        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
-              "the default sqlite file lives under a local root)", file=sys.stderr)
-        return 2
     lock, started = DriverLock(layout.root), {}
 
     def begin() -> None:
@@ -258,7 +258,7 @@ def cmd_run(args, sel: Selection) -> int:
         summary = run_grid(sel.cfg, jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
                            retry_failed=args.retry_failed, before_work=begin)
         outcome = "cancelled" if summary.cancelled else "finished" if summary.ok else "failed"
-    except LockHeld as exc:
+    except (LockHeld, manifest.ManifestUnreadable) as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 1
     except StoreUnavailable as exc:     # a root that cannot be created: bad input, like a bad flag

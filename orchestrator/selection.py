@@ -9,9 +9,10 @@ recorded (profile, sets, study) from its recorded config and takes the union, on
 stage, cell); a later run that plans a study differently replaces the earlier runs' jobs of that
 study, and jobs computed from replaced ones are left out, with a one-line note (``run``: the last
 recorded run only, i.e. it resumes); otherwise the flags plan the jobs (an omitted
-profile is the last recorded one, and so is an omitted study unless --profile is given; on a root
-with no manifest, the root's folder name when it is a built-in profile, else local, and all
-studies), with a one-line warning when that differs from the record.
+profile is the last recorded one; on a root with no manifest, the root's folder name when it is a
+built-in profile, else local; an omitted study is all), with a one-line warning when that differs
+from the record. Except: `run` without --profile changes the last recorded run (its study unless
+--study is given, its --set list with the given ones applied after).
 """
 
 from __future__ import annotations
@@ -188,11 +189,16 @@ def select(args, command: str, layout, warn=None) -> Selection:
                       file=warn)
             return Selection(layout, cfg, list(jobs.values()), runs, recorded)
     legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
-    # an omitted flag comes from the last recorded run, the study as well as the profile: so the
-    # `--set …` a failure suggests re-plans that run, not every study of the profile
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
-    sets = list(args.sets or [])
-    study = args.study or (str(recorded[-1].get("study", "all")) if recorded and not args.profile else "all")
+    sets, study = list(args.sets or []), args.study or "all"
+    if command == "run" and recorded and not args.profile:
+        # `run` without --profile changes the last recorded run: its study (unless --study is given) and
+        # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans
+        # that run, not every study of the profile with that run's own overrides dropped
+        last_profile, last_sets, last_study = _record_of(recorded[-1])
+        sets, study = [*last_sets, *(s for s in sets if s not in last_sets)], args.study or last_study
+        print(f"asyncwm: re-planning the last run recorded in {layout.display} with the flags given: "
+              f"{describe(profile, sets, study)}", file=warn)
     cfg = load_profile(profile, sets)
     jobs_list = plan(cfg, study)
     if recorded:

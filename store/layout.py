@@ -188,12 +188,21 @@ def stores_under(base: Path, limit: int = 8) -> list[Path]:
     return [p for p in children if is_store(p)][:limit]
 
 
+def _foreign(root: Path) -> list[str]:
+    """What in the folder ``root`` is neither a store's nor harmless beside one (dotfiles such as .gitkeep,
+    profile files, a driver lock or a quarantine a store left)."""
+    keep = ("driver.lock", "quarantine")
+    return sorted(p.name for p in root.iterdir()
+                  if not p.name.startswith(".") and not p.name.endswith((".yaml", ".yml")) and p.name not in keep)
+
+
 def root_problem(root: Path, must_exist: bool) -> tuple[int, str] | None:
     """(exit status, message) when the local path ``root`` cannot be a store root for a command, else None.
 
     A file is never a root (2). A folder that holds no store: an error for a command that reads one
     (``must_exist``: 1, naming any stores one level down), and for one that would write there when it
-    holds other files (2: a store never mixes with them); an empty or absent folder is a new store."""
+    holds other files (2: a store never mixes with them); an absent folder, or one with nothing but dotfiles,
+    profile files, a lock or a quarantine, is a new store."""
     root = Path(root)
     if root.exists() and not root.is_dir():
         return 2, f"--root {root} is a file, not a store folder"
@@ -206,12 +215,14 @@ def root_problem(root: Path, must_exist: bool) -> tuple[int, str] | None:
         inner = stores_under(root)
         hint = (f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else
                 "; nothing has run there")
-        return 1, f"no store at {root}: the folder holds no asyncwm store (no manifest.json, results/ or ledger/){hint}"
-    if root.is_dir() and any(root.iterdir()):
+        return 1, (f"no store at {root}: the folder holds no asyncwm store (no manifest.json, results/, ledger/ "
+                   f"or mlflow.db){hint}")
+    if root.is_dir() and (other := _foreign(root)):
         inner = stores_under(root)
-        hint = f" (the stores under it: {', '.join(str(p) for p in inner)})" if inner else ""
-        return 2, (f"{root} holds other files and no asyncwm store{hint}: pass a new or empty folder, or an "
-                   "existing store, as --root")
+        hint = f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else ""
+        shown = ", ".join(other[:5]) + (", …" if len(other) > 5 else "")
+        return 2, (f"{root} holds other files ({shown}) and no asyncwm store{hint}: give a new or empty folder, "
+                   "or an existing store, as the root (--root or $ASYNCWM_ROOT)")
     return None
 
 

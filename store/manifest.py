@@ -33,19 +33,28 @@ def manifest_path(root: Path) -> Path:
     return Path(root) / MANIFEST_NAME
 
 
-def _read_text(layout: Layout) -> str | None:
+class ManifestUnreadable(OSError):
+    """The manifest exists but cannot be read (a filesystem error): a run must not write over it."""
+
+
+def _read_raw(layout: Layout) -> tuple[bytes | None, str | None]:
+    """(the manifest's bytes or None when there is none, why it cannot be read or None)."""
     try:
         if layout.remote is not None:
-            return layout.remote.read_bytes(MANIFEST_NAME).decode("utf-8")
-        return manifest_path(layout.root).read_text(encoding="utf-8")
-    except (FileNotFoundError, OSError):
-        return None
+            return layout.remote.read_bytes(MANIFEST_NAME), None
+        return manifest_path(layout.root).read_bytes(), None
+    except FileNotFoundError:
+        return None, None
+    except OSError as exc:
+        return None, f"cannot be read: {exc.strerror or exc}"
 
 
-def _parse(text: str) -> tuple[list[dict[str, Any]], str | None]:
-    """(runs, None), or ([], why the text is not a manifest)."""
+def _parse(raw: bytes) -> tuple[list[dict[str, Any]], str | None]:
+    """(runs, None), or ([], why the bytes are not a manifest)."""
     try:
-        data = json.loads(text)
+        data = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        return [], f"not UTF-8: {exc.reason} at byte {exc.start}"
     except ValueError as exc:
         return [], f"not JSON: {exc}"
     runs = data.get("runs") if isinstance(data, dict) else None
@@ -56,26 +65,30 @@ def _parse(text: str) -> tuple[list[dict[str, Any]], str | None]:
 
 def read_runs(layout: Layout) -> list[dict[str, Any]]:
     """The recorded runs, oldest first ([] when there is no manifest or it is unreadable: see `problem`)."""
-    text = _read_text(layout)
-    return _parse(text)[0] if text else []
+    raw, _ = _read_raw(layout)
+    return _parse(raw)[0] if raw else []
 
 
 def problem(layout: Layout) -> str | None:
     """Why the root's manifest cannot be read (None: it reads, or there is none). Commands warn with it; the
-    next `run` keeps the file aside (`set_aside_unreadable`) rather than write over the history."""
-    text = _read_text(layout)
-    return _parse(text)[1] if text else None
+    next `run` keeps an undecodable file aside (`set_aside_unreadable`) rather than write over the history,
+    and refuses to start while the file cannot be read at all."""
+    raw, error = _read_raw(layout)
+    return error if error is not None else (_parse(raw)[1] if raw else None)
 
 
 def set_aside_unreadable(layout: Layout) -> str | None:
-    """Holding the root: move an unreadable manifest to ``manifest.json.unreadable-<time>`` (nothing is
-    lost); returns that name, or None when the manifest reads (or is absent)."""
-    text = _read_text(layout)
-    if not text or _parse(text)[1] is None:
+    """Holding the root: move a manifest whose bytes are not one to ``manifest.json.unreadable-<time>``
+    (nothing is lost); returns that name, or None when it reads (or is absent). `ManifestUnreadable` when
+    the file cannot be read at all: then nothing may write over it."""
+    raw, error = _read_raw(layout)
+    if error is not None:
+        raise ManifestUnreadable(f"{layout.display}/{MANIFEST_NAME} {error}; not starting a run over it")
+    if not raw or _parse(raw)[1] is None:
         return None
     name = f"{MANIFEST_NAME}.unreadable-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
     if layout.remote is not None:
-        layout.remote.write_bytes(name, text.encode("utf-8"))
+        layout.remote.write_bytes(name, raw)
     else:
         os.replace(manifest_path(layout.root), Path(layout.root) / name)
     return name

@@ -330,8 +330,14 @@ def test_a_root_that_is_a_file_or_a_folder_without_a_store(tmp_path, capsys):
         assert f"no store at {other}: the folder holds no asyncwm store" in (err := capsys.readouterr().err)
         assert f"the stores under it: {store}" in err
     assert main(["run", "--profile", "smoke", "--study", "act3", "--root", str(other)]) == 2
-    assert "holds other files and no asyncwm store" in capsys.readouterr().err
+    assert "holds other files (local, notes.txt) and no asyncwm store" in capsys.readouterr().err
     assert sorted(p.name for p in other.iterdir()) == ["local", "notes.txt"]      # no report/, nothing written
+    kept = tmp_path / "kept"           # what may sit in a new root: a .gitkeep, the profile file, a lock
+    kept.mkdir()
+    for name in (".gitkeep", "mine.yaml", "driver.lock"):
+        (kept / name).write_text("")
+    from store.layout import root_problem
+    assert root_problem(kept, must_exist=False) is None and root_problem(kept, must_exist=True)[0] == 1
 
 
 # -- Ray ----------------------------------------------------------------------------------------------------
@@ -490,17 +496,25 @@ def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its
     assert status == {done.key: "FINISHED", cut.key: "KILLED"}
 
 
-def test_an_omitted_study_comes_from_the_record_with_other_flags(tmp_path):
-    """The fix a failure suggests (`asyncwm run --set resources…`) re-plans the recorded run's study, not every
-    study of the profile; `--profile` given alone still means all studies."""
+def test_an_omitted_study_comes_from_the_record_with_other_flags(tmp_path, capsys):
+    """`run --set resources…` (the fix a failure suggests) changes the last recorded run: its study and its own
+    --set list, the new one applied after; other commands keep planning all studies from the flags, and
+    `--profile` given plans afresh."""
     layout = Layout(tmp_path / "root").ensure()
-    manifest.start_run(layout, "smoke", [], "act3", load_profile("smoke").model_dump(mode="json"), "test")
+    last = ["act3.probe.pairs=1"]
+    manifest.start_run(layout, "smoke", last, "act3", load_profile("smoke", last).model_dump(mode="json"), "test")
     only_set = argparse.Namespace(profile=None, sets=["resources.train.num_gpus=0"], study=None)
     sel = select(only_set, "run", layout)
-    assert {j.study for j in sel.jobs} == {"act3"} and sel.runs == [("smoke", ["resources.train.num_gpus=0"], "act3")]
-    assert {j.study for j in plan(load_profile("smoke"), "all")} > {"act3"}
+    both = [*last, "resources.train.num_gpus=0"]
+    assert sel.runs == [("smoke", both, "act3")] and {j.study for j in sel.jobs} == {"act3"}
+    assert {j.key for j in sel.jobs} == {j.key for j in plan(load_profile("smoke", both), "act3")}
+    assert "re-planning the last run recorded in" in capsys.readouterr().err
+    all_studies = {j.study for j in plan(load_profile("smoke"), "all")}
+    assert all_studies > {"act3"}
+    for command in ("status", "plan", "invalidate"):     # reading commands: the flags alone, all studies
+        assert {j.study for j in select(only_set, command, layout).jobs} == all_studies, command
     with_profile = argparse.Namespace(profile="smoke", sets=None, study=None)
-    assert {j.study for j in select(with_profile, "plan", layout).jobs} == {j.study for j in plan(load_profile("smoke"), "all")}
+    assert {j.study for j in select(with_profile, "run", layout).jobs} == all_studies
 
 
 def test_an_unreadable_manifest_is_warned_about_and_kept_aside_not_overwritten(tmp_path, capsys):
@@ -514,3 +528,28 @@ def test_an_unreadable_manifest_is_warned_about_and_kept_aside_not_overwritten(t
     kept = sorted(p.name for p in layout.root.glob("manifest.json.unreadable-*"))
     assert len(kept) == 1 and (layout.root / kept[0]).read_text() == broken
     assert [r["study"] for r in manifest.read_runs(layout)] == ["act3"] and manifest.problem(layout) is None
+    manifest.manifest_path(layout.root).write_bytes(b'\xff\xfe{"runs": []}')   # not UTF-8: warned, kept aside
+    assert manifest.problem(layout).startswith("not UTF-8")
+    select(argparse.Namespace(profile=None, sets=None, study=None), "status", layout)
+    assert "manifest.json cannot be read (not UTF-8" in capsys.readouterr().err
+    assert manifest.set_aside_unreadable(layout).startswith("manifest.json.unreadable-")
+
+
+def test_a_manifest_that_cannot_be_read_at_all_stops_a_run_before_it_writes(tmp_path, capsys, monkeypatch):
+    """A read error (not a missing file): `run` exits 1 naming it, and the file is not written over."""
+    layout = Layout(tmp_path / "root").ensure()
+    path = manifest.manifest_path(layout.root)
+    path.write_text('{"runs": []}')
+    real = Path.read_bytes
+
+    def failing(self):
+        if self == path:
+            raise PermissionError(13, "Permission denied")
+        return real(self)
+
+    monkeypatch.setattr(Path, "read_bytes", failing)
+    assert manifest.problem(layout) == "cannot be read: Permission denied"
+    with pytest.raises(manifest.ManifestUnreadable, match="not starting a run over it"):
+        manifest.start_run(layout, "smoke", [], "act3", {}, "test")
+    monkeypatch.undo()
+    assert path.read_text() == '{"runs": []}'

@@ -291,3 +291,38 @@ def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:
     p1, p3 = out3["Act 3 P1: ttr helps under causal jitter"], out3["Act 3 P3: no ttr effect when timing is inferable from phase"]
     assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
     assert p3.verdict == "holds"
+
+
+def _ft_row(arm: str, **cols: tuple[float, float]) -> dict:
+    row = {"metric": "zoh_skill", "protocol": "cutoff", "arm": arm, "env": "pooled"}
+    for name, (value, hw) in cols.items():
+        row.update({name: value, f"{name}_half_width": hw, f"{name}_n": 18})
+    return row
+
+
+def test_a_missing_teacher_forced_cell_leaves_the_gate_undecided() -> None:
+    """The gate is aligned - teacher_forced: a teacher_forced cell without a result is in its scope (not only the
+    aligned arm's cells); the "after" row, within the aligned arm, is then not judged, the gate not holding."""
+    table = pd.DataFrame([_ft_row("aligned", gate=(0.05, 0.01), dttr_after=(0.0, 0.002))])
+    missing = pd.DataFrame([{"metric": "zoh_skill", "protocol": "cutoff", "env": "Ant-v4", "schedule": "periodic",
+                             "rung": "F", "seed": 0, "arm": "teacher_forced"}])
+    out = {v.prediction: v for v in V.finetune_verdicts(table, SPEC, missing) if v.setting.startswith("cutoff")}
+    gate, after = out["fine-tuning: the arms differ (gate)"], out["fine-tuning: no ttr effect after (dttr_after)"]
+    assert gate.verdict == "undecided" and gate.reason.startswith("1 planned cells of its scope have no result")
+    assert after.verdict == "undecided" and after.reason.startswith("not judged: the gate is undecided")
+    complete = {v.prediction: v.verdict for v in V.finetune_verdicts(table, SPEC) if v.setting.startswith("cutoff")}
+    assert complete == {"fine-tuning: the arms differ (gate)": "holds",
+                        "fine-tuning: no ttr effect after (dttr_after)": "holds"}
+
+
+def test_per_schedule_gates_gate_their_own_schedule_only() -> None:
+    """gate_periodic equivalent to 0 (fails), gate_jitter50 away from 0 (holds): dttr_jitter50 is judged,
+    dttr_periodic is not."""
+    table = pd.DataFrame([_ft_row("aligned", gate_periodic=(0.0, 0.001), gate_jitter50=(0.05, 0.01),
+                                  dttr_periodic=(0.0, 0.002), dttr_jitter50=(0.0, 0.002))])
+    out = {v.prediction: v for v in V.finetune_verdicts(table, SPEC) if v.setting.startswith("cutoff")}
+    assert out["fine-tuning: the arms differ (gate_periodic)"].verdict == "fails"
+    assert out["fine-tuning: the arms differ (gate_jitter50)"].verdict == "holds"
+    assert out["fine-tuning: no ttr effect after (dttr_jitter50)"].verdict == "holds"
+    periodic = out["fine-tuning: no ttr effect after (dttr_periodic)"]
+    assert periodic.verdict == "undecided" and periodic.reason.startswith("not judged: the gate fails (gate_periodic)")

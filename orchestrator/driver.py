@@ -126,6 +126,9 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     if before_work is not None:
         before_work()
     set_aside(layout, jobs, damaged, out)
+    for f in ledger.failures(layout):   # committed after all (its MLflow finish failed): the commit is the truth
+        if f["key"] in done:
+            ledger.clear_failure(layout, f["key"])
     # a job refused for its resources (`Slots.never_fits`) is not a failed computation: every run checks
     # it again against its own settings and cluster (`--set resources...` as the refusal suggests)
     failed_before = {f["key"]: f for f in ledger.failures(layout)

@@ -31,7 +31,7 @@ def cmd_status(args, sel) -> int:
     for j in jobs:
         cov.setdefault((j.study, j.stage), Counter({state: 0 for state in STATES}))[states[j.key]] += 1
     durations = stage_durations(layout, jobs)
-    fails = [f for f in ledger.failures(layout) if f["key"] in names]
+    fails = [f for f in ledger.failures(layout) if f["key"] in names and states[f["key"]] != "done"]
     live, gone = live_running(layout)
     runs = [r for r in live if r["key"] in names]
     interrupted = [r for r in gone if r["key"] in names and states[r["key"]] == "interrupted"]

@@ -293,3 +293,30 @@ def test_images_cpu_for_every_service_but_the_gpu_workers():
     assert "FROM kind-${KIND} AS image" in dockerfile
     assert "ASYNCWM_TORCH_SPEC=torch==2.13.0+cu128" in dockerfile and "ASYNCWM_TORCH_SPEC=torch==2.13.0+cpu" in dockerfile
     assert dockerfile.count('-m jobs.hardware --expect-cuda "${cuda}"') == 1   # checked at build, for either kind
+
+
+def test_a_committed_job_whose_mlflow_finish_fails_is_done_and_the_next_run_closes_it(monkeypatch, toy_job,
+                                                                                      capsys):
+    """MLflow going away between the commit and the run's finish: the job is done (the commit is the truth), no
+    failure is recorded, and the reconcile of the next run turns the RUNNING run FINISHED."""
+    from store import ledger
+    from store.reconcile import reconcile_runs
+    from store.tracking import JobRun
+    job, layout, uri, exp = toy_job
+    real = JobRun.finish
+
+    def unreachable(self, status="FINISHED", error=None):
+        if status == "FINISHED":
+            raise RuntimeError("API request to /api/2.0/mlflow/runs/update failed with error code 503")
+        return real(self, status, error)
+
+    monkeypatch.setattr(JobRun, "finish", unreachable)
+    out = execute(job.to_json(), str(layout.root), uri, exp, {"profile": "smoke", "device": "auto"})
+    assert out["status"] == "done" and out["note"] == "MLflow run left RUNNING", out
+    assert "committed, but its MLflow run could not be marked FINISHED" in capsys.readouterr().err
+    assert ledger.failures(layout) == [] and len(read_results(layout))
+    (run,) = MlflowClient(uri).search_runs([exp])
+    assert run.info.status == "RUNNING"
+    monkeypatch.undo()
+    assert reconcile_runs(uri, [exp], committed={job.key}) == {"finished": 1, "killed": 0}
+    assert MlflowClient(uri).get_run(run.info.run_id).info.status == "FINISHED"

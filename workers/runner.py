@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 import time
 import traceback
 from datetime import UTC, datetime
@@ -156,24 +157,40 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
         write_result(layout, job.study, job.stage, job.key, rows,
                      {**_prov(provenance), "started_at": started, "finished_at": datetime.now(UTC), "wall_s": wall,
                       "host": host, **where.provenance(), **out.timing}, artifacts=checksum_folder(artifact_folder(layout, job.stage, job.key)))
-        run.finish("FINISHED")
         ledger.clear_failure(layout, job.key)
-        return {"key": job.key, "status": "done", "wall_s": wall}
     except Exception as exc:  # noqa: BLE001 - every application error is recorded, none retried
-        if (full := store_error(exc, layout.root)) is not None:
-            return _store_ran_out(job, run, full, t0)
-        reason = redact(f"{type(exc).__name__}: {exc}")
-        tb = traceback.format_exc()
-        ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
-                                                "host": host}, reason, tb)
-        try:
-            curves.flush()
-            _log_artifact(run, log_path)
-        finally:
-            run.finish("FAILED", error=f"{reason}\n{tb}")
-        return {"key": job.key, "status": "failed", "reason": reason, "wall_s": time.perf_counter() - t0}
+        return _failed(job, layout, run, curves, log_path, exc, host, t0)
     finally:
         ledger.clear_running(layout, job.key)
+    # committed: the job is done whatever MLflow says now. A run that cannot be finished (the server
+    # went away) stays RUNNING, and the next `run` closes it as FINISHED (`store.reconcile`)
+    try:
+        run.finish("FINISHED")
+    except Exception as exc:  # noqa: BLE001 - the result is the truth of "done"
+        print(f"asyncwm: {job.name}: committed, but its MLflow run could not be marked FINISHED "
+              f"({redact(f'{type(exc).__name__}: {exc}')}); the next run closes it", file=sys.stderr)
+        return {"key": job.key, "status": "done", "wall_s": wall, "note": "MLflow run left RUNNING"}
+    return {"key": job.key, "status": "done", "wall_s": wall}
+
+
+def _failed(job: Job, layout: Layout, run: JobRun, curves: CurveLogger, log_path, exc: Exception, host: str,
+            t0: float) -> dict:
+    """A job whose stage raised: its failure recorded (reason and traceback) and its MLflow run FAILED (when
+    MLflow answers: an outage must not replace the job's own reason with the tracking error)."""
+    if (full := store_error(exc, layout.root)) is not None:
+        return _store_ran_out(job, run, full, t0)
+    reason = redact(f"{type(exc).__name__}: {exc}")
+    tb = "".join(traceback.format_exception(exc))
+    ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
+                                            "host": host}, reason, tb)
+    try:
+        curves.flush()
+        _log_artifact(run, log_path)
+        run.finish("FAILED", error=f"{reason}\n{tb}")
+    except Exception as mlflow_exc:  # noqa: BLE001 - the run stays RUNNING; the next `run` marks it KILLED
+        print(f"asyncwm: {job.name}: its MLflow run could not be marked FAILED "
+              f"({redact(f'{type(mlflow_exc).__name__}: {mlflow_exc}')})", file=sys.stderr)
+    return {"key": job.key, "status": "failed", "reason": reason, "wall_s": time.perf_counter() - t0}
 
 
 def _store_ran_out(job: Job, run: JobRun | None, what: str, t0: float) -> dict:

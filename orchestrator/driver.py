@@ -289,7 +289,7 @@ def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_u
     committed = committed_keys(layout)
     for job in pending.values():
         ledger.clear_running(layout, job.key)
-    counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed)
+    counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed, root=layout.store_id)
     late = {j.key for j in pending.values()} & committed
     print(f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started); MLflow runs "
           f"closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out, flush=True)

@@ -35,6 +35,14 @@ from store.redact import redact  # noqa: E402
 
 EXPERIMENT_PREFIX = "asyncwm-"
 KEY_TAG = "asyncwm.key"
+ROOT_TAG = "asyncwm.root"   # the store a run's job commits to: roots sharing one tracking server keep apart
+
+
+def of_root(run: Any, root: str | None) -> bool:
+    """Whether ``run`` belongs to the store ``root`` (None: any). A run without the tag (written before it
+    existed) belongs to every root, as it did then."""
+    tagged = run.data.tags.get(ROOT_TAG)
+    return root is None or tagged is None or tagged == root
 ERROR_TAG = "asyncwm.error"
 ATTEMPT_TAG = "asyncwm.attempt"
 SUPERSEDED_TAG = "asyncwm.superseded_by"

@@ -8,6 +8,7 @@ Opening a store (constructing a :class:`Layout`) sets this process's umask to
 from __future__ import annotations
 
 import os
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,15 +163,35 @@ class Layout:
         return self.root / "ledger"
 
     def ensure(self) -> Layout:
-        """Create the top-level folders (idempotent); returns ``self``."""
+        """Create the top-level folders and the store's id (idempotent); returns ``self``."""
         if self.remote is not None:
             self.remote.make_dirs(["results", "ledger/running", "ledger/failed", "artifacts"])
         for path in (self.results_dir, self.mlartifacts, self.report_dir, self.ledger_dir):
             path.mkdir(parents=True, exist_ok=True)
         (self.root / "artifacts").mkdir(parents=True, exist_ok=True)
+        if self.store_id is None:
+            new = uuid.uuid4().hex
+            if self.remote is not None:
+                self.remote.write_bytes(STORE_ID, new.encode())
+            else:
+                from store.atomic import atomic_write_text
+                atomic_write_text(self.root / STORE_ID, new + "\n")
         return self
 
+    @property
+    def store_id(self) -> str | None:
+        """This store's id (``<root>/store-id``, written by the first `ensure`): the MLflow runs of its jobs
+        carry it (tag ``asyncwm.root``), so stores sharing one tracking server leave each other's runs alone,
+        and a store moved or copied keeps its runs. None for a store older than the id."""
+        try:
+            raw = self.remote.read_bytes(STORE_ID) if self.remote is not None else (self.root / STORE_ID).read_bytes()
+        except OSError:
+            return None
+        text = raw.decode("utf-8", errors="replace").strip()
+        return text or None
 
+
+STORE_ID = "store-id"
 STORE_MARKS: tuple[str, ...] = ("manifest.json", "results", "ledger", "mlflow.db")   # what a store holds
 
 

@@ -18,20 +18,22 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from store._mlflow import KEY_TAG, RETIRED_TAG, all_runs, experiment_name, retry
+from store._mlflow import KEY_TAG, RETIRED_TAG, all_runs, experiment_name, of_root, retry
 
 
 def reconcile_runs(tracking_uri: str, experiment_ids: list[str], committed: set[str],
-                   live: set[str] = frozenset(), key: str | None = None) -> dict[str, int]:
-    """Resolve RUNNING runs (of one `key` only, if given); `live` keys (jobs running right now
-    elsewhere) are left alone."""
+                   live: set[str] = frozenset(), key: str | None = None, root: str | None = None) -> dict[str, int]:
+    """Resolve RUNNING runs (of one `key` only, if given) of the store `root` (its tag ``asyncwm.root``;
+    None: every run): another root's runs on a shared tracking server are not this root's to judge.
+    `live` keys (jobs running right now elsewhere) are left alone."""
     client = MlflowClient(tracking_uri=tracking_uri)
     where = "attributes.status = 'RUNNING'" + (f" and tags.`{KEY_TAG}` = '{key}'" if key else "")
-    stale = all_runs(client, experiment_ids, where)
+    stale = [r for r in all_runs(client, experiment_ids, where) if of_root(r, root)]
     counts = {"finished": 0, "killed": 0}
     if not stale:
         return counts
-    finished = {r.data.tags.get(KEY_TAG) for r in all_runs(client, experiment_ids, "attributes.status = 'FINISHED'")}
+    finished = {r.data.tags.get(KEY_TAG) for r in all_runs(client, experiment_ids, "attributes.status = 'FINISHED'")
+                if of_root(r, root)}
     for run in stale:
         key = run.data.tags.get(KEY_TAG)
         if key in live:
@@ -44,7 +46,7 @@ def reconcile_runs(tracking_uri: str, experiment_ids: list[str], committed: set[
     return counts
 
 
-def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: str) -> int:
+def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: str, root: str | None = None) -> int:
     """Mark KILLED, tagged ``asyncwm.retired = why``, the FINISHED runs of these jobs, whose results
     were just removed (invalidated) or set aside (quarantined): the committed result file is what
     "done" means, and MLflow mirrors it. Returns how many runs changed (0 when there is no such
@@ -56,7 +58,7 @@ def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: s
         if exp is None or not keys:
             continue
         for run in all_runs(client, [exp.experiment_id], "attributes.status = 'FINISHED'"):
-            if run.data.tags.get(KEY_TAG) in keys:
+            if run.data.tags.get(KEY_TAG) in keys and of_root(run, root):
                 rid = run.info.run_id
                 retry(lambda r=rid: client.set_tag(r, RETIRED_TAG, why))
                 retry(lambda r=rid: client.set_terminated(r, "KILLED"))
@@ -79,7 +81,7 @@ def retire_in_root(layout, jobs: Iterable, why: str, out) -> None:
               f"tracking server?) still say FINISHED until they are re-run", file=out)
         return
     try:
-        n = retire_runs(layout.mlflow_uri, keys_by_study, why)
+        n = retire_runs(layout.mlflow_uri, keys_by_study, why, root=layout.store_id)
     except (MlflowException, OSError, ValueError) as exc:   # e.g. a database of another MLflow version
         first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         print(f"asyncwm: warning: the MLflow runs of these jobs were not updated ({first}); they still say "

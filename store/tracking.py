@@ -38,6 +38,7 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
     ERROR_TAG,
     EXPERIMENT_PREFIX,
     KEY_TAG,
+    ROOT_TAG,
     SUPERSEDED_TAG,
     TERMINAL,
     all_runs,
@@ -49,6 +50,7 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
     flatten,
     is_sqlite,
     key_filter,
+    of_root,
     quiet_mlflow_logging,
     quote,
     retry,
@@ -136,11 +138,13 @@ def _get_or_create_experiment(client: MlflowClient, name: str, location: str | N
 class JobRun:
     """The MLflow run of one job attempt (worker side; process-safe, no global state)."""
 
-    def __init__(self, client: MlflowClient, run_id: str, experiment_id: str, key: str) -> None:
+    def __init__(self, client: MlflowClient, run_id: str, experiment_id: str, key: str,
+                 root: str | None = None) -> None:
         self.client = client
         self.run_id = run_id
         self.experiment_id = experiment_id
         self.key = key
+        self.root = root   # the store this run's job commits to (tag asyncwm.root), None: not known
         self.status: str = "RUNNING"
 
     @classmethod
@@ -168,14 +172,15 @@ class JobRun:
                     "driver before workers start (parallel first-time migrations fail)"
                 )
         client = MlflowClient(tracking_uri=tracking_uri)
-        previous = all_runs(client, [experiment_id], key_filter(key))
+        root = (tags or {}).get(ROOT_TAG)   # another root's runs of the same key (one server, two roots) stay
+        previous = [r for r in all_runs(client, [experiment_id], key_filter(key)) if of_root(r, root)]
         for run in previous:
             if run.info.status in ("RUNNING", "SCHEDULED"):
                 retry(lambda r=run: client.set_terminated(r.info.run_id, "KILLED"))
         all_tags = clean_tags(tags or {})
         all_tags.update({KEY_TAG: key, ATTEMPT_TAG: str(len(previous) + 1)})
         run = retry(lambda: client.create_run(experiment_id, run_name=run_name, tags=all_tags))
-        job_run = cls(client, run.info.run_id, experiment_id, key)
+        job_run = cls(client, run.info.run_id, experiment_id, key, root)
         if params:
             job_run.log_params(params)
         return job_run
@@ -242,7 +247,7 @@ class JobRun:
                 f"{key_filter(self.key)} and attributes.status = 'FINISHED'",
             )
             for run in others:
-                if run.info.run_id != self.run_id:
+                if run.info.run_id != self.run_id and of_root(run, self.root):
                     rid = run.info.run_id
                     retry(lambda r=rid: self.client.set_tag(r, SUPERSEDED_TAG, self.run_id))
                     retry(lambda r=rid: self.client.set_terminated(r, "KILLED"))

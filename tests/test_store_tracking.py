@@ -383,3 +383,35 @@ def test_reconcile_closes_a_committed_key_left_running(tmp_path):
     from mlflow import MlflowClient
     st = {r.data.tags["asyncwm.key"]: r.info.status for r in MlflowClient(uri).search_runs([eid])}
     assert st == {"k1": "FINISHED", "k2": "KILLED"}
+
+
+def test_two_stores_sharing_one_tracking_store_leave_each_others_runs_alone(tmp_path):
+    """Stores A and B run the same job (the same content-addressed key) against one tracking store. B's start,
+    finish and reconcile touch only B's runs: A's RUNNING run stays RUNNING and its FINISHED one FINISHED. A run
+    without the tag (written before it existed) is still every store's, as it was; a moved store keeps its id."""
+    from store.reconcile import reconcile_runs, retire_runs
+
+    uri = f"sqlite:///{tmp_path}/shared.db"
+    eid = init_tracking(uri, tmp_path / "art", ["act3"])["act3"]
+    a, b = Layout(tmp_path / "a").ensure(), Layout(tmp_path / "b").ensure()
+    assert a.store_id and b.store_id and a.store_id != b.store_id
+    tag = {"stage": "train"}
+    done_a = JobRun.start(uri, eid, "k", "train", {**tag, "asyncwm.root": a.store_id})
+    done_a.finish("FINISHED")
+    live_a = JobRun.start(uri, eid, "k2", "train", {**tag, "asyncwm.root": a.store_id})     # A is training k2
+    run_b = JobRun.start(uri, eid, "k", "train", {**tag, "asyncwm.root": b.store_id})
+    run_b.finish("FINISHED")                                # does not supersede A's FINISHED run of k
+    JobRun.start(uri, eid, "k2", "train", {**tag, "asyncwm.root": b.store_id})            # does not kill A's k2
+    assert reconcile_runs(uri, [eid], committed={"k"}, root=b.store_id) == {"finished": 0, "killed": 1}
+    client = MlflowClient(uri)
+    assert client.get_run(done_a.run_id).info.status == "FINISHED"
+    assert client.get_run(live_a.run_id).info.status == "RUNNING"
+    assert client.get_run(run_b.run_id).info.status == "FINISHED"
+    assert retire_runs(uri, {"act3": {"k"}}, "invalidated", root=b.store_id) == 1     # B's run of k only
+    assert client.get_run(done_a.run_id).info.status == "FINISHED"
+    legacy = JobRun.start(uri, eid, "k3", "train", tag)                                  # no store tag
+    assert reconcile_runs(uri, [eid], committed=set(), root=b.store_id)["killed"] == 1
+    assert client.get_run(legacy.run_id).info.status == "KILLED"
+    moved, id_a = tmp_path / "a-moved", a.store_id
+    (tmp_path / "a").rename(moved)
+    assert Layout(moved).store_id == id_a

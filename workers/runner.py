@@ -89,7 +89,7 @@ def open_tracking(root: str, tracking_uri: str, studies: list[str], committed: l
     artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
     try:
         exp_ids = init_tracking(tracking_uri, artifact_root, studies)
-        reconcile_runs(tracking_uri, list(exp_ids.values()), committed=set(committed))
+        reconcile_runs(tracking_uri, list(exp_ids.values()), committed=set(committed), root=layout.store_id)
     except Exception as exc:  # noqa: BLE001 - MLflow's errors come in many types; the user needs one line
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise TrackingUnavailable(redact(f"cannot open the MLflow tracking store {display_uri(tracking_uri)}: "
@@ -114,14 +114,14 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
         if is_committed(layout, job.study, job.stage, job.key):
             # a retry of an attempt killed between its commit and its MLflow finish: close that run
             from store.reconcile import reconcile_runs
-            reconcile_runs(tracking_uri, [experiment_id], committed={job.key}, key=job.key)
+            reconcile_runs(tracking_uri, [experiment_id], committed={job.key}, key=job.key, root=layout.store_id)
             return {"key": job.key, "status": "done", "skipped": True, "wall_s": 0.0}
         threads = max(1, int(round(job.resources.get("num_cpus", 1) or 1)))
         torch.set_num_threads(threads)
         started = datetime.now(UTC)
         ledger.mark_running(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
                                               "pid": os.getpid(), "host": host})
-        tags = {"asyncwm.key": job.key, "study": job.study, "stage": job.stage,
+        tags = {"asyncwm.key": job.key, "asyncwm.root": layout.store_id, "study": job.study, "stage": job.stage,
                 "profile": provenance.get("profile", ""), **{k: str(v) for k, v in job.cell.items()}}
         run = JobRun.start(tracking_uri, experiment_id, job.key, job.name, tags,
                            {"spec": job.spec, "deps": {r: d.key for r, d in job.deps.items()}})

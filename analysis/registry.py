@@ -193,13 +193,18 @@ def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: d
         table, missing = spec.build(inputs)
         write_table(table, report_dir / "tables", spec.name, spec.caption)
         out[spec.name] = (table, missing)
-        if not has_rows:
-            sections.append(pending_section(spec.title, spec.caption, missing))
-            continue
+        # the missing cells as of this report: written when there are any, else an earlier report's list goes
+        # (a stale one would name cells that are in by now)
         where = ""
         if len(missing):
             where = f"tables/{spec.name}_missing.csv"
             write_table(missing, report_dir / "tables", f"{spec.name}_missing", f"{spec.title}: missing cells")
+        else:
+            for suffix in (".csv", ".md", ".tex"):
+                (report_dir / "tables" / f"{spec.name}_missing{suffix}").unlink(missing_ok=True)
+        if not has_rows:
+            sections.append(pending_section(spec.title, spec.caption, missing))
+            continue
         drawn, notes = [], []
         for fig in spec.figures:
             try:

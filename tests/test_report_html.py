@@ -194,6 +194,9 @@ def test_missing_cells_folded_and_counted(tmp_path: Path) -> None:
     text = page.words
     assert "Missing cells: 696 (control: 696)" in text and "596 more in tables/act2_control_missing.csv" in text
     assert len(pd.read_csv(tmp_path / "tables" / "act2_control_missing.csv")) == 696
+    # the same report once every cell is in: the earlier list of missing cells goes with them
+    write_study_reports(tmp_path, [s for s in REPORTS if s.study == "act2"], inputs)
+    assert not any((tmp_path / "tables").glob("act2_control_missing.*"))
 
 
 def test_empty_root_report_is_short(tmp_path: Path) -> None:

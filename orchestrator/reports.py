@@ -83,7 +83,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},
         curves={(c.study, c.stage): step_metrics(layout.mlflow_uri, c.study, c.stage, c.metrics,
-                                                 _keys(jobs, c.study, c.stage))
+                                                 _keys(jobs, c.study, c.stage), root=layout.store_id)
                 for c in curves},
         saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
                for s in saved_of(studies)})

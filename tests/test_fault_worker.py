@@ -44,6 +44,14 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     fin = next(r for r in runs if r.info.status == "FINISHED")
     assert fin.data.metrics["resumed_from_epoch"] >= killed_at  # continued from its last epoch checkpoint
     assert fin.data.metrics["epochs_run"] == 12
+    # the curve the report draws is whole: epochs up to the resume point from the killed attempt, the rest
+    # from the finished one (each attempt flushes its points at every epoch's validation)
+    from store.layout import Layout
+    from store.tracking import step_metrics
+    curve = step_metrics(f"sqlite:///{root}/mlflow.db", "act3", "train", ["val_loss"], root=Layout(root).store_id)
+    assert list(curve["step"]) == list(range(1, 13))
+    killed = next(r for r in runs if r.info.status == "KILLED")
+    assert len(client.get_metric_history(killed.info.run_id, "val_loss")) >= killed_at
 
 
 def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path):

@@ -415,3 +415,32 @@ def test_two_stores_sharing_one_tracking_store_leave_each_others_runs_alone(tmp_
     moved, id_a = tmp_path / "a-moved", a.store_id
     (tmp_path / "a").rename(moved)
     assert Layout(moved).store_id == id_a
+
+
+def test_a_resumed_jobs_curve_joins_its_killed_attempts_points(tmp_path):
+    """Attempt 1 was killed after epochs 1-3, attempt 2 resumed and FINISHED epochs 3-5 (epoch 3 again): the curve
+    is epochs 1-5, epoch 3 from the finished attempt; a retired run of the key and another store's run add nothing."""
+    from store.tracking import step_metrics
+
+    uri = f"sqlite:///{tmp_path}/m.db"
+    eid = init_tracking(uri, tmp_path / "art", ["act1"])["act1"]
+    tags = {"stage": "train", "env": "Ant-v4", "rung": "F", "asyncwm.root": "store-a"}
+    retired = JobRun.start(uri, eid, "k", "train", tags)
+    retired.log_curve("val_loss", [(s, 9.0) for s in range(1, 6)])
+    retired.finish("FINISHED")
+    MlflowClient(uri).set_tag(retired.run_id, "asyncwm.retired", "invalidated")
+    time.sleep(0.01)
+    killed = JobRun.start(uri, eid, "k", "train", tags)          # start() marks the older RUNNING ones KILLED
+    killed.log_curve("val_loss", [(1, 1.0), (2, 0.8), (3, 0.7)])
+    time.sleep(0.01)
+    other = JobRun.start(uri, eid, "k", "train", {**tags, "asyncwm.root": "store-b"})
+    other.log_curve("val_loss", [(1, 5.0)])
+    other.finish("FINISHED")
+    time.sleep(0.01)
+    final = JobRun.start(uri, eid, "k", "train", tags)
+    assert MlflowClient(uri).get_run(killed.run_id).info.status == "KILLED"
+    final.log_curve("val_loss", [(3, 0.65), (4, 0.6), (5, 0.55)])
+    final.finish("FINISHED")
+    curve = step_metrics(uri, "act1", "train", ["val_loss"], root="store-a")
+    assert list(zip(curve["step"], curve["value"], strict=True)) == [(1, 1.0), (2, 0.8), (3, 0.65), (4, 0.6), (5, 0.55)]
+    assert set(curve["env"]) == {"Ant-v4"} and set(curve["key"]) == {"k"}

@@ -33,18 +33,22 @@ if TYPE_CHECKING:   # MLflow (through store.tracking) is imported where a job ru
     from store.tracking import JobRun
 
 CURVE_FLUSH = 500  # buffered step metrics per MLflow batch
+PER_STEP = ("train_loss", "train_return", "lr")   # streams logged every step; any other point ends an epoch
 SMALL_ARTIFACT = 256 * 1024   # JSON files of a job's folder up to this size are copied into its MLflow run
 
 
 class CurveLogger:
-    """Buffers (name, value, step) training-curve points and logs them in MLflow batches."""
+    """Buffers (name, value, step) training-curve points and logs them in MLflow batches: every
+    `CURVE_FLUSH` points and at every epoch-level point (a validation score, an evaluation), the
+    boundary where the job also writes its resume point, so a killed attempt's run holds its curve up
+    to where the next attempt resumes (`store.tracking.step_metrics` joins the two)."""
 
     def __init__(self, run: JobRun) -> None:
         self.run, self.buf = run, []
 
     def __call__(self, name: str, value: float, step: int) -> None:
         self.buf.append((name, float(value), int(step)))
-        if len(self.buf) >= CURVE_FLUSH:
+        if len(self.buf) >= CURVE_FLUSH or name not in PER_STEP:
             self.flush()
 
     def flush(self) -> None:

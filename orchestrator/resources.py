@@ -67,6 +67,7 @@ def stop_if_store_error(exc: BaseException, layout, jobs, out=sys.stderr) -> Non
         done = len(committed_keys(layout) & {j.key for j in jobs})
     except OSError:
         done = "?"
+    remedy = "free space" if what.startswith(("no space", "disk quota")) else "make the store writable"
     print(f"asyncwm: stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
-          f"free space, then resume with: asyncwm run --root {layout.display}", file=out, flush=True)
+          f"{remedy}, then resume with: asyncwm run --root {layout.display}", file=out, flush=True)
     raise StoreUnwritable(1) from None

@@ -42,6 +42,7 @@ def test_full_disk_stops_with_one_line_then_resumes(tmp_path):
         assert len(stops) == 1, p.stderr
         assert "no space left on device" in stops[0] and str(root) in stops[0]
         assert f"resume with: asyncwm run --root {root}" in stops[0] and " of 28 jobs done" in stops[0]
+        assert "free space, then resume" in stops[0]
         committed = sorted((root / "results").rglob("*.parquet"))
         subprocess.run(["mount", "-o", "remount,size=256m", str(mnt)], check=True)   # space is there again
         assert subprocess.run([sys.executable, "-m", "orchestrator.cli", "verify", "--root", str(root)],
@@ -53,3 +54,16 @@ def test_full_disk_stops_with_one_line_then_resumes(tmp_path):
         assert cli("verify", "--root", str(root)).returncode == 0
     finally:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_read_only_store_is_told_to_become_writable_not_to_free_space(tmp_path, capsys):
+    import errno
+
+    from orchestrator.resources import StoreUnwritable, stop_if_store_error
+    from store.layout import Layout
+    layout = Layout(tmp_path / "root")
+    exc = OSError(errno.EROFS, "Read-only file system", str(layout.root / "results" / "x.parquet"))
+    with pytest.raises(StoreUnwritable):
+        stop_if_store_error(exc, layout, [])
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("asyncwm: stopped: read-only file system:") and "make the store writable, then resume" in line

@@ -78,7 +78,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
     studies = reported({(j.study, j.stage) for j in jobs})
     curves = curves_of(studies)
     if curves:   # only Act 1 draws training curves; MLflow takes 1.5-4 s to import, so only then
-        from store.tracking import step_metrics
+        from store.curves import step_metrics
     inputs = Inputs(
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},

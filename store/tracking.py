@@ -21,7 +21,7 @@ import contextlib
 import fcntl
 import os
 import time
-from collections.abc import Collection, Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,13 +32,11 @@ from mlflow.entities import Metric, Param, RunTag
 from mlflow.exceptions import MlflowException
 from mlflow.utils.validation import MAX_METRICS_PER_BATCH, MAX_PARAMS_TAGS_PER_BATCH
 
-from jobs.names import CELL_FIELDS
 from store._mlflow import (  # also sets MLflow's environment defaults (read lazily by MLflow)
     ATTEMPT_TAG,
     ERROR_TAG,
     EXPERIMENT_PREFIX,
     KEY_TAG,
-    RETIRED_TAG,
     ROOT_TAG,
     SUPERSEDED_TAG,
     TERMINAL,
@@ -337,53 +335,6 @@ def search(
     return _tidy(df, metrics, params)
 
 
-def step_metrics(tracking_uri: str, study: str, stage: str, metrics: Iterable[str],
-                 keys: Collection[str] | None = None, root: str | None = None) -> pd.DataFrame:
-    """Histories of ``metrics`` of the jobs of one (study, stage) with a FINISHED run (only ``keys`` when
-    given; only the store ``root``'s runs), long: ``key``, the cell fields (tag text, None when absent),
-    ``metric``, ``step``, ``value``.
-
-    A job resumed after a killed or failed attempt finished a run that holds only the steps after its
-    resume point; the earlier attempts' points (runs of the key that are neither retired nor superseded,
-    started before the FINISHED one) fill in the steps it lacks, so a curve is whole, not cut at the resume."""
-    columns = ["key", *CELL_FIELDS, "metric", "step", "value"]
-    db = sqlite_path(tracking_uri) if is_sqlite(tracking_uri) else None
-    if db is not None and not db.is_file():   # nothing ran yet: never create the database here
-        return pd.DataFrame(columns=columns)
-    client = MlflowClient(tracking_uri=check_uri(tracking_uri, "tracking URI"))
-    exp = client.get_experiment_by_name(experiment_name(study))
-    if exp is None:
-        return pd.DataFrame(columns=columns)
-    runs = [r for r in all_runs(client, [exp.experiment_id], f"tags.stage = {quote(stage)}") if of_root(r, root)]
-    by_key: dict[str, list] = {}
-    for run in runs:
-        key = run.data.tags.get(KEY_TAG)
-        if key is not None and (keys is None or key in keys):
-            by_key.setdefault(key, []).append(run)
-    rows = []
-    for key, key_runs in by_key.items():
-        finished = [r for r in key_runs if r.info.status == "FINISHED"]
-        if not finished:
-            continue
-        final = max(finished, key=lambda r: r.info.start_time)
-        earlier = sorted((r for r in key_runs if r.info.status in ("KILLED", "FAILED")
-                          and r.info.start_time < final.info.start_time
-                          and RETIRED_TAG not in r.data.tags and SUPERSEDED_TAG not in r.data.tags),
-                         key=lambda r: r.info.start_time, reverse=True)
-        cell = {f: final.data.tags.get(f) for f in CELL_FIELDS}
-        for metric in metrics:
-            points: dict[int, float] = {}
-            for run in [final, *earlier]:   # the latest attempt's value of a step wins
-                if metric not in run.data.metrics:
-                    continue
-                history = retry(lambda r=run.info.run_id, m=metric: client.get_metric_history(r, m))
-                for p in history:
-                    points.setdefault(int(p.step), float(p.value))
-            rows += [{"key": key, **cell, "metric": metric, "step": step, "value": value}
-                     for step, value in sorted(points.items())]
-    return pd.DataFrame(rows, columns=columns)
-
-
 def _tidy(df: pd.DataFrame, metrics: list[str] | None, params: bool) -> pd.DataFrame:
     base = ["run_id", "run_name", "experiment_id", "status", "start_time", "end_time"]
     if df.empty and not len(df.columns):
@@ -416,5 +367,4 @@ __all__ = [
     "flatten",
     "init_tracking",
     "search",
-    "step_metrics",
 ]

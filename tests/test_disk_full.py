@@ -56,14 +56,16 @@ def test_full_disk_stops_with_one_line_then_resumes(tmp_path):
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-def test_a_read_only_store_is_told_to_become_writable_not_to_free_space(tmp_path, capsys):
+def test_a_read_only_store_is_told_to_become_writable_not_to_free_space(tmp_path):
     import errno
+    import io
 
     from orchestrator.resources import StoreUnwritable, stop_if_store_error
     from store.layout import Layout
     layout = Layout(tmp_path / "root")
     exc = OSError(errno.EROFS, "Read-only file system", str(layout.root / "results" / "x.parquet"))
+    out = io.StringIO()
     with pytest.raises(StoreUnwritable):
-        stop_if_store_error(exc, layout, [])
-    line = capsys.readouterr().err.strip()
+        stop_if_store_error(exc, layout, [], out)
+    line = out.getvalue().strip()
     assert line.startswith("asyncwm: stopped: read-only file system:") and "make the store writable, then resume" in line

@@ -46,8 +46,8 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     assert fin.data.metrics["epochs_run"] == 12
     # the curve the report draws is whole: epochs up to the resume point from the killed attempt, the rest
     # from the finished one (each attempt flushes its points at every epoch's validation)
+    from store.curves import step_metrics
     from store.layout import Layout
-    from store.tracking import step_metrics
     curve = step_metrics(f"sqlite:///{root}/mlflow.db", "act3", "train", ["val_loss"], root=Layout(root).store_id)
     assert list(curve["step"]) == list(range(1, 13))
     killed = next(r for r in runs if r.info.status == "KILLED")

@@ -420,7 +420,7 @@ def test_two_stores_sharing_one_tracking_store_leave_each_others_runs_alone(tmp_
 def test_a_resumed_jobs_curve_joins_its_killed_attempts_points(tmp_path):
     """Attempt 1 was killed after epochs 1-3, attempt 2 resumed and FINISHED epochs 3-5 (epoch 3 again): the curve
     is epochs 1-5, epoch 3 from the finished attempt; a retired run of the key and another store's run add nothing."""
-    from store.tracking import step_metrics
+    from store.curves import step_metrics
 
     uri = f"sqlite:///{tmp_path}/m.db"
     eid = init_tracking(uri, tmp_path / "art", ["act1"])["act1"]

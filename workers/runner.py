@@ -41,7 +41,7 @@ class CurveLogger:
     """Buffers (name, value, step) training-curve points and logs them in MLflow batches: every
     `CURVE_FLUSH` points and at every epoch-level point (a validation score, an evaluation), the
     boundary where the job also writes its resume point, so a killed attempt's run holds its curve up
-    to where the next attempt resumes (`store.tracking.step_metrics` joins the two)."""
+    to where the next attempt resumes (`store.curves.step_metrics` joins the two)."""
 
     def __init__(self, run: JobRun) -> None:
         self.run, self.buf = run, []

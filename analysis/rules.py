@@ -18,6 +18,7 @@ COLUMNS = ["prediction", "setting", "verdict", "estimate", "low", "high", "n", "
            "test", "p_bound", "reason"]   # the verdict right after what it is about: readable without scrolling
 NO_INTERVAL = "fewer than 2 pairs: no interval"
 NOT_DONE = "no complete pairs (cell not planned, or not run yet)"
+INCOMPLETE = "planned cells of its scope have no result"   # a verdict waiting for them (`_Act.complete`)
 EMPTY = PairedInterval(mean=math.nan, half_width=math.nan, low=math.nan, high=math.nan, n=0, sd=math.nan)
 
 

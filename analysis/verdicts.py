@@ -46,6 +46,7 @@ from analysis.rules import (  # noqa: F401  (re-exported: the verdicts' vocabula
     EMPTY,
     FAILS,
     HOLDS,
+    INCOMPLETE,
     NO_INTERVAL,
     NOT_DONE,
     NOT_RUN,
@@ -98,10 +99,10 @@ class _Act:
             return v
         where = f"tables/{self.table_name}_missing.csv"
         if v.verdict in (HOLDS, FAILS):
-            reason = f"{k} planned cells of its scope have no result ({where}); on the complete pairs alone it " \
+            reason = f"{k} {INCOMPLETE} ({where}); on the complete pairs alone it " \
                      f"{v.verdict}: {v.reason}"
             return Verdict(**{**asdict(v), "verdict": UNDECIDED, "reason": reason})
-        return Verdict(**{**asdict(v), "reason": f"{v.reason}; {k} planned cells of its scope have no result ({where})"})
+        return Verdict(**{**asdict(v), "reason": f"{v.reason}; {k} {INCOMPLETE} ({where})"})
 
     def row(self, **keys: str) -> pd.Series | None:
         if self.table is None or self.table.empty:

@@ -305,7 +305,8 @@ def cmd_report(args, sel: Selection) -> int:
         return 2
     for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
         if name == "verdicts":   # its rows read the other tables: say how many wait for missing cells
-            waiting = int(table["reason"].astype(str).str.contains("planned cells of its scope have no result").sum())
+            from analysis.rules import INCOMPLETE
+            waiting = int(table["reason"].astype(str).str.contains(INCOMPLETE, regex=False).sum())
             print(f"verdicts: {len(table)} rows" + (f", {waiting} undecided until their missing cells are in"
                                                      if waiting else ""))
             continue

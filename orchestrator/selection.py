@@ -195,7 +195,7 @@ def select(args, command: str, layout, warn=None) -> Selection:
         # `run` without --profile changes the last recorded run: its study (unless --study is given) and
         # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans
         # that run, not every study of the profile with that run's own overrides dropped
-        last_profile, last_sets, last_study = _record_of(recorded[-1])
+        _, last_sets, last_study = _record_of(recorded[-1])
         sets, study = [*last_sets, *(s for s in sets if s not in last_sets)], args.study or last_study
         print(f"asyncwm: re-planning the last run recorded in {layout.display} with the flags given: "
               f"{describe(profile, sets, study)}", file=warn)
@@ -239,10 +239,7 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
         return None, 2
     if layout.remote is None:
         from store.layout import root_problem
-        # `run` writes there; `plan` only reads, but a file as root cannot be planned against either
-        problem = root_problem(layout.root, must_exist) if must_exist or command == "run" else \
-            (root_problem(layout.root, False) if layout.root.is_file() else None)
-        if problem is not None:
+        if (problem := root_problem(layout.root, must_exist, writes=command == "run")) is not None:
             print(f"asyncwm: error: {problem[1]}", file=err)
             return None, problem[0]
     try:

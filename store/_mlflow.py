@@ -36,6 +36,10 @@ from store.redact import redact  # noqa: E402
 EXPERIMENT_PREFIX = "asyncwm-"
 KEY_TAG = "asyncwm.key"
 ROOT_TAG = "asyncwm.root"   # the store a run's job commits to: roots sharing one tracking server keep apart
+ERROR_TAG = "asyncwm.error"
+ATTEMPT_TAG = "asyncwm.attempt"
+SUPERSEDED_TAG = "asyncwm.superseded_by"
+RETIRED_TAG = "asyncwm.retired"      # why a FINISHED run no longer stands for a committed result
 
 
 def of_root(run: Any, root: str | None) -> bool:
@@ -43,10 +47,8 @@ def of_root(run: Any, root: str | None) -> bool:
     existed) belongs to every root, as it did then."""
     tagged = run.data.tags.get(ROOT_TAG)
     return root is None or tagged is None or tagged == root
-ERROR_TAG = "asyncwm.error"
-ATTEMPT_TAG = "asyncwm.attempt"
-SUPERSEDED_TAG = "asyncwm.superseded_by"
-RETIRED_TAG = "asyncwm.retired"      # why a FINISHED run no longer stands for a committed result
+
+
 TERMINAL = ("FINISHED", "FAILED", "KILLED")
 
 _T = TypeVar("_T")

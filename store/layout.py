@@ -217,13 +217,14 @@ def _foreign(root: Path) -> list[str]:
                   if not p.name.startswith(".") and not p.name.endswith((".yaml", ".yml")) and p.name not in keep)
 
 
-def root_problem(root: Path, must_exist: bool) -> tuple[int, str] | None:
+def root_problem(root: Path, must_exist: bool, writes: bool = True) -> tuple[int, str] | None:
     """(exit status, message) when the local path ``root`` cannot be a store root for a command, else None.
 
     A file is never a root (2). A folder that holds no store: an error for a command that reads one
-    (``must_exist``: 1, naming any stores one level down), and for one that would write there when it
+    (``must_exist``: 1, naming any stores one level down), and for one that ``writes`` there when it
     holds other files (2: a store never mixes with them); an absent folder, or one with nothing but dotfiles,
-    profile files, a lock or a quarantine, is a new store."""
+    profile files, a lock or a quarantine, is a new store. A command that neither needs a store nor
+    writes (``plan``) is refused only a file."""
     root = Path(root)
     if root.exists() and not root.is_dir():
         return 2, f"--root {root} is a file, not a store folder"
@@ -238,7 +239,7 @@ def root_problem(root: Path, must_exist: bool) -> tuple[int, str] | None:
                 "; nothing has run there")
         return 1, (f"no store at {root}: the folder holds no asyncwm store (no manifest.json, results/, ledger/ "
                    f"or mlflow.db){hint}")
-    if root.is_dir() and (other := _foreign(root)):
+    if writes and root.is_dir() and (other := _foreign(root)):
         inner = stores_under(root)
         hint = f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else ""
         shown = ", ".join(other[:5]) + (", …" if len(other) > 5 else "")

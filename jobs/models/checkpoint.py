@@ -8,11 +8,11 @@ sibling `<name>.json` carries the same metadata for people and scripts.
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save
+from safetensors.torch import load, save
 
 from jobs.atomic import atomic_write_bytes, atomic_write_text
 from jobs.models.gpt import WorldModel, WorldModelConfig
@@ -29,10 +29,15 @@ def save_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict) -> No
 
 
 def load_tensors(path: Path, device: torch.device | str = "cpu") -> tuple[dict[str, torch.Tensor], dict]:
-    """Tensors and embedded metadata of a file written by `save_tensors`."""
-    with safe_open(str(path), framework="pt", device=str(device)) as f:
-        header = f.metadata() or {}
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    """Tensors and embedded metadata of a file written by `save_tensors`.
+
+    The file is read into memory whole (a few MB) rather than memory-mapped as `safe_open` does:
+    the tensors then own their memory, whatever happens to the file or its file system afterwards.
+    """
+    data = Path(path).read_bytes()
+    tensors = {k: v.to(device) for k, v in load(data).items()}   # safetensors refuses a foreign header
+    (n,) = struct.unpack("<Q", data[:8])   # the format: an 8-byte little-endian header size, then its JSON
+    header = json.loads(data[8:8 + n]).get("__metadata__") or {}
     if META_KEY not in header:
         raise ValueError(f"{path} has no {META_KEY!r} metadata; not an asyncwm checkpoint")
     return tensors, json.loads(header[META_KEY])

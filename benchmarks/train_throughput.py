@@ -13,7 +13,9 @@ Measures, side by side in one run (rounds interleaved, so background load hits a
   fusion of the rest could gain (at most the plain loop / the matmul part);
 - with `--compile`, the project step at that precision with its loss under `torch.compile`
   (inductor: the elementwise work between matmuls fused into generated kernels), timed and split
-  the same way; it compiles first (tens of seconds), and jobs do not use it.
+  the same way; it compiles first (tens of seconds), and jobs do not use it; `--max-autotune`
+  compiles it with inductor's max-autotune instead, its matmuls then chosen between ATen and
+  inductor's own C++ GEMM templates (AMX micro-kernels, elementwise work fused into the GEMM).
 
 Usage: python benchmarks/train_throughput.py [--device cpu] [--steps 20] [--threads 2]
 """
@@ -140,6 +142,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-profile", dest="profile", action="store_false", help="skip the torch.profiler top 10")
     p.add_argument("--compile", action="store_true",
                    help="also time the step at the auto precision with its loss under torch.compile (compiles first)")
+    p.add_argument("--max-autotune", action="store_true",
+                   help="with --compile: inductor's max-autotune, matmuls from ATen or its C++ GEMM templates")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -154,7 +158,13 @@ def main(argv: list[str] | None = None) -> None:
                 "project fp32": project_step(cfg, batch, "fp32", device),
                 "project bf16, attention=sdpa": project_step(cfg, batch, "bf16", device, "sdpa"),
                 "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
-    compiled = f"project {auto}, torch.compile"
+    compiled = f"project {auto}, torch.compile" + (" (max-autotune)" if args.max_autotune else "")
+    if args.max_autotune and not args.compile:
+        p.error("--max-autotune needs --compile")
+    if args.max_autotune:
+        import torch._inductor.config as inductor_config
+        inductor_config.max_autotune = True
+        inductor_config.max_autotune_gemm_backends = "CPP,ATEN"
     if args.compile:
         variants[compiled] = project_step(cfg, batch, auto, device, compile_loss=True)
     print(f"cpu: {hardware.cpu_summary()}")

@@ -135,3 +135,26 @@ def test_checkpoint_writer_uses_unique_temp_names(tmp_path: Path) -> None:
     tensors, meta = load_tensors(path)
     assert meta == {"epoch": 1} and torch.equal(tensors["w"], torch.ones(2))
     assert squatter.read_bytes() == b"another writer's half file" and _temps(tmp_path) == []
+
+
+def test_loaded_checkpoint_tensors_do_not_depend_on_the_file_afterwards(tmp_path: Path) -> None:
+    """A checkpoint's tensors own their memory: the file truncated (a full or remounted file
+    system, another writer) after loading leaves them intact. Memory-mapped tensors, as
+    `safe_open` gives, die with SIGBUS on first touch here; so this runs in a child process."""
+    import subprocess
+    import sys
+    code = (
+        "import os, sys, torch\n"
+        "from pathlib import Path\n"
+        "from jobs.models.checkpoint import load_tensors, save_tensors\n"
+        "p = Path(sys.argv[1])\n"
+        "w = torch.arange(1_000_000, dtype=torch.float32)\n"
+        "save_tensors(p, {'w': w}, {'epoch': 3})\n"
+        "tensors, meta = load_tensors(p)\n"
+        "os.truncate(p, 0)\n"
+        "assert torch.equal(tensors['w'], w) and meta == {'epoch': 3}\n"
+        "print('intact')\n")
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path / "epoch.safetensors")], capture_output=True,
+                       text=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)}, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "intact", (p.returncode, p.stderr[-2000:])

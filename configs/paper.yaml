@@ -2,7 +2,7 @@
 # profile (local, smoke, or a FILE.yaml of yours) names `base: paper` (or another profile) and the fields it changes.
 name: paper
 precision: auto        # auto | bf16 | fp32 for world-model training/inference. auto: bf16 where it is faster
-                       # (CUDA with bf16; a CPU with AMX-BF16, or AVX512-BF16 when a measured probe says so), else fp32
+                       # (CUDA with native bf16; a CPU with AMX-BF16, or AVX512-BF16 when a measured probe says so), else fp32
 device: auto           # auto | cpu | cuda. A task reserving a GPU (num_gpus > 0) needs CUDA and fails with the
                        # reason where it is missing; a task reserving none runs on the CPU. cpu: every task on the CPU
 max_jobs: 20000        # a plan with more jobs is refused (raise it for a bigger grid)

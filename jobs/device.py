@@ -65,7 +65,9 @@ def resolve_precision(setting: str, device: torch.device | str) -> str:
     if setting != "auto":
         return setting
     if torch.device(device).type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        # native bf16 only (Ampere and later): torch also says True where it emulates bf16 (V100, T4),
+        # where it runs slower than fp32
+        return "bf16" if torch.cuda.is_bf16_supported(including_emulation=False) else "fp32"
     return "bf16" if hardware.cpu_bf16_faster() else "fp32"
 
 

@@ -110,7 +110,7 @@ def cuda_facts() -> dict:
              "device_count": torch.cuda.device_count() if available else 0, "gpus": []}
     if available:
         facts["gpus"] = [torch.cuda.get_device_name(i) for i in range(facts["device_count"])]
-        facts["bf16"] = bool(torch.cuda.is_bf16_supported())
+        facts["bf16"] = bool(torch.cuda.is_bf16_supported(including_emulation=False))   # native, not emulated
     return facts
 
 

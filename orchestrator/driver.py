@@ -34,6 +34,8 @@ from store.redact import redact
 from store.results import committed_keys
 from workers.job import Job
 
+RESIZE_S = 5.0   # a cluster joined with --address: how often the driver re-reads its size
+
 
 @dataclass
 class RunSummary:
@@ -203,8 +205,17 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # queue keeps that order
     waiting = {j.key: j for j in submission_order(jobs, runnable, measured)}
     slots = Slots(cpus, float(resources.get("GPU", 0.0)))
+    sized_at = time.monotonic()
     try:
         while (waiting or pending) and not stop.name:
+            if address is not None and time.monotonic() - sized_at >= RESIZE_S:
+                # a cluster joined with --address gains and loses nodes while the run goes on (its
+                # workers may join after the driver started): what fits follows its size now
+                sized_at = time.monotonic()
+                now = ray.cluster_resources()
+                if slots.resize(float(now.get("CPU", 0.0)), float(now.get("GPU", 0.0))):
+                    print(f"asyncwm: the Ray cluster now has {slots.cpus:g} CPU and {slots.gpus:g} GPU",
+                          file=out, flush=True)
             for key in list(waiting):
                 j = waiting[key]
                 if any(d in summary.failed or d in blocked for d in j.dep_keys()):

@@ -160,6 +160,12 @@ class Slots:
         return (f"needs {cpu:g} CPU and {gpu:g} GPU (resources.{job.stage}) but the Ray cluster has "
                 f"{self.cpus:g} CPU and {self.gpus:g} GPU in all, so it could never start; {fix}")
 
+    def resize(self, cpus: float, gpus: float) -> bool:
+        """The cluster's size now (nodes joined or left); what runs keeps its share. True if it changed."""
+        changed = (cpus, gpus) != (self.cpus, self.gpus)
+        self.cpus, self.gpus = cpus, gpus
+        return changed
+
     def take(self, job: Job) -> None:
         self.used_cpus += float(job.resources.get("num_cpus") or 0)
         self.used_gpus += float(job.resources.get("num_gpus") or 0)

@@ -91,6 +91,9 @@ def test_explicit_precisions_stay_and_auto_follows_the_device(monkeypatch):
     assert resolve_precision("auto", "cuda") == "bf16"
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
     assert resolve_precision("auto", torch.device("cuda", 0)) == "fp32"
+    # a pre-Ampere GPU (V100, T4): torch emulates bf16 there and says so only when asked for native
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: including_emulation)
+    assert resolve_precision("auto", "cuda") == "fp32"
     with pytest.raises(ValueError, match="unknown precision"):
         resolve_precision("fp16", "cpu")
     with pytest.raises(ValueError, match="unknown precision 'auto'"):

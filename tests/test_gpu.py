@@ -40,7 +40,8 @@ def history(outcome) -> list[dict]:
 
 def test_a_gpu_job_is_placed_on_cuda_with_bf16():
     assert job_device("auto", 0.125) == "cuda" and job_device("auto", 0) == "cpu"
-    assert resolve_precision("auto", "cuda") == ("bf16" if torch.cuda.is_bf16_supported() else "fp32")
+    assert resolve_precision("auto", "cuda") == ("bf16" if torch.cuda.is_bf16_supported(including_emulation=False)
+                                                 else "fp32")
 
 
 def test_two_epochs_of_bf16_training_on_cuda(tmp_path):

@@ -226,7 +226,7 @@ def cmd_run(args, sel: Selection) -> int:
         print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
               "the default sqlite file lives under a local root)", file=sys.stderr)
         return 2
-    from orchestrator.endpoints import http_endpoint, ray_endpoint, unreachable
+    from store.endpoints import http_endpoint, ray_endpoint, unreachable
     from store.redact import display_uri
     if args.address and (why := unreachable(ray_endpoint(args.address))):
         print(f"asyncwm: error: no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
@@ -251,7 +251,7 @@ def cmd_run(args, sel: Selection) -> int:
         if layout.remote is None:   # (a filesystem-URI root's lock is per host: another host may drive it)
             manifest.close_open_runs(layout)
         started["id"] = manifest.start_run(layout, manifest_profile(sel.profile), sel.sets, sel.study,
-                                           sel.cfg.model_dump(mode="json"), code_version())
+                                           sel.cfg.model_dump(mode="json"), code_version(), args.tracking_uri)
 
     outcome, summary = "crashed", None
     try:

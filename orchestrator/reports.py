@@ -6,6 +6,7 @@ the provenance of the planned jobs, and the budgets; `analysis` turns them into 
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 import pandas as pd
@@ -70,6 +71,12 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,
                              for j in jobs], columns=["study", "stage", "key", "state"]))
 
 
+def server_down(tracking_uri: str) -> str | None:
+    """Why no MLflow server answers at an http(s) tracking URI (a TCP connect), or None."""
+    from store.endpoints import http_endpoint, unreachable
+    return unreachable(http_endpoint(tracking_uri))
+
+
 def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = (),
                   runs: Sequence[tuple[str, list[str], str]] | None = None) -> dict:
     """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}.
@@ -78,12 +85,17 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
     studies = reported({(j.study, j.stage) for j in jobs})
     curves = curves_of(studies)
     if curves:   # only Act 1 draws training curves; MLflow takes 1.5-4 s to import, so only then
-        from store.curves import step_metrics
+        from store.curves import no_curves, step_metrics
+    down = server_down(layout.mlflow_uri) if curves else None
+    if down:
+        from store.redact import display_uri
+        print(f"asyncwm: warning: no MLflow server answers at {display_uri(layout.mlflow_uri)} ({down}), where "
+              f"this root's runs logged: the training-curve figures are left out", file=sys.stderr)
     inputs = Inputs(
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},
-        curves={(c.study, c.stage): step_metrics(layout.mlflow_uri, c.study, c.stage, c.metrics,
-                                                 _keys(jobs, c.study, c.stage), root=layout.store_id)
+        curves={(c.study, c.stage): no_curves() if down else step_metrics(
+                    layout.mlflow_uri, c.study, c.stage, c.metrics, _keys(jobs, c.study, c.stage), root=layout.store_id)
                 for c in curves},
         saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
                for s in saved_of(studies)})

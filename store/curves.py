@@ -24,6 +24,11 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
 from store.redact import check_uri
 
 
+def no_curves() -> pd.DataFrame:
+    """What `step_metrics` gives when there is nothing to read: no rows, its columns."""
+    return pd.DataFrame(columns=["key", *CELL_FIELDS, "metric", "step", "value"])
+
+
 def step_metrics(tracking_uri: str, study: str, stage: str, metrics: Iterable[str],
                  keys: Collection[str] | None = None, root: str | None = None) -> pd.DataFrame:
     """Histories of ``metrics`` of the jobs of one (study, stage) with a FINISHED run (only ``keys`` when
@@ -33,10 +38,10 @@ def step_metrics(tracking_uri: str, study: str, stage: str, metrics: Iterable[st
     A job resumed after a killed or failed attempt finished a run that holds only the steps after its
     resume point; the earlier attempts' points (runs of the key that are neither retired nor superseded,
     started before the FINISHED one) fill in the steps it lacks, so a curve is whole, not cut at the resume."""
-    columns = ["key", *CELL_FIELDS, "metric", "step", "value"]
+    columns = list(no_curves().columns)
     db = sqlite_path(tracking_uri) if is_sqlite(tracking_uri) else None
     if db is not None and not db.is_file():   # nothing ran yet: never create the database here
-        return pd.DataFrame(columns=columns)
+        return no_curves()
     client = MlflowClient(tracking_uri=check_uri(tracking_uri, "tracking URI"))
     exp = client.get_experiment_by_name(experiment_name(study))
     if exp is None:

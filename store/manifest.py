@@ -69,6 +69,13 @@ def read_runs(layout: Layout) -> list[dict[str, Any]]:
     return _parse(raw)[0] if raw else []
 
 
+def recorded_tracking_uri(layout: Layout) -> str | None:
+    """The tracking server the root's last run logged to, or None (it used the root's own database)."""
+    runs = read_runs(layout)
+    uri = runs[-1].get("tracking_uri") if runs else None
+    return uri if isinstance(uri, str) and uri else None
+
+
 def problem(layout: Layout) -> str | None:
     """Why the root's manifest cannot be read (None: it reads, or there is none). Commands warn with it; the
     next `run` keeps an undecodable file aside (`set_aside_unreadable`) rather than write over the history,
@@ -103,12 +110,16 @@ def _write(layout: Layout, runs: list[dict[str, Any]]) -> None:
 
 
 def start_run(layout: Layout, profile: str, sets: list[str], study: str, config: dict[str, Any],
-              code_version: str) -> str:
-    """Append an entry for a run starting now (an unreadable manifest is kept aside first); returns its id."""
+              code_version: str, tracking_uri: str | None = None) -> str:
+    """Append an entry for a run starting now (an unreadable manifest is kept aside first); returns its id.
+
+    `tracking_uri`: the MLflow server the run logs to (`run --tracking-uri`, free of credentials), which
+    the reading commands then use for this root (`recorded_tracking_uri`)."""
     set_aside_unreadable(layout)
     run_id = uuid.uuid4().hex[:12]
     entry = {"id": run_id, "profile": profile, "sets": list(sets), "study": study, "config": config,
-             "code_version": code_version, "host": socket.gethostname(), "pid": os.getpid(), "started_at": _now()}
+             "code_version": code_version, "host": socket.gethostname(), "pid": os.getpid(), "started_at": _now(),
+             **({"tracking_uri": tracking_uri} if tracking_uri else {})}
     _write(layout, [*read_runs(layout), entry])
     return run_id
 

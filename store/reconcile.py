@@ -68,15 +68,22 @@ def retire_runs(tracking_uri: str, keys_by_study: Mapping[str, set[str]], why: s
 
 def retire_in_root(layout, jobs: Iterable, why: str, out) -> None:
     """:func:`retire_runs` of ``jobs`` (anything with ``study`` and ``key``: jobs, damage records) on the
-    root's own MLflow database, when it has one (a tracking server named with ``run --tracking-uri``
-    is not known here: said on ``out``)."""
+    tracking server the root's runs logged to (``run --tracking-uri``, recorded in its manifest) or
+    else on the root's own MLflow database, when it has one; what could not be done is said on ``out``."""
     keys_by_study: dict[str, set[str]] = {}
     for job in jobs:
         keys_by_study.setdefault(job.study, set()).add(job.key)
     if not keys_by_study:
         return
     db = None if layout.remote is not None else Path(layout.root) / "mlflow.db"
-    if db is None or not db.is_file():
+    if layout.tracking_uri_override:
+        from store.endpoints import http_endpoint, unreachable
+        from store.redact import display_uri
+        if why_down := unreachable(http_endpoint(layout.mlflow_uri)):   # a dead server: minutes of retries
+            print(f"asyncwm: warning: no MLflow server answers at {display_uri(layout.mlflow_uri)} ({why_down}); "
+                  f"the MLflow runs of these jobs still say FINISHED until they are re-run", file=out)
+            return
+    elif db is None or not db.is_file():
         print(f"asyncwm: note: no MLflow database under {layout.display}; the MLflow runs of these jobs (on a "
               f"tracking server?) still say FINISHED until they are re-run", file=out)
         return

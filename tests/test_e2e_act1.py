@@ -61,3 +61,42 @@ def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
         assert (root / "report" / "figures" / name).stat().st_size > 1000
     md = (root / "report" / "report.md").read_text()
     assert "Act 1" in md and "act1_dose_response.png" in md
+
+
+def _record_server(root: Path, uri: str) -> None:
+    """What `run --tracking-uri URI` leaves in the manifest: its last run logged to URI."""
+    from store import manifest
+    from store.layout import Layout
+    manifest.start_run(Layout(root), "smoke", [], "act1", {}, "test", tracking_uri=uri)
+
+
+def test_reading_commands_use_the_tracking_server_the_run_logged_to(tmp_path, smoke_act1):
+    """A root whose runs logged to `--tracking-uri` has no database of its own: `report` reads the
+    curves from where the last run logged (here another sqlite file stands in for a server)."""
+    root = copy_root(smoke_act1[0], tmp_path / "s")
+    elsewhere = tmp_path / "server" / "mlflow.db"
+    elsewhere.parent.mkdir()
+    (root / "mlflow.db").rename(elsewhere)
+    _record_server(root, f"sqlite:///{elsewhere}")
+    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
+    assert "step metrics in MLflow" not in p.stdout + p.stderr, p.stdout + p.stderr
+    for name in ("act1_model_loss.png", "act1_sac_returns.png"):            # the curves, from the recorded store
+        assert (root / "report" / "figures" / name).stat().st_size > 1000
+    assert not (root / "mlflow.db").exists()
+
+
+def test_report_says_so_when_the_recorded_tracking_server_is_down(tmp_path, smoke_act1):
+    import socket
+    root = copy_root(smoke_act1[0], tmp_path / "s")
+    (root / "mlflow.db").unlink()
+    with socket.socket() as s:   # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    _record_server(root, f"http://127.0.0.1:{port}")
+    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))   # exit 0: the rest is written
+    assert f"no MLflow server answers at http://127.0.0.1:{port}" in p.stderr, p.stderr
+    assert "training-curve figures are left out" in p.stderr
+    assert (root / "report" / "tables" / "act1_prediction.csv").is_file()
+    assert not (root / "report" / "figures" / "act1_model_loss.png").exists()
+    p = cli("invalidate", "--root", str(root), "--study", "act1", "--stage", "evaluate", "--yes")
+    assert f"no MLflow server answers at http://127.0.0.1:{port}" in p.stdout + p.stderr   # said at once, not retried

@@ -7,7 +7,7 @@ import socket
 import pytest
 
 from orchestrator.cli import main
-from orchestrator.endpoints import http_endpoint, ray_endpoint, unreachable
+from store.endpoints import http_endpoint, ray_endpoint, unreachable
 
 
 def test_endpoints_parse_the_forms_users_type() -> None:

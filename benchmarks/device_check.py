@@ -172,7 +172,9 @@ def smoke_act3(device: str) -> tuple[float, dict, str]:
     """Wall of a smoke Act 3 run on `device`, mean job wall per stage, and the placement its rows record."""
     from store.layout import Layout
     from store.results import read_results
-    sets = ["--set", f"device={device}"]
+    # precision as the local and paper profiles have it (smoke's own is fp32): bf16 on a GPU with it,
+    # so the check runs the autocast path the paper grid's jobs will
+    sets = ["--set", f"device={device}", "--set", "precision=auto"]
     if torch.device(device).type == "cuda":
         sets += ["--set", "resources.train.num_gpus=0.25"]   # smoke reserves no GPU: its trainings do here
     with tempfile.TemporaryDirectory(prefix="asyncwm-device-check-") as tmp:

@@ -42,7 +42,8 @@
 # `count: N` gets the host's first N GPUs, and Ray would count those GPUs once per replica. On
 # one host keep one GPU worker with all GPUs (RAY_WORKER_GPUS=all, the default): Ray packs the
 # profile's fractional GPU tasks (paper: train, finetune, control 0.125 GPU; probes on CPU) onto them. Scale
-# ray-worker across hosts (Swarm: one replica per GPU host; see the warning above), and add CPU
+# ray-worker across hosts only outside Swarm, which cannot deploy this file as is (it refuses the GPU
+# reservation below and ignores build: and depends_on; README, Security), and add CPU
 # capacity with the GPU-less `ray-worker-cpu` (profile "cpu"), which is also the worker of a host
 # without GPUs:
 #   docker compose -f docker/compose.yaml --profile cpu up -d --scale ray-worker=0 --scale ray-worker-cpu=2

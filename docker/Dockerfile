@@ -112,8 +112,11 @@ RUN --mount=type=cache,target=/root/.cache/pip \
       .venv/bin/python -m pip install -q "mlflow[auth]==$(.venv/bin/python -c 'import mlflow; print(mlflow.__version__)')"; fi \
  && .venv/bin/python -m jobs.hardware --expect-cuda "${cuda}" \
  && ! .venv/bin/python -c "import pytest" 2>/dev/null
+# the commit the image was built from (no .git in the image): `CODE_VERSION=$(git rev-parse --short=12 HEAD)`
+ARG CODE_VERSION=
 ENV PATH=/app/.venv/bin:${PATH} \
-    PYTHONDONTWRITEBYTECODE=1
+    PYTHONDONTWRITEBYTECODE=1 \
+    ASYNCWM_CODE_VERSION=${CODE_VERSION}
 USER app
 # `docker run asyncwm plan --profile paper`; compose overrides the entrypoint for ray / mlflow.
 ENTRYPOINT ["asyncwm"]

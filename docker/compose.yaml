@@ -60,7 +60,7 @@ x-asyncwm: &asyncwm
     dockerfile: docker/Dockerfile
     # the image user's uid/gid: set them to the host user's (APP_UID=$(id -u) APP_GID=$(id -g)), who owns
     # docker/secrets/ray_token: compose mounts a file secret with its host owner and mode (600)
-    args: {KIND: cpu, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}"}
+    args: {KIND: cpu, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}", CODE_VERSION: "${CODE_VERSION:-}"}
   init: true             # reap Ray's child processes, forward SIGTERM
   restart: unless-stopped
   environment: &asyncwm-env
@@ -115,7 +115,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-      args: {KIND: cuda, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}"}
+      args: {KIND: cuda, APP_UID: "${APP_UID:-1000}", APP_GID: "${APP_GID:-1000}", CODE_VERSION: "${CODE_VERSION:-}"}
     # No hostname, container_name or published port: replicas must be interchangeable.
     # Start-up check: torch is the image's CUDA build and can use the reserved GPU with this host's
     # driver (else the container exits with the reason instead of joining with GPUs torch cannot use).

@@ -80,6 +80,8 @@ class StopSignal:
 
 
 def code_version() -> str:
+    """The checkout's commit (`-dirty` with uncommitted changes); else `ASYNCWM_CODE_VERSION` (set at
+    image build, where there is no .git); else the package version."""
     here = Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
@@ -90,6 +92,8 @@ def code_version() -> str:
             return sha + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         pass
+    if baked := os.environ.get("ASYNCWM_CODE_VERSION", "").strip():
+        return baked
     from importlib.metadata import version
     return "asyncwm-" + version("asyncwm")
 

@@ -117,3 +117,20 @@ def mlflow_runs(root: str) -> dict[str, list[tuple[str, str | None]]]:
     for r in client.search_runs([exp.experiment_id], max_results=1000):
         out.setdefault(r.data.tags["asyncwm.key"], []).append((r.info.status, r.data.tags.get("asyncwm.retired")))
     return out
+
+
+def test_code_version_without_git_comes_from_the_image_build(monkeypatch):
+    """An image has no .git: the commit it was built from (`ASYNCWM_CODE_VERSION`, set by the
+    Dockerfile's CODE_VERSION build argument) names its rows, not the bare package version."""
+    import subprocess
+
+    import orchestrator.driver as driver
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(subprocess, "run", no_git)
+    monkeypatch.setenv("ASYNCWM_CODE_VERSION", "0123456789ab")
+    assert driver.code_version() == "0123456789ab"
+    monkeypatch.setenv("ASYNCWM_CODE_VERSION", "")
+    assert driver.code_version().startswith("asyncwm-")

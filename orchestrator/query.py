@@ -139,10 +139,10 @@ def tracking_uri_of(args: argparse.Namespace) -> str:
     except CredentialError as exc:
         raise QueryError(str(exc)) from None
     from store.layout import Layout
-    from store.manifest import recorded_tracking_uri
+    from store.manifest import with_recorded_server
 
-    layout = Layout(args.root or os.path.join("asyncwm-runs", args.profile))
-    return recorded_tracking_uri(layout) or layout.mlflow_uri   # the server its runs logged to, else its own file
+    # the server the root's runs logged to, else its own file (a path or file:// URI)
+    return with_recorded_server(Layout(args.root or os.path.join("asyncwm-runs", args.profile))).mlflow_uri
 
 
 def check_database(tracking_uri: str) -> None:

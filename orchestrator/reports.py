@@ -18,6 +18,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash, load_tree
 from orchestrator.selection import describe
 from orchestrator.states import job_states
+from store.endpoints import tracking_server_down
 from store.integrity import saved_files
 from store.layout import Layout
 from store.manifest import read_runs
@@ -71,12 +72,6 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,
                              for j in jobs], columns=["study", "stage", "key", "state"]))
 
 
-def server_down(tracking_uri: str) -> str | None:
-    """Why no MLflow server answers at an http(s) tracking URI (a TCP connect), or None."""
-    from store.endpoints import http_endpoint, unreachable
-    return unreachable(http_endpoint(tracking_uri))
-
-
 def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = (),
                   runs: Sequence[tuple[str, list[str], str]] | None = None) -> dict:
     """Writes every table of the planned studies and the report; returns {table name: (table, missing), "paths"}.
@@ -86,7 +81,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
     curves = curves_of(studies)
     if curves:   # only Act 1 draws training curves; MLflow takes 1.5-4 s to import, so only then
         from store.curves import no_curves, step_metrics
-    down = server_down(layout.mlflow_uri) if curves else None
+    down = tracking_server_down(layout.mlflow_uri) if curves else None
     if down:
         from store.redact import display_uri
         print(f"asyncwm: warning: no MLflow server answers at {display_uri(layout.mlflow_uri)} ({down}), where "

@@ -242,12 +242,9 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
         if (problem := root_problem(layout.root, must_exist, writes=command == "run")) is not None:
             print(f"asyncwm: error: {problem[1]}", file=err)
             return None, problem[0]
-    if command != "run" and not layout.tracking_uri_override:   # `run` logs where its --tracking-uri says
-        from dataclasses import replace
-
-        from store.manifest import recorded_tracking_uri
-        if (server := recorded_tracking_uri(layout)) is not None:   # the root's runs logged there
-            layout = replace(layout, tracking_uri_override=server)
+    if command != "run":   # `run` logs where its own --tracking-uri says; the others read where its runs logged
+        from store.manifest import with_recorded_server
+        layout = with_recorded_server(layout)
     try:
         return select(args, command, layout, warn=err), None
     except ConfigError as exc:

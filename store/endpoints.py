@@ -41,6 +41,12 @@ def http_endpoint(uri: str) -> tuple[str, int] | None:
     return parts.hostname, port or (443 if parts.scheme == "https" else 80)
 
 
+def tracking_server_down(tracking_uri: str) -> str | None:
+    """Why no MLflow server answers at an http(s) tracking URI (see `unreachable`), or None (it answers, or
+    the URI names no server: a sqlite or file store)."""
+    return unreachable(http_endpoint(tracking_uri))
+
+
 def unreachable(endpoint: tuple[str, int] | None, timeout: float = TIMEOUT_S) -> str | None:
     """Why nothing answers at ``endpoint`` (e.g. "connection refused"), or None when a TCP connect succeeds
     (or there is nothing to check)."""

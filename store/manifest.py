@@ -15,6 +15,7 @@ import json
 import os
 import socket
 import uuid
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,14 @@ def recorded_tracking_uri(layout: Layout) -> str | None:
     runs = read_runs(layout)
     uri = runs[-1].get("tracking_uri") if runs else None
     return uri if isinstance(uri, str) and uri else None
+
+
+def with_recorded_server(layout: Layout) -> Layout:
+    """`layout` on the tracking server its last run logged to (`recorded_tracking_uri`), unless it names
+    one already or the run used the root's own database."""
+    if layout.tracking_uri_override or (server := recorded_tracking_uri(layout)) is None:
+        return layout
+    return replace(layout, tracking_uri_override=server)
 
 
 def problem(layout: Layout) -> str | None:

@@ -77,9 +77,9 @@ def retire_in_root(layout, jobs: Iterable, why: str, out) -> None:
         return
     db = None if layout.remote is not None else Path(layout.root) / "mlflow.db"
     if layout.tracking_uri_override:
-        from store.endpoints import http_endpoint, unreachable
+        from store.endpoints import tracking_server_down
         from store.redact import display_uri
-        if why_down := unreachable(http_endpoint(layout.mlflow_uri)):   # a dead server: minutes of retries
+        if why_down := tracking_server_down(layout.mlflow_uri):   # a dead server: minutes of retries
             print(f"asyncwm: warning: no MLflow server answers at {display_uri(layout.mlflow_uri)} ({why_down}); "
                   f"the MLflow runs of these jobs still say FINISHED until they are re-run", file=out)
             return

@@ -145,6 +145,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-autotune", action="store_true",
                    help="with --compile: inductor's max-autotune, matmuls from ATen or its C++ GEMM templates")
     args = p.parse_args(argv)
+    if args.max_autotune and not args.compile:
+        p.error("--max-autotune needs --compile")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -159,8 +161,6 @@ def main(argv: list[str] | None = None) -> None:
                 "project bf16, attention=sdpa": project_step(cfg, batch, "bf16", device, "sdpa"),
                 "plain fp32 (nn.TransformerEncoder)": plain_step(cfg, batch, device)}
     compiled = f"project {auto}, torch.compile" + (" (max-autotune)" if args.max_autotune else "")
-    if args.max_autotune and not args.compile:
-        p.error("--max-autotune needs --compile")
     if args.max_autotune:
         import torch._inductor.config as inductor_config
         inductor_config.max_autotune = True

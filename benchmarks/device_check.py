@@ -1,6 +1,6 @@
 """One check of a node before the paper grid: what it is, how fast it trains and plans, and how long the grid takes.
 
-    python benchmarks/device_check.py [--device auto|cpu|cuda] [--quick] [--skip-smoke]
+    python benchmarks/device_check.py [--device auto|cpu|cuda] [--quick] [--smoke all|act3] [--skip-smoke]
 
 Prints, on the device `auto` picks (CUDA when torch can use it, else the CPU):
 1. the machine: CPU model and matmul flags, torch and its CUDA build, the driver, the GPUs, and
@@ -12,8 +12,12 @@ Prints, on the device `auto` picks (CUDA when torch can use it, else the CPU):
    the auto precision, timed end to end with one sync (none per model call); needs
    benchmarks/planner.py (skipped with a note otherwise);
 4. the MuJoCo rates of one core (Ant env.step for collection, bare physics for the simulator planner);
-5. a smoke Act 3 run on the device (`asyncwm run --profile smoke --study act3 --set device=...`;
-   on CUDA its trainings reserve a GPU share) into a temporary root, with its per-stage job times;
+5. a smoke run of every study on the device (`asyncwm run --profile smoke --set device=...`, cut to
+   one env and one seed: 91 jobs), into a temporary root, with its per-stage job times. On CUDA every
+   stage the paper profile puts on a GPU (Act 1 and Act 3 training, evaluation, fine-tuning,
+   control) reserves a GPU share, so each of their code paths runs on the GPU once before the grid
+   does; the check fails if such a stage's rows record another device. `--smoke act3` runs only
+   the Act 3 smoke grid (84 jobs);
 6. the paper grid's estimated wall time on 1 and 8 GPUs (16 cores each; on a CPU: 1 and 8 machines
    like this one) from those measurements and the paper plan's job counts. The formulas, and what
    they leave out, are printed with it: it is an estimate, not a run.
@@ -168,27 +172,44 @@ def env_steps_per_s(seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def smoke_act3(device: str) -> tuple[float, dict, str]:
-    """Wall of a smoke Act 3 run on `device`, mean job wall per stage, and the placement its rows record."""
+# the smoke grid cut to one env and one seed: every stage of every study, 91 jobs
+SMOKE_CUT = ["seeds=[0]", "act1.envs=[HalfCheetah-v4]", "act2.envs=[HalfCheetah-v4]"]
+GPU_STAGES = ("train", "evaluate", "finetune", "control")   # the stages configs/paper.yaml gives a GPU share
+
+
+def smoke_run(device: str, study: str = "all") -> tuple[float, dict, dict]:
+    """Wall of a smoke run of `study` ("all": every study, cut by SMOKE_CUT) on `device`, the
+    count and mean job wall per (study, stage), and the device/precision its rows record per (study, stage).
+
+    On CUDA every GPU stage reserves a share and must record a CUDA device (RuntimeError otherwise)."""
     from store.layout import Layout
     from store.results import read_results
     # precision as the local and paper profiles have it (smoke's own is fp32): bf16 on a GPU with it,
     # so the check runs the autocast path the paper grid's jobs will
-    sets = ["--set", f"device={device}", "--set", "precision=auto"]
-    if torch.device(device).type == "cuda":
-        sets += ["--set", "resources.train.num_gpus=0.25"]   # smoke reserves no GPU: its trainings do here
+    sets = [f"device={device}", "precision=auto"] + (SMOKE_CUT if study == "all" else [])
+    on_gpu = torch.device(device).type == "cuda"
+    if on_gpu:   # smoke reserves no GPU: its GPU stages do here, as in the paper profile
+        sets += [f"resources.{stage}.num_gpus=0.25" for stage in GPU_STAGES]
     with tempfile.TemporaryDirectory(prefix="asyncwm-device-check-") as tmp:
         env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
         t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act3",
-                            "--root", tmp, *sets], capture_output=True, text=True, env=env, cwd=REPO, timeout=1800)
+        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", study,
+                            "--root", tmp, *[w for s in sets for w in ("--set", s)]],
+                           capture_output=True, text=True, env=env, cwd=REPO, timeout=1800)
         wall = time.perf_counter() - t0
         if p.returncode != 0:
-            raise RuntimeError(f"smoke act3 run failed ({p.returncode}):\n{p.stderr[-3000:]}")
+            raise RuntimeError(f"smoke run ({study}) failed ({p.returncode}):\n{p.stderr[-3000:]}")
         rows = read_results(Layout(tmp)).drop_duplicates("key")
-        per_stage = rows.groupby("stage")["wall_s"].agg(["count", "mean"]).to_dict("index")
-        placement = ", ".join(sorted({f"{r.stage}: {r.device}/{r.precision}" for r in rows.itertuples()}))
+        per_stage = rows.groupby(["study", "stage"])["wall_s"].agg(["count", "mean"]).to_dict("index")
+        placement = {k: sorted(set(g["device"] + "/" + g["precision"])) for k, g in rows.groupby(["study", "stage"])}
+    if on_gpu and (wrong := off_gpu(placement)):
+        raise RuntimeError(f"stages that reserved a GPU share ran elsewhere: {wrong}")
     return wall, per_stage, placement
+
+
+def off_gpu(placement: dict) -> dict:
+    """The GPU stages of `placement` ((study, stage) -> ["device/precision", ...]) with a row not on CUDA."""
+    return {k: v for k, v in placement.items() if k[1] in GPU_STAGES and any(not d.startswith("cuda") for d in v)}
 
 
 def paper_estimate(m: dict, units: int, on_gpu: bool) -> dict:
@@ -256,7 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--quick", action="store_true", help="shorter timings (a CPU check in a few minutes)")
-    ap.add_argument("--skip-smoke", action="store_true", help="leave out the smoke Act 3 run")
+    ap.add_argument("--smoke", default="all", choices=["all", "act3"],
+                    help="the smoke run: every study cut to one env and one seed (default), or Act 3 only")
+    ap.add_argument("--skip-smoke", action="store_true", help="leave out the smoke run")
     args = ap.parse_args(argv)
     if args.device == "cuda":
         device = job_device("cuda", 1)          # CudaUnavailableError with the reason where CUDA is unusable
@@ -305,14 +328,16 @@ def main(argv: list[str] | None = None) -> int:
     measured = {"train_steps_per_s": aggregate[1], "concurrency_speedup": speedup, "env_steps_per_s": env_rate, "sim_steps_per_s": sim_rate,
                 "decision_s": decision_s if decision_s else 1.0}
     if not args.skip_smoke:
-        print(f"== smoke Act 3 on {device}")
-        wall, per_stage, placement = smoke_act3(device)
-        print(f"asyncwm run --profile smoke --study act3 --set device={device}: {wall:.0f} s wall")
-        for stage, v in per_stage.items():
-            print(f"  {stage:9s} {int(v['count']):3d} jobs, mean {v['mean']:.2f} s per job")
-        print(f"  rows record: {placement}")
-        measured["toy_data_s"] = per_stage.get("toy_data", {}).get("mean", 10.0)
-        measured["probe_s"] = per_stage.get("probe", {}).get("mean", 5.0)
+        what = "every study (one env, one seed)" if args.smoke == "all" else "Act 3"
+        print(f"== smoke run of {what} on {device}")
+        wall, per_stage, placement = smoke_run(device, args.smoke)
+        print(f"asyncwm run --profile smoke --study {args.smoke} --set device={device}"
+              + (" " + " ".join(f"--set {s}" for s in SMOKE_CUT) if args.smoke == "all" else "") + f": {wall:.0f} s wall")
+        for (study, stage), v in per_stage.items():
+            print(f"  {study:8s} {stage:17s} {int(v['count']):3d} jobs, mean {v['mean']:.2f} s per job, "
+                  f"{', '.join(placement[(study, stage)])}")
+        measured["toy_data_s"] = per_stage.get(("act3", "toy_data"), {}).get("mean", 10.0)
+        measured["probe_s"] = per_stage.get(("act3", "probe"), {}).get("mean", 5.0)
 
     print("== paper grid estimate")
     unit = "GPU (16 cores each)" if device == "cuda" else f"machine(s) like this one ({cores} cores)"

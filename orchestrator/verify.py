@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from jobs.names import STAGES, STUDIES
 from store.integrity import Damage, check_job, quarantine
 from store.results import committed_index
 from workers.job import Job
@@ -99,12 +100,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from orchestrator.selection import subcommand
     p = subcommand(subparsers, "verify", "check every committed job of a root: readable results, artifact checksums",
                    ["asyncwm verify", "asyncwm verify --root asyncwm-runs/smoke --dry-run",
+                    "asyncwm verify --root asyncwm-runs/paper --study act3 --stage train",
                     "asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke"],
                    "Read every committed result file in full and compare each job's artifacts with the sha256 "
                    "and size its commit recorded. Damaged jobs are moved to <root>/quarantine/<time>/ (never "
                    "deleted) so that the next `run` recomputes them; exit status 1 when any was found.")
     p.add_argument("--root", default=None, help="store root (default: as for `status`)")
     p.add_argument("--profile", default=None, help=argparse.SUPPRESS)   # names the default root only
+    p.add_argument("--study", dest="target_study", default=None, choices=STUDIES,
+                   help="only the committed jobs of this study (default: every study)")
+    p.add_argument("--stage", default=None, choices=STAGES, help="only the committed jobs of this stage (default: every stage)")
     p.add_argument("--dry-run", action="store_true", help="report only; move nothing")
     p.set_defaults(func=cmd_verify)
     return p
@@ -127,12 +132,14 @@ def cmd_verify(args) -> int:
     if (problem := root_problem(layout.root, must_exist=True)) is not None:
         print(f"asyncwm: error: {problem[1]}", file=sys.stderr)
         return problem[0]
-    index = committed_index(layout)
+    index = {key: where for key, where in committed_index(layout).items()
+             if args.target_study in (None, where[0]) and args.stage in (None, where[1])}
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]
     moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, sys.stdout)
     if args.dry_run:
         _report(layout, damaged, {}, sys.stdout, moved=False)
-    print(f"verified {len(index)} committed jobs under {layout.display}: "
+    scope = " ".join(f"{name} {value}" for name, value in (("study", args.target_study), ("stage", args.stage)) if value)
+    print(f"verified {len(index)} committed jobs{' of ' + scope if scope else ''} under {layout.display}: "
           + (f"{len(damaged)} damaged" + ("" if moved else " (nothing moved)") if damaged else "all intact"))
     return 1 if damaged else 0

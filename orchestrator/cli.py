@@ -77,7 +77,7 @@ def add_module_parser(sub, name: str, module: str) -> argparse.ArgumentParser:
             action.help = ("store root (default $ASYNCWM_ROOT, else ./asyncwm-runs/<profile> when --profile is "
                            "given, else the root under ./asyncwm-runs/ that ran last)")
     q.formatter_class = EXAMPLES
-    q.epilog = ("examples:\n  asyncwm query --study act3 --filter rung=F --metric peak_separation --format csv\n"
+    q.epilog = ("examples:\n  asyncwm query --study act3 --stage probe --filter rung=F --metric peak_separation --format csv\n"
                 "  asyncwm query --study act2 --stage control --filter env=Ant-v4 --metric mean_return\n"
                 "  asyncwm query --status FAILED")
     return q

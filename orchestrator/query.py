@@ -5,7 +5,7 @@ run tags, so ``--filter rung=F`` becomes the filter string ``tags.`rung` = 'F'``
 checked before MLflow is touched, and a missing tracking database is an error rather than a
 fresh empty one (a sqlite URI would otherwise create and migrate a new file).
 
-    asyncwm query --study act3 --filter rung=F --metric peak_separation --format csv
+    asyncwm query --study act3 --stage probe --filter rung=F --metric peak_separation --format csv
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def add_query_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="MLflow runs of a sweep as a table, CSV or JSON",
         description="List the MLflow runs of a profile's sweep (one run per job attempt), with their "
         "cell fields, status and chosen metrics. Cell fields and the stage are run tags.",
-        epilog="example: asyncwm query --study act3 --filter rung=F --metric peak_separation --format csv",
+        epilog="example: asyncwm query --study act3 --stage probe --filter rung=F --metric peak_separation --format csv",
     )
     p.add_argument("--profile", default=DEFAULT_PROFILE,
                    help=f"one of {', '.join(PROFILES)} (default {DEFAULT_PROFILE}); picks the default root")
@@ -183,6 +183,7 @@ def query_runs(
     out = pd.DataFrame({c: _column(df, "asyncwm.key" if c == "key" else c) for c in BASE_COLUMNS})
     for m in chosen:
         out[m] = pd.to_numeric(df[f"metrics.{m}"], errors="coerce") if f"metrics.{m}" in df.columns else math.nan
+    out.attrs["metrics_present"] = present
     if out.empty:
         return out
     rows, started = out.to_dict(orient="records"), list(df["start_time"])
@@ -254,15 +255,24 @@ def cmd_query(args: argparse.Namespace) -> int:
     except QueryError as exc:
         print(f"asyncwm query: error: {exc}", file=sys.stderr)
         return exc.status
+    from store.endpoints import tracking_server_down
+    from store.redact import display_uri, redact
     from store.tracking import TRACKING_ERRORS
 
+    if why := tracking_server_down(tracking_uri):   # a dead server: MLflow's retries take minutes
+        print(f"asyncwm query: error: no MLflow server answers at {display_uri(tracking_uri)} ({why}); start it, "
+              "or pass --tracking-uri", file=sys.stderr)
+        return 1
     try:
         df = query_runs(tracking_uri, None if args.study == "all" else args.study, filters, args.metrics,
                         None if status == "any" else status)
     except (*TRACKING_ERRORS, OSError, ValueError) as exc:
-        from store.redact import display_uri, redact
         print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
         return 1
+    if not df.empty and (missing := [m for m in df.columns[len(BASE_COLUMNS):] if df[m].isna().all()]):
+        # a misspelt name looks like missing data: say which columns no selected run has
+        print(f"asyncwm query: warning: no selected run has metric {', '.join(missing)}; "
+              f"metrics of these runs: {', '.join(df.attrs.get('metrics_present', [])) or 'none'}", file=sys.stderr)
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)
         return 0

@@ -152,13 +152,26 @@ def test_missing_database_exits_1_and_creates_nothing(tmp_path: Path, capsys: py
     assert not (tmp_path / "x.db").exists()
 
 
-def test_unreachable_server_exits_1(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    """A tracking server nobody answers on (port 9, discard): the store is unavailable, not the input bad."""
-    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
-    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "2")
+def test_unreachable_server_exits_1(capsys: pytest.CaptureFixture[str]) -> None:
+    """A tracking server nobody answers on (port 9, discard): the store is unavailable, not the input bad.
+    It is found by a TCP connect first, not after MLflow's HTTP retries (about 4 minutes)."""
     assert query("--tracking-uri", "http://127.0.0.1:9") == 1
     err = capsys.readouterr().err
-    assert "asyncwm query: error: cannot query http://127.0.0.1:9" in err and "Traceback" not in err
+    assert "asyncwm query: error: no MLflow server answers at http://127.0.0.1:9" in err and "Traceback" not in err
+
+
+def test_a_metric_no_selected_run_has_is_named(root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A misspelt metric would be an empty column like missing data: a warning names it and what there is."""
+    assert query("--root", str(root), "--study", "act3", "--stage", "probe", "--metric", "peak_separaton",
+                 "peak_separation", "--format", "csv") == 0
+    out, err = capsys.readouterr()
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert rows and all(r["peak_separaton"] == "" for r in rows) and any(r["peak_separation"] for r in rows)
+    assert "warning: no selected run has metric peak_separaton; metrics of these runs: peak_separation, " \
+           "target_separation.cutoff" in err
+    # a metric some selected runs have (the probes' separation, not the trainings') is no warning
+    assert query("--root", str(root), "--study", "act3", "--metric", "peak_separation", "--format", "csv") == 0
+    assert "warning" not in capsys.readouterr().err
 
 
 def test_help(capsys: pytest.CaptureFixture[str]) -> None:

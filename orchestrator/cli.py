@@ -287,9 +287,11 @@ def cmd_run(args, sel: Selection) -> int:
         return 130
     if summary.failed:
         print("failed jobs (re-run them with --retry-failed):", file=sys.stderr)
+        from orchestrator.progress import failure_lines
         names = {j.key: j.name for j in jobs}
-        for key, reason in summary.failed.items():
-            print(f"  {key[:12]} {names.get(key, '?')}: {redact(reason)}", file=sys.stderr)
+        for line in failure_lines([(key, names.get(key, "?"), redact(reason)) for key, reason in summary.failed.items()],
+                                  "`asyncwm status` lists every failure"):
+            print(line, file=sys.stderr)
     if summary.blocked:
         print(f"{len(summary.blocked)} jobs blocked by failed dependencies", file=sys.stderr)
     return 0 if summary.ok else 1

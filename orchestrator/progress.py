@@ -38,6 +38,7 @@ class Progress:
         self.t0 = self.last if t0 is None else t0
         self.running = 0
         self.inflight: dict[str, tuple[tuple[str, str], float]] = {}   # key -> ((study, stage), started at)
+        self.reasons: dict[str, int] = {}   # a failure reason -> the line number that printed it in full
         print(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run", file=out)
 
     def started(self, job: Job) -> None:
@@ -56,8 +57,11 @@ class Progress:
             status = f"done in {res.get('wall_s', 0.0):.1f}s"
         else:
             self.failed[(job.study, job.stage)] += 1
-            status = f"FAILED: {res.get('reason', '?')}"
         n = sum(self.done.values()) + sum(self.failed.values())
+        if res["status"] != "done":   # a reason many jobs share (a refusal of a stage's resources) is printed once
+            reason = res.get("reason", "?")
+            first = self.reasons.setdefault(reason, n)
+            status = f"FAILED: {reason}" if first == n else f"FAILED: the reason of [{first}] above"
         print(f"[{n:>4}/{self.n_total}] {job.name} {status}", file=self.out, flush=True)
         self.tick(self.running, force=False)
 
@@ -103,3 +107,22 @@ class Progress:
         verb = f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else "finished in"
         print(f"{verb} {fmt_s(summary.wall_s)}: {len(summary.done)} ran, {summary.skipped} skipped, "
               f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)
+
+
+def failure_lines(failures: list[tuple[str, str, str]], more: str, shown: int = 3) -> list[str]:
+    """Lines listing failed jobs (key, name, reason), indented: a reason one job has follows its job; a
+    reason several share (a refusal of a stage's resources) is said once, with `shown` of its jobs
+    and `more` naming where the rest are listed."""
+    by_reason: dict[str, list[tuple[str, str]]] = {}
+    for key, name, reason in failures:
+        by_reason.setdefault(reason, []).append((key, name))
+    lines = []
+    for reason, group in by_reason.items():
+        if len(group) == 1:
+            lines.append(f"  {group[0][0][:12]} {group[0][1]}: {reason}")
+            continue
+        lines.append(f"  {len(group)} jobs: {reason}")
+        lines += [f"    {key[:12]} {name}" for key, name in group[:shown]]
+        if len(group) > shown:
+            lines.append(f"    and {len(group) - shown} more ({more})")
+    return lines

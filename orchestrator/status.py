@@ -78,6 +78,8 @@ def cmd_status(args, sel) -> int:
                   f"{r.get('started_at', '?')}")
     if fails:
         print(f"\nfailures (re-run with `{resume} --retry-failed`; `asyncwm logs KEY` shows one):")
-        for f in fails:
-            print(f"  {f['key'][:12]} {names[f['key']]}: {f.get('reason', '?')}")
+        from orchestrator.progress import failure_lines
+        for line in failure_lines([(f["key"], names[f["key"]], f.get("reason", "?")) for f in fails],
+                                  "`asyncwm status --json` lists them all"):
+            print(line)
     return 0

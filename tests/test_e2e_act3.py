@@ -110,15 +110,23 @@ def nan_run(tmp_path_factory):
 
 def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
     """A toy_data that can never fit the local cluster fails at once; its training is blocked, and so is
-    the probe behind the training (counted, not left out of the summary)."""
+    the probe behind the training (counted, not left out of the summary). Two schedules: the two
+    refusals share one reason, which the run's lines and `status` say once."""
     root = tmp_path / "root"
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS[:-2],
+    sets = [*NAN_SETS[:-2], "--set", "act3.schedules=[periodic,jitter50]"]
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets,
             "--set", "resources.toy_data.num_cpus=99", check=False)
-    assert p.returncode == 1 and "0 ran, 0 skipped, 1 failed, 2 blocked" in p.stderr, p.stderr
-    assert "2 jobs blocked by failed dependencies" in p.stderr and "in flight -" not in p.stderr
+    assert p.returncode == 1 and "0 ran, 0 skipped, 2 failed, 4 blocked" in p.stderr, p.stderr
+    assert "4 jobs blocked by failed dependencies" in p.stderr and "in flight -" not in p.stderr
+    reason = "needs 99 CPU and 0 GPU (resources.toy_data) but the Ray cluster has"
+    # once in the jobs' lines, once in the closing list of failures
+    assert p.stderr.count(reason) == 2 and "FAILED: the reason of [1] above" in p.stderr, p.stderr
+    assert f"  2 jobs: {reason}" in p.stderr
+    st = cli("status", "--root", str(root)).stdout
+    assert st.count(reason) == 1 and f"2 jobs: {reason}" in st and st.count("toy_data world=reveal schedule=") == 2, st
     # a refusal for resources is no failed computation: the next run with settings that fit runs it
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS[:-2])
-    assert "3 ran, 0 skipped, 0 failed, 0 blocked" in p.stderr, p.stderr
+    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets)
+    assert "6 ran, 0 skipped, 0 failed, 0 blocked" in p.stderr, p.stderr
 
 
 def test_logs_of_a_failed_nan_job(nan_run):

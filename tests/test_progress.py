@@ -24,6 +24,12 @@ def test_eta_hand_worked():
     assert "untimed stages (act3/probe)" in p.line()
     p.finished(jobs[4], {"status": "failed", "reason": "x"})
     assert "1 failed" in p.line() and "FAILED: x" in out.getvalue()
+    # a reason another job's line gave in full is referred to by that line's number
+    p.finished(jobs[5], {"status": "failed", "reason": "x"})
+    p.finished(jobs[6], {"status": "failed", "reason": "y"})
+    lines = out.getvalue().splitlines()
+    assert lines[-3:] == ["[   3/8] probe seed=0 FAILED: x", "[   4/8] probe seed=1 FAILED: the reason of [3] above",
+                          "[   5/8] probe seed=2 FAILED: y"]
 
 
 def test_a_stage_name_two_studies_share_is_timed_per_study():

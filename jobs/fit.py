@@ -211,11 +211,17 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
     if progress is None and had_resume_point:
         log("restarted_other_device", 1.0, 0)   # the MLflow run says the resume point was discarded
     resumed_from = 0 if progress is None else int(progress["epoch"])
+    # progress lines go to stdout: the job's log (`asyncwm logs KEY`); the curves go to MLflow
+    if resumed_from:
+        print(f"resumed after epoch {resumed_from} (step {int(progress['step'])})", flush=True)
+    elif had_resume_point:
+        print("a resume point written on another device or precision was discarded: starting over", flush=True)
     if progress is None:
         progress = {"epoch": 0, "step": 0, best_key: -math.inf if objective.maximize else math.inf,
                     "best_epoch": 0, "history": [], "wall_s": 0.0}
         if objective.score_start:
             scores = objective.validate(0)
+            print(f"epoch 0 (before training): {objective.select} {scores[objective.select]:.6g}", flush=True)
             save_best(0, 0, scores)
             wall = time.perf_counter() - t_start
             progress = {**progress, best_key: scores[objective.select], "wall_s": wall,
@@ -256,6 +262,9 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
                     "wall_s": wall})
         if not objective.lr_each_step:
             log("lr", lr, epoch)
+        print(f"epoch {epoch}/{epochs}: step {step}/{total_steps}, train loss {np.mean(losses):.6g}, "
+              f"{objective.select} {scores[objective.select]:.6g}" + (" (best so far)" if best_epoch == epoch else "")
+              + f", {wall:.1f} s", flush=True)
         finished = epoch >= epochs or step >= total_steps
         if not finished and should_stop is not None and should_stop():
             break

@@ -144,6 +144,8 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
     if done >= total_steps and (workdir / "policy.json").exists():  # already done: idempotent re-run
         return PolicyOutcome(curve[-1][1] if curve else math.nan, done, wall, curve, resumed_from_step=resumed_from)
 
+    if resumed_from:
+        print(f"resumed at step {resumed_from}/{total_steps}", flush=True)   # the job's log
     eval_env = make_env(env_name, seed_int(seed, POLICY_EVAL))
     act = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
     callback = _episode_logger(log)
@@ -164,6 +166,8 @@ def train_policy(env_name: str, total_steps: int, seed: int, workdir: Path, chec
             value = evaluate_return(act, eval_env, eval_episodes, seed)
             curve.append((done, value))
             log("eval_return", value, done)
+            print(f"step {done}/{total_steps}: eval return {value:.6g} over {eval_episodes} episodes, "
+                  f"{wall + time.perf_counter() - t0:.1f} s", flush=True)   # the job's log
         wall += time.perf_counter() - t0
         fresh_chunk = done >= next_ckpt or done >= total_steps
         if fresh_chunk:

@@ -52,6 +52,14 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     assert list(curve["step"]) == list(range(1, 13))
     killed = next(r for r in runs if r.info.status == "KILLED")
     assert len(client.get_metric_history(killed.info.run_id, "val_loss")) >= killed_at
+    # the job's log (`asyncwm logs`): both attempts, each epoch's line, the resume between them
+    from store.joblog import read_log
+    log = read_log(root / "artifacts" / "train" / fin.data.tags["asyncwm.key"] / "job.log")
+    resumed = int(fin.data.metrics["resumed_from_epoch"])
+    first, second = log.split("=== asyncwm attempt")[1:]
+    assert f"epoch {killed_at}/12: step " in first and "resumed" not in first
+    assert second.split("\n")[1].startswith(f"resumed after epoch {resumed} (step ")   # right after the header
+    assert f"epoch {resumed + 1}/12: step " in second and "epoch 12/12: step " in second and "val_loss " in second
 
 
 def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path):
@@ -86,3 +94,9 @@ def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path)
     fin = next(r for r in runs if r.info.status == "FINISHED")
     assert fin.data.metrics["resumed_from_step"] >= killed_at >= 400    # continued, not restarted
     assert fin.data.metrics["timesteps"] == 1200
+    from store.joblog import read_log
+    log = read_log(root / "artifacts" / "train_policy" / fin.data.tags["asyncwm.key"] / "job.log")
+    first, second = log.split("=== asyncwm attempt")[1:]
+    assert "step 400/1200: eval return " in first
+    assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/1200" in second
+    assert "step 1200/1200: eval return " in second

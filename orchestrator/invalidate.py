@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
+from pathlib import Path
 
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
@@ -163,16 +164,48 @@ def stale_code(layout, jobs: list[Job], current: str) -> dict[tuple[str, str], C
     return out
 
 
-def stale_code_lines(layout, jobs: list[Job]) -> list[str]:
-    """Lines for `status`: stages with committed rows of another code version than this one."""
+#: the folders whose files compute a job's numbers (the plan's specs and keys come from configs/ too)
+JOB_CODE = ("jobs", "workers", "configs")
+
+
+def job_code_changes(old: str, repo: Path | None = None) -> list[str] | None:
+    """Files under `JOB_CODE` that differ between commit `old` and the checkout as it is now
+    (uncommitted edits included), or None when that cannot be told: no git, `old` is not a commit
+    of this repository, or `old` had uncommitted changes (`-dirty`) of its own."""
+    import subprocess
+    repo = Path(__file__).resolve().parents[1] if repo is None else repo
+    if old.endswith("-dirty") or not old or any(c not in "0123456789abcdef" for c in old):
+        return None
+    try:
+        p = subprocess.run(["git", "-C", str(repo), "diff", "--name-only", old, "--", *JOB_CODE],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return p.stdout.split() if p.returncode == 0 else None
+
+
+def stale_code_lines(layout, jobs: list[Job], repo: Path | None = None) -> list[str]:
+    """Lines for `status`: stages with committed rows of another code version than this one, and per
+    such version whether any file that computes results differs from the code now (`job_code_changes`)."""
     from orchestrator.driver import code_version
     current = code_version()
     stale = stale_code(layout, jobs, current)
     if not stale:
         return []
-    lines = [f"\ncode changed since these were committed (current code {current}; recompute a stage with "
-             "`asyncwm invalidate --study S --stage T`):"]
+    lines = [f"\ncommitted by other code (current code {current}):"]
     for (study, stage), versions in sorted(stale.items()):
         shown = ", ".join(f"{n} by {v}" for v, n in versions.most_common())
         lines.append(f"  {study:<9} {stage:<18} {shown}")
+    folders = ", ".join(f"{f}/" for f in JOB_CODE)
+    for version in sorted({v for versions in stale.values() for v in versions}):
+        changed = job_code_changes(version, repo)
+        if changed is None:
+            lines.append(f"  {version}: cannot tell what changed since (not a commit of this checkout); "
+                         "recompute a stage with `asyncwm invalidate --study S --stage T` if its code did")
+        elif not changed:
+            lines.append(f"  {version}: no file under {folders} differs from it, so its results stand")
+        else:
+            names = ", ".join(changed[:5]) + (f" and {len(changed) - 5} more" if len(changed) > 5 else "")
+            lines.append(f"  {version}: {len(changed)} file(s) under {folders} differ ({names}); recompute a "
+                         "stage they touch with `asyncwm invalidate --study S --stage T`")
     return lines

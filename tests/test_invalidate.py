@@ -10,6 +10,7 @@ from conftest import copy_root
 from orchestrator.config import load_profile
 from orchestrator.driver import code_version
 from orchestrator.grid import plan
+from orchestrator.invalidate import job_code_changes, stale_code_lines
 from store.integrity import artifact_folder, checksum_folder
 from store.layout import Layout
 from store.results import committed_keys, read_results, write_result
@@ -79,9 +80,52 @@ def test_invalidate_lists_dependents_asks_then_removes(tmp_path):
 def test_status_flags_stages_committed_by_other_code(tmp_path):
     layout, _ = fake_root(tmp_path / "root", versions={"train": "0123456789ab"})
     out = cli("status", "--root", str(layout.root), *FLAGS, "--study", "act3").stdout
-    assert "code changed" in out
-    flagged = out[out.index("code changed"):]
+    assert "committed by other code" in out
+    flagged = out[out.index("committed by other code"):]
     assert "train" in flagged and "12 by 0123456789ab" in flagged and "probe" not in flagged
+    assert "0123456789ab: cannot tell what changed since (not a commit of this checkout)" in flagged
+
+
+def _git(repo, *args):
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@t"}
+    return subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True, text=True,
+                          env=env).stdout.strip()
+
+
+def test_other_code_is_judged_by_the_files_that_compute_results(tmp_path):
+    """A commit that changed only docs leaves the results standing; one that changed a file under jobs/,
+    workers/ or configs/ names it; a dirty or unknown version cannot be judged."""
+    repo = tmp_path / "repo"
+    for name in ("jobs/fit.py", "workers/runner.py", "configs/local.yaml", "README.md", "orchestrator/cli.py"):
+        (repo / name).parent.mkdir(parents=True, exist_ok=True)
+        (repo / name).write_text("v1\n")
+    _git(repo, "init", "-q")
+    _git(repo, "add", "-A")
+    _git(repo, "commit", "-qm", "one")
+    first = _git(repo, "rev-parse", "--short=12", "HEAD")
+    (repo / "README.md").write_text("v2\n")
+    (repo / "orchestrator/cli.py").write_text("v2\n")
+    _git(repo, "commit", "-qam", "docs and the CLI")
+    assert job_code_changes(first, repo) == []
+    (repo / "jobs/fit.py").write_text("v2\n")                       # uncommitted: the code as it is now
+    assert job_code_changes(first, repo) == ["jobs/fit.py"]
+    _git(repo, "commit", "-qam", "fit")
+    (repo / "configs/local.yaml").write_text("v2\n")
+    assert job_code_changes(first, repo) == ["configs/local.yaml", "jobs/fit.py"]
+    assert job_code_changes(first + "-dirty", repo) is None and job_code_changes("fedcba987654", repo) is None
+    assert job_code_changes("asyncwm-0.1.0", repo) is None
+    second = _git(repo, "rev-parse", "--short=12", "HEAD")
+    layout, _ = fake_root(tmp_path / "root", versions={"train": first, "probe": second})
+    lines = "\n".join(stale_code_lines(layout, plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3"),
+                                        repo))
+    assert f"12 by {first}" in lines and f"12 by {second}" in lines
+    assert f"{first}: 2 file(s) under jobs/, workers/, configs/ differ (configs/local.yaml, jobs/fit.py)" in lines
+    assert f"{second}: 1 file(s) under jobs/, workers/, configs/ differ (configs/local.yaml)" in lines
+    _git(repo, "checkout", "-q", "--", "configs/local.yaml")
+    lines = "\n".join(stale_code_lines(layout, plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3"),
+                                        repo))
+    assert f"{second}: no file under jobs/, workers/, configs/ differs from it, so its results stand" in lines
 
 
 def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_grid):

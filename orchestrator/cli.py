@@ -125,6 +125,12 @@ def _subcommand(argv: list[str]) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version"):
+        # argparse would only say that a command is missing; say where the option goes
+        commands = ", ".join([*CORE_COMMANDS, *MODULE_COMMANDS])
+        print(f"usage: asyncwm COMMAND [options]\nasyncwm: error: {argv[0]!r} before a command: options come after "
+              f"the command, one of {commands} (asyncwm --help)", file=sys.stderr)
+        return 2
     try:
         args = build_parser(_subcommand(argv) or "").parse_args(argv)
         if args.cmd == "query":

@@ -131,7 +131,7 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
         return summary
     if before_work is not None:
         before_work()
-    set_aside(layout, jobs, damaged, out)
+    set_aside(layout, jobs, damaged, out, by="this run")
     for f in ledger.failures(layout):   # committed after all (its MLflow finish failed): the commit is the truth
         if f["key"] in done:
             ledger.clear_failure(layout, f["key"])

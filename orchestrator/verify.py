@@ -24,7 +24,7 @@ from store.results import committed_index
 from workers.job import Job
 
 
-def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bool) -> None:
+def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bool, by: str = "the next run") -> None:
     for d in damaged:
         label = names.get(d.key) or f"{d.study}/{d.stage}"
         for problem in d.problems:
@@ -34,16 +34,18 @@ def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bo
     if moved:
         target = quarantine(layout, damaged)
         print(f"asyncwm: moved {len(damaged)} damaged job(s) aside to {target}; they count as not done and are "
-              "recomputed by the next run", file=out, flush=True)
+              f"recomputed by {by}", file=out, flush=True)
 
 
-def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, mlflow: bool = False) -> None:
-    """Report the damaged jobs and move their files to quarantine (the caller holds the root);
+def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, mlflow: bool = False,
+              by: str = "the next run") -> None:
+    """Report the damaged jobs and move their files to quarantine (the caller holds the root; `by`: which
+    run recomputes them, as the message says);
     `mlflow`: also retire their FINISHED MLflow runs (`verify`, `status`; a `run` re-runs them, and
     the new run's finish supersedes the old ones, without the driver importing MLflow)."""
     # found before the lock was taken: a run may have set it aside and recomputed it meanwhile
     damaged = [d for d in damaged if check_job(layout, d.study, d.stage, d.key, full=True) is not None]
-    _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True)
+    _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=True, by=by)
     if mlflow and damaged:
         from store.reconcile import retire_in_root
         retire_in_root(layout, damaged, "quarantined", out)

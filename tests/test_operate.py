@@ -293,6 +293,10 @@ def test_cli_polish_and_missing_root(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as exc:
         main(["--version"])
     assert exc.value.code == 0 and capsys.readouterr().out.startswith("asyncwm ")
+    # an option before any command: said so, with the commands (argparse alone: "required: cmd")
+    assert main(["--profile", "smoke", "status"]) == 2
+    err = capsys.readouterr().err
+    assert "'--profile' before a command: options come after the command, one of plan, run, status" in err
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     for name in ("plan", "run", "status", "report", "logs", "query"):

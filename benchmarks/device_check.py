@@ -31,6 +31,7 @@ import argparse
 import math
 import multiprocessing as mp
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -177,6 +178,22 @@ SMOKE_CUT = ["seeds=[0]", "act1.envs=[HalfCheetah-v4]", "act2.envs=[HalfCheetah-
 GPU_STAGES = ("train", "evaluate", "finetune", "control")   # the stages configs/paper.yaml gives a GPU share
 
 
+def smoke_sets(device: str, study: str) -> list[str]:
+    """The `--set` values of the check's smoke run on `device`."""
+    # precision as the local and paper profiles have it (smoke's own is fp32): bf16 on a GPU with it,
+    # so the check runs the autocast path the paper grid's jobs will
+    sets = [f"device={device}", "precision=auto"] + (SMOKE_CUT if study == "all" else [])
+    if torch.device(device).type == "cuda":   # smoke reserves no GPU: its GPU stages do here, as in the paper profile
+        sets += [f"resources.{stage}.num_gpus=0.25" for stage in GPU_STAGES]
+    return sets
+
+
+def smoke_command(device: str, study: str, root: str) -> list[str]:
+    """`asyncwm run` of the check's smoke run, as argv."""
+    return ["asyncwm", "run", "--profile", "smoke", "--study", study, "--root", root,
+            *[w for s in smoke_sets(device, study) for w in ("--set", s)]]
+
+
 def smoke_run(device: str, study: str = "all") -> tuple[float, dict, dict]:
     """Wall of a smoke run of `study` ("all": every study, cut by SMOKE_CUT) on `device`, the
     count and mean job wall per (study, stage), and the device/precision its rows record per (study, stage).
@@ -184,17 +201,11 @@ def smoke_run(device: str, study: str = "all") -> tuple[float, dict, dict]:
     On CUDA every GPU stage reserves a share and must record a CUDA device (RuntimeError otherwise)."""
     from store.layout import Layout
     from store.results import read_results
-    # precision as the local and paper profiles have it (smoke's own is fp32): bf16 on a GPU with it,
-    # so the check runs the autocast path the paper grid's jobs will
-    sets = [f"device={device}", "precision=auto"] + (SMOKE_CUT if study == "all" else [])
     on_gpu = torch.device(device).type == "cuda"
-    if on_gpu:   # smoke reserves no GPU: its GPU stages do here, as in the paper profile
-        sets += [f"resources.{stage}.num_gpus=0.25" for stage in GPU_STAGES]
     with tempfile.TemporaryDirectory(prefix="asyncwm-device-check-") as tmp:
         env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
         t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", study,
-                            "--root", tmp, *[w for s in sets for w in ("--set", s)]],
+        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *smoke_command(device, study, tmp)[1:]],
                            capture_output=True, text=True, env=env, cwd=REPO, timeout=1800)
         wall = time.perf_counter() - t0
         if p.returncode != 0:
@@ -331,8 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         what = "every study (one env, one seed)" if args.smoke == "all" else "Act 3"
         print(f"== smoke run of {what} on {device}")
         wall, per_stage, placement = smoke_run(device, args.smoke)
-        print(f"asyncwm run --profile smoke --study {args.smoke} --set device={device}"
-              + (" " + " ".join(f"--set {s}" for s in SMOKE_CUT) if args.smoke == "all" else "") + f": {wall:.0f} s wall")
+        print(f"{shlex.join(smoke_command(device, args.smoke, 'TMPDIR'))}: {wall:.0f} s wall")
         for (study, stage), v in per_stage.items():
             print(f"  {study:8s} {stage:17s} {int(v['count']):3d} jobs, mean {v['mean']:.2f} s per job, "
                   f"{', '.join(placement[(study, stage)])}")

@@ -211,11 +211,10 @@ def fit(model: nn.Module, optimizer: torch.optim.Optimizer, cfg: FitConfig, obje
     if progress is None and had_resume_point:
         log("restarted_other_device", 1.0, 0)   # the MLflow run says the resume point was discarded
     resumed_from = 0 if progress is None else int(progress["epoch"])
-    # progress lines go to stdout: the job's log (`asyncwm logs KEY`); the curves go to MLflow
-    if resumed_from:
+    # progress lines go to stdout: the job's log (`asyncwm logs KEY`); the curves go to MLflow. A resume
+    # point of epoch 0 (fine-tuning's score before training) is a resume too; a discarded one `resume` says.
+    if progress is not None:
         print(f"resumed after epoch {resumed_from} (step {int(progress['step'])})", flush=True)
-    elif had_resume_point:
-        print("a resume point written on another device or precision was discarded: starting over", flush=True)
     if progress is None:
         progress = {"epoch": 0, "step": 0, best_key: -math.inf if objective.maximize else math.inf,
                     "best_epoch": 0, "history": [], "wall_s": 0.0}

@@ -296,7 +296,7 @@ def cmd_run(args, sel: Selection) -> int:
         from orchestrator.progress import failure_lines
         names = {j.key: j.name for j in jobs}
         for line in failure_lines([(key, names.get(key, "?"), redact(reason)) for key, reason in summary.failed.items()],
-                                  "`asyncwm status` lists every failure"):
+                                  "`asyncwm status --json` lists every failure"):
             print(line, file=sys.stderr)
     if summary.blocked:
         print(f"{len(summary.blocked)} jobs blocked by failed dependencies", file=sys.stderr)

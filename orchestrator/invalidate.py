@@ -164,24 +164,27 @@ def stale_code(layout, jobs: list[Job], current: str) -> dict[tuple[str, str], C
     return out
 
 
-#: the folders whose files compute a job's numbers (the plan's specs and keys come from configs/ too)
-JOB_CODE = ("jobs", "workers", "configs")
+#: what computes a job's numbers: its code, the profiles (the plan's specs and keys come from configs/
+#: too), and the dependency pins and torch build the set-up installs
+JOB_CODE = ("jobs", "workers", "configs", "pyproject.toml", "setup.sh")
 
 
-def job_code_changes(old: str, repo: Path | None = None) -> list[str] | None:
-    """Files under `JOB_CODE` that differ between commit `old` and the checkout as it is now
-    (uncommitted edits included), or None when that cannot be told: no git, `old` is not a commit
-    of this repository, or `old` had uncommitted changes (`-dirty`) of its own."""
+def job_code_changes(old: str, repo: Path | None = None) -> list[str] | str:
+    """Files of `JOB_CODE` that differ between commit `old` and the checkout as it is now (uncommitted
+    edits included), or why that cannot be told (a str): `old` had uncommitted edits (`-dirty`), is
+    no commit of this checkout, or git is not there."""
     import subprocess
     repo = Path(__file__).resolve().parents[1] if repo is None else repo
-    if old.endswith("-dirty") or not old or any(c not in "0123456789abcdef" for c in old):
-        return None
+    if old.endswith("-dirty"):
+        return "it had uncommitted edits"
+    if not old or any(c not in "0123456789abcdef" for c in old):
+        return "not a commit"
     try:
         p = subprocess.run(["git", "-C", str(repo), "diff", "--name-only", old, "--", *JOB_CODE],
                            capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
-        return None
-    return p.stdout.split() if p.returncode == 0 else None
+        return "no git here"
+    return p.stdout.split() if p.returncode == 0 else "not a commit of this checkout"
 
 
 def stale_code_lines(layout, jobs: list[Job], repo: Path | None = None) -> list[str]:
@@ -196,16 +199,16 @@ def stale_code_lines(layout, jobs: list[Job], repo: Path | None = None) -> list[
     for (study, stage), versions in sorted(stale.items()):
         shown = ", ".join(f"{n} by {v}" for v, n in versions.most_common())
         lines.append(f"  {study:<9} {stage:<18} {shown}")
-    folders = ", ".join(f"{f}/" for f in JOB_CODE)
+    folders = ", ".join(f if "." in f else f"{f}/" for f in JOB_CODE)
     for version in sorted({v for versions in stale.values() for v in versions}):
         changed = job_code_changes(version, repo)
-        if changed is None:
-            lines.append(f"  {version}: cannot tell what changed since (not a commit of this checkout); "
+        if isinstance(changed, str):
+            lines.append(f"  {version}: cannot tell what changed since ({changed}); "
                          "recompute a stage with `asyncwm invalidate --study S --stage T` if its code did")
         elif not changed:
-            lines.append(f"  {version}: no file under {folders} differs from it, so its results stand")
+            lines.append(f"  {version}: no file of {folders} differs from it, so its results stand")
         else:
             names = ", ".join(changed[:5]) + (f" and {len(changed) - 5} more" if len(changed) > 5 else "")
-            lines.append(f"  {version}: {len(changed)} file(s) under {folders} differ ({names}); recompute a "
+            lines.append(f"  {version}: {len(changed)} file(s) of {folders} differ ({names}); recompute a "
                          "stage they touch with `asyncwm invalidate --study S --stage T`")
     return lines

@@ -109,8 +109,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "deleted) so that the next `run` recomputes them; exit status 1 when any was found.")
     p.add_argument("--root", default=None, help="store root (default: as for `status`)")
     p.add_argument("--profile", default=None, help=argparse.SUPPRESS)   # names the default root only
-    p.add_argument("--study", dest="target_study", default=None, choices=STUDIES,
-                   help="only the committed jobs of this study (default: every study)")
+    p.add_argument("--study", dest="target_study", default=None, choices=[*STUDIES, "all"],
+                   help="only the committed jobs of this study (default all: every study)")
     p.add_argument("--stage", default=None, choices=STAGES, help="only the committed jobs of this stage (default: every stage)")
     p.add_argument("--dry-run", action="store_true", help="report only; move nothing")
     p.set_defaults(func=cmd_verify)
@@ -134,14 +134,15 @@ def cmd_verify(args) -> int:
     if (problem := root_problem(layout.root, must_exist=True)) is not None:
         print(f"asyncwm: error: {problem[1]}", file=sys.stderr)
         return problem[0]
+    study = None if args.target_study == "all" else args.target_study
     index = {key: where for key, where in committed_index(layout).items()
-             if args.target_study in (None, where[0]) and args.stage in (None, where[1])}
+             if study in (None, where[0]) and args.stage in (None, where[1])}
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]
     moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, sys.stdout)
     if args.dry_run:
         _report(layout, damaged, {}, sys.stdout, moved=False)
-    scope = " ".join(f"{name} {value}" for name, value in (("study", args.target_study), ("stage", args.stage)) if value)
+    scope = " ".join(f"{name} {value}" for name, value in (("study", study), ("stage", args.stage)) if value)
     print(f"verified {len(index)} committed jobs{' of ' + scope if scope else ''} under {layout.display}: "
           + (f"{len(damaged)} damaged" + ("" if moved else " (nothing moved)") if damaged else "all intact"))
     return 1 if damaged else 0

@@ -58,7 +58,8 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     resumed = int(fin.data.metrics["resumed_from_epoch"])
     first, second = log.split("=== asyncwm attempt")[1:]
     assert f"epoch {killed_at}/12: step " in first and "resumed" not in first
-    assert second.split("\n")[1].startswith(f"resumed after epoch {resumed} (step ")   # right after the header
+    line = f"resumed after epoch {resumed} (step "
+    assert line in second and second.index(line) < second.index("\nepoch ")   # before its first epoch line
     assert f"epoch {resumed + 1}/12: step " in second and "epoch 12/12: step " in second and "val_loss " in second
 
 

@@ -107,7 +107,7 @@ def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path, ac
     p = cli("verify", "--root", str(root), "--study", "act3", "--stage", "train", "--dry-run", check=False)
     assert p.returncode == 1 and "verified 12 committed jobs of study act3 stage train" in p.stdout
     assert "2 damaged" in p.stdout and t2[:12] in p.stdout and t3[:12] in p.stdout and p1["key"][:12] not in p.stdout
-    p = cli("verify", "--root", str(root), "--stage", "toy_data")
+    p = cli("verify", "--root", str(root), "--study", "all", "--stage", "toy_data")
     assert p.stdout.strip().endswith("all intact") and "verified 4 committed jobs of stage toy_data" in p.stdout
 
     p = cli("run", "--root", str(root))

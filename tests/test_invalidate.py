@@ -95,9 +95,10 @@ def _git(repo, *args):
 
 def test_other_code_is_judged_by_the_files_that_compute_results(tmp_path):
     """A commit that changed only docs leaves the results standing; one that changed a file under jobs/,
-    workers/ or configs/ names it; a dirty or unknown version cannot be judged."""
+    workers/, configs/ or the pins (pyproject.toml) names it; a dirty or unknown version cannot be judged."""
     repo = tmp_path / "repo"
-    for name in ("jobs/fit.py", "workers/runner.py", "configs/local.yaml", "README.md", "orchestrator/cli.py"):
+    for name in ("jobs/fit.py", "workers/runner.py", "configs/local.yaml", "pyproject.toml", "README.md",
+                 "orchestrator/cli.py"):
         (repo / name).parent.mkdir(parents=True, exist_ok=True)
         (repo / name).write_text("v1\n")
     _git(repo, "init", "-q")
@@ -111,21 +112,26 @@ def test_other_code_is_judged_by_the_files_that_compute_results(tmp_path):
     (repo / "jobs/fit.py").write_text("v2\n")                       # uncommitted: the code as it is now
     assert job_code_changes(first, repo) == ["jobs/fit.py"]
     _git(repo, "commit", "-qam", "fit")
+    (repo / "pyproject.toml").write_text("v2\n")
+    assert job_code_changes(first, repo) == ["jobs/fit.py", "pyproject.toml"]
+    _git(repo, "commit", "-qam", "pins")
     (repo / "configs/local.yaml").write_text("v2\n")
-    assert job_code_changes(first, repo) == ["configs/local.yaml", "jobs/fit.py"]
-    assert job_code_changes(first + "-dirty", repo) is None and job_code_changes("fedcba987654", repo) is None
-    assert job_code_changes("asyncwm-0.1.0", repo) is None
+    assert job_code_changes(first, repo) == ["configs/local.yaml", "jobs/fit.py", "pyproject.toml"]
+    assert job_code_changes(first + "-dirty", repo) == "it had uncommitted edits"
+    assert job_code_changes("fedcba987654", repo) == "not a commit of this checkout"
+    assert job_code_changes("asyncwm-0.1.0", repo) == "not a commit"
     second = _git(repo, "rev-parse", "--short=12", "HEAD")
     layout, _ = fake_root(tmp_path / "root", versions={"train": first, "probe": second})
     lines = "\n".join(stale_code_lines(layout, plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3"),
                                         repo))
     assert f"12 by {first}" in lines and f"12 by {second}" in lines
-    assert f"{first}: 2 file(s) under jobs/, workers/, configs/ differ (configs/local.yaml, jobs/fit.py)" in lines
-    assert f"{second}: 1 file(s) under jobs/, workers/, configs/ differ (configs/local.yaml)" in lines
+    files = "jobs/, workers/, configs/, pyproject.toml, setup.sh"
+    assert f"{first}: 3 file(s) of {files} differ (configs/local.yaml, jobs/fit.py, pyproject.toml)" in lines
+    assert f"{second}: 1 file(s) of {files} differ (configs/local.yaml)" in lines
     _git(repo, "checkout", "-q", "--", "configs/local.yaml")
     lines = "\n".join(stale_code_lines(layout, plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3"),
                                         repo))
-    assert f"{second}: no file under jobs/, workers/, configs/ differs from it, so its results stand" in lines
+    assert f"{second}: no file of {files} differs from it, so its results stand" in lines
 
 
 def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_grid):

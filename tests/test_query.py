@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import json
+import socket
+import threading
 from pathlib import Path
 
 import pytest
@@ -158,6 +161,29 @@ def test_unreachable_server_exits_1(capsys: pytest.CaptureFixture[str]) -> None:
     assert query("--tracking-uri", "http://127.0.0.1:9") == 1
     err = capsys.readouterr().err
     assert "asyncwm query: error: no MLflow server answers at http://127.0.0.1:9" in err and "Traceback" not in err
+
+
+def test_a_server_that_takes_the_connection_but_no_request_exits_1(monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Past the TCP check (something listens, but closes every connection): MLflow's own error, redacted."""
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "2")
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+
+    def refuse() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = server.accept()
+                conn.close()
+
+    threading.Thread(target=refuse, daemon=True).start()
+    try:
+        assert query("--tracking-uri", f"http://127.0.0.1:{port}") == 1
+    finally:
+        server.close()
+    err = capsys.readouterr().err
+    assert f"asyncwm query: error: cannot query http://127.0.0.1:{port}" in err and "Traceback" not in err
 
 
 def test_a_metric_no_selected_run_has_is_named(root: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -36,13 +36,14 @@ def _episodes(job: Job, layout: Layout, ctx: StageContext, run_episode: Callable
     resumed_from = len(done)
     if resumed_from:
         print(f"resumed after episode {resumed_from}", flush=True)
-    for e in range(len(done), job.typed_spec().control.episodes):
+    episodes = job.typed_spec().control.episodes
+    for e in range(len(done), episodes):
         out = run_episode(e)
         done.append({"episode": e, "return": float(out["return"]), "length": int(out["length"])})
         atomic_write_text(log_path, json.dumps(done))
         ctx.log_metric("episode_return", out["return"], e)
         ctx.log_metric("episode_length", out["length"], e)
-        print(f"episode {e + 1}/{job.typed_spec().control.episodes}: return {float(out['return']):.6g}, "
+        print(f"episode {e + 1}/{episodes}: return {float(out['return']):.6g}, "
               f"{int(out['length'])} steps", flush=True)   # the job's log
     rows = [{"metric": m, "value": float(d[m])} for d in done for m in ("return", "length")]
     returns = [d["return"] for d in done]

@@ -24,12 +24,23 @@ CONTROL = "teacher_forced"
 ROLLOUT_ARMS = ("aligned", "aligned_cutoff")                  # each gets its rows against the control
 GATE_ON = ["env", "rung", "schedule", "seed"]
 CELL = ["env", "schedule", "rung", "seed", "arm"]
+BASE_CELL = ["env", "schedule", "rung", "seed"]   # an Act 1 evaluation of a base checkpoint
+BASE_ARM = "base (Act 1 evaluate)"                # how a missing base cell is named in the missing list
 COLUMNS = ["metric", "protocol", "arm", "env", "gate", "gate_half_width", "gate_n", "gate_flag",
            "dttr_jitter50", "dttr_jitter50_half_width", "dttr_jitter50_n",
            "dttr_periodic", "dttr_periodic_half_width", "dttr_periodic_n",
            "dttr_after", "dttr_after_half_width", "dttr_after_n",
            "dttr_before", "dttr_before_half_width", "dttr_before_n",
            "runs", "base_kept", "runs_tf", "base_kept_tf", "both_base_kept"]
+
+
+def _absent(d: pd.DataFrame, cells: pd.DataFrame, on: list[str], where: dict, arm: str | None = None) -> list[dict]:
+    """The `cells` (columns `on`) with no finite value in `d`, as missing rows (`arm` names rows without one)."""
+    finite = d[pd.to_numeric(d["value"], errors="coerce").notna()]
+    have = set(map(tuple, finite[on].astype(str).values.tolist()))
+    extra = {} if arm is None else {"arm": arm}
+    return [{**where, **dict(zip(on, r, strict=True)), **extra}
+            for r in cells[on].astype(str).values.tolist() if tuple(r) not in have]
 
 
 def _select(df: pd.DataFrame, metric: str, protocol: str) -> pd.DataFrame:
@@ -73,8 +84,10 @@ def finetune_table(ft: pd.DataFrame, base: pd.DataFrame, expected: pd.DataFrame 
                    runs: pd.DataFrame | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """ft: finetune-study evaluate rows (with `arm`); base: Act 1 evaluate rows of the base checkpoints.
 
-    `expected`: planned finetune evaluate cells (env, schedule, rung, seed, arm); absent ones are
-    returned in `missing` (per metric and protocol), never dropped silently. `runs`: the finetune
+    `expected`: planned finetune evaluate cells (env, schedule, rung, seed, arm); absent or NaN ones are
+    returned in `missing` (per metric and protocol), never dropped silently, and so are the base
+    checkpoints' Act 1 evaluations that Δ(ttr) before fine-tuning needs (F and F-blind, periodic and
+    jitter50 cells of `expected`), with arm `BASE_ARM`. `runs`: the finetune
     stage's result rows (metric `best_epoch`), for the selection counts (NaN when not given).
     Rows for `aligned` always; for `aligned_cutoff` when it has rows or is expected.
     """
@@ -88,10 +101,11 @@ def finetune_table(ft: pd.DataFrame, base: pd.DataFrame, expected: pd.DataFrame 
             f = _select(ft, metric, protocol)
             b = _select(base, metric, protocol)
             if expected is not None and not expected.empty:
-                have = set(map(tuple, f[CELL].astype(str).values.tolist()))
-                for r in expected[CELL].astype(str).values.tolist():
-                    if tuple(r) not in have:
-                        missing.append({"metric": metric, "protocol": protocol, **dict(zip(CELL, r, strict=True))})
+                missing += _absent(f, expected[CELL], CELL, {"metric": metric, "protocol": protocol})
+                # Δ(ttr) before fine-tuning reads the base checkpoints' Act 1 evaluations of the same cells
+                base_cells = expected[expected["rung"].isin(CONTRAST) & expected["schedule"].isin(END_SCHEDULES)]
+                missing += _absent(b, base_cells[BASE_CELL].drop_duplicates(), BASE_CELL,
+                                   {"metric": metric, "protocol": protocol}, arm=BASE_ARM)
             envs = [e for e in ENVS if e in set(f["env"]) | set(b["env"])]
             for arm in arms:
                 for env in [*envs, POOLED]:

@@ -52,6 +52,18 @@ class Comparison:
     reference: Reference
     table: str                   # the report table it was matched to
     frame: pd.DataFrame          # keys, then per value: ours, theirs, difference (and overlap / sign / fractions)
+    ignored: tuple[str, ...] = ()   # text columns of the table the reference repeats (e.g. gate_flag): not compared
+
+    def summary(self) -> str:
+        """One line for the terminal: what was laid beside what."""
+        inside = int((self.frame["in_report"] == "yes").sum()) if len(self.frame) else 0
+        skipped = f"; text columns not compared: {', '.join(self.ignored)}" if self.ignored else ""
+        return (f"reference {self.reference.path.name}: {len(self.frame)} rows beside {self.table} "
+                f"({inside} of them in this report){skipped}")
+
+
+#: Key columns whose tables have pooled rows (``pooled`` is an allowed value there).
+POOLABLE = ("env", "schedule")
 
 
 def load_reference(path: Path | str) -> Reference:
@@ -65,11 +77,19 @@ def load_reference(path: Path | str) -> Reference:
         raise
     except (OSError, ValueError, pd.errors.ParserError) as exc:
         raise ReferenceError(f"reference {path}: cannot read it as CSV ({exc})") from None
-    header = next(csv.reader(io.StringIO(path.read_text(encoding="utf-8", errors="replace"))), [])
+    lines = list(csv.reader(io.StringIO(path.read_text(encoding="utf-8", errors="replace"))))
+    header = lines[0] if lines else []
     names = [c.strip() for c in header]
     repeated = sorted({c for c in names if names.count(c) > 1})
     if repeated:
         raise ReferenceError(f"reference {path}: repeated columns {repeated}")
+    # pandas would take a row with one field too many as an index column and shift every value by one
+    uneven = [(i + 1, len(row)) for i, row in enumerate(lines) if row and len(row) != len(header)]
+    if uneven:
+        line, n = uneven[0]
+        raise ReferenceError(f"reference {path}: line {line} has {n} fields, the header {len(header)}")
+    if frame.empty:
+        raise ReferenceError(f"reference {path}: no rows under the header")
     frame.columns = names
     return Reference(path, frame.map(str.strip))
 
@@ -89,7 +109,7 @@ def match_table(ref: Reference, tables: Mapping[str, pd.DataFrame]) -> str:
         raise ReferenceError(f"reference {ref.path}: keyed like table {name}, which is not in this report "
                              f"(its study is not planned)")
     values = [c for c in tables[name].columns if c not in keys and not _is_text(tables[name][c])]
-    unknown = [c for c in cols if c not in keys and c not in values]
+    unknown = [c for c in cols if c not in keys and c not in values and c not in tables[name].columns]
     if unknown:
         raise ReferenceError(f"reference {ref.path}: unknown columns {unknown} for table {name} (keys "
                              f"{', '.join(keys)}); allowed value columns: {', '.join(values)}")
@@ -108,8 +128,16 @@ def _is_text(column: pd.Series) -> bool:
 
 
 def _key_text(v) -> str:
+    """A key cell as text, numbers canonical (``50.0`` and ``50`` are the same horizon)."""
+    if isinstance(v, str) and (number := _float(v)) is not None and math.isfinite(number):
+        v = number
     v = norm_value(v)
     return "" if v is None else str(v)
+
+
+def _natural(values: set[str]) -> list[str]:
+    """Numbers in numeric order first, then words in alphabetical order."""
+    return sorted(values, key=lambda t: (0, _float(t), "") if _float(t) is not None else (1, 0.0, t))
 
 
 def _numbers(ref: Reference, col: str) -> np.ndarray:
@@ -139,13 +167,16 @@ def compare(ref: Reference, tables: Mapping[str, pd.DataFrame]) -> Comparison:
     name = match_table(ref, tables)
     ours, keys = tables[name], list(keys_in(name, tables))
     our_keys = [tuple(_key_text(v) for v in row) for row in ours[keys].itertuples(index=False)]
+    ref_frame = ref.frame.copy()
     for i, col in enumerate(keys):
-        allowed = set(VOCABULARY.get(col, ())) | {POOLED} | {k[i] for k in our_keys}
-        unknown = sorted(set(ref.frame[col]) - allowed)
+        ref_frame[col] = [_key_text(v) for v in ref_frame[col]]
+        allowed = ({_key_text(v) for v in VOCABULARY.get(col, ())} | ({POOLED} if col in POOLABLE else set())
+                   | {k[i] for k in our_keys})
+        unknown = sorted(set(ref_frame[col]) - allowed)
         if unknown:
             raise ReferenceError(f"reference {ref.path}: unknown {col} values {unknown}; allowed: "
-                                 f"{', '.join(sorted(allowed))}")
-    ref_keys = [tuple(row) for row in ref.frame[keys].itertuples(index=False)]
+                                 f"{', '.join(_natural(allowed))}")
+    ref_keys = [tuple(row) for row in ref_frame[keys].itertuples(index=False)]
     repeated = sorted({k for k in ref_keys if ref_keys.count(k) > 1})
     if repeated:
         raise ReferenceError(f"reference {ref.path}: repeated rows for keys {repeated[:5]}")
@@ -156,9 +187,10 @@ def compare(ref: Reference, tables: Mapping[str, pd.DataFrame]) -> Comparison:
         values = pd.to_numeric(ours[col], errors="coerce").to_numpy(dtype=float)
         return np.array([values[i] if i is not None else math.nan for i in at], dtype=float)
 
-    value_cols = [c for c in ref.frame.columns if c not in keys]
+    ignored = tuple(c for c in ref.frame.columns if c not in keys and c in ours.columns and _is_text(ours[c]))
+    value_cols = [c for c in ref.frame.columns if c not in keys and c not in ignored]
     theirs = {c: _numbers(ref, c) for c in value_cols}
-    out = ref.frame[keys].copy()
+    out = ref_frame[keys].copy()
     out.insert(len(keys), "in_report", ["yes" if i is not None else "no" for i in at])
     contrasts = _contrasts(list(ours.columns))
     has_target = "target" in ours.columns
@@ -178,7 +210,7 @@ def compare(ref: Reference, tables: Mapping[str, pd.DataFrame]) -> Comparison:
             their_target = theirs["target"] if "target" in theirs else our("target")
             out[f"{col}_frac"] = _ratio(mine, our("target"))
             out[f"{col}_ref_frac"] = _ratio(theirs[col], their_target)
-    return Comparison(ref, name, out.reset_index(drop=True))
+    return Comparison(ref, name, out.reset_index(drop=True), ignored)
 
 
 def _yes(flag: bool, *values: float) -> str:
@@ -190,8 +222,9 @@ def _ratio(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.where(np.isfinite(b) & (b != 0), a / np.where(b == 0, 1.0, b), math.nan)
 
 
-def reference_sections(report_dir: Path, comparisons: list[Comparison]) -> list[Section]:
-    """Write each comparison to ``tables/<table>_vs_<file stem>.csv|md|tex``; one report section each."""
+def reference_sections(report_dir: Path, comparisons: list[Comparison], written: set[Path] | None = None) -> list[Section]:
+    """Write each comparison to ``tables/<table>_vs_<file stem>.csv|md|tex`` (their paths added to `written`);
+    one report section each."""
     sections = []
     for comp in comparisons:
         stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in comp.reference.path.stem)[:64]
@@ -200,7 +233,9 @@ def reference_sections(report_dir: Path, comparisons: list[Comparison]) -> list[
                    "_overlap: the two 95% intervals overlap (where both give a half-width); _frac: as a fraction "
                    "of the target (the reference's own target where it gives one); in_report: the cell is in "
                    "this report.")
-        write_table(comp.frame, report_dir / "tables", f"{comp.table}_vs_{stem}", caption)
+        paths = write_table(comp.frame, report_dir / "tables", f"{comp.table}_vs_{stem}", caption)
+        if written is not None:
+            written.update(paths.values())
         sections.append(table_section(f"Reference — {comp.reference.path.name} vs {comp.table}", comp.frame,
                                       None, caption))
     return sections

@@ -1,15 +1,17 @@
 """The report registry: per study, the (study, stage) results it reads and the tables and figures built from them.
 
 A study is reported when a job of its first read is planned. `write_study_reports` builds each reported table
-(``tables/NAME.csv|md|tex``), draws its figures (``figures/NAME.png``, only when the study has results) and
-writes ``report.md`` / ``report.html``. Adding a table or a study means adding an entry here; a study marked
+(``tables/NAME.csv|md|tex``), draws its figures (``figures/NAME.png``, only when the study has results),
+writes ``report.md`` / ``report.html`` and then removes what an earlier report left in ``tables/`` and
+``figures/`` that this one did not write (`prune_stale`). Adding a table or a study means adding an entry here; a study marked
 ``lead`` is shown before the provenance section, the others after it, in registry order.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -21,7 +23,7 @@ from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
 from analysis.reference import compare, load_reference, reference_sections
-from analysis.render import write_table
+from analysis.render import format_value, write_table
 from analysis.report import Section, pending_section, table_section, write_report
 from analysis.style import FigureSkipped
 from analysis.verdicts import verdicts_table
@@ -85,6 +87,7 @@ class Figure:
     name: str                                                  # file stem under figures/
     draw: Callable[[Inputs, pd.DataFrame, Path], Path]         # (inputs, its table, path) -> path; may raise
                                                                # FigureSkipped(note)
+    caption: str = ""                                          # under the figure: what it shows, what bars mean
 
 
 @dataclass(frozen=True)
@@ -116,12 +119,20 @@ REPORTS: tuple[StudyReport, ...] = (
               "Act 1 prediction: slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired "
               "by seed with its 95% t half-width; pooled rows pool every (env, schedule, seed) pair of a protocol.",
               lambda r: prediction_table(*r[ACT1]),
-              (Figure("act1_dose_response", lambda r, table, path: figures.dose_response_figure(table, path)),
-               Figure("act1_skill_horizon", lambda r, table, path: figures.skill_horizon_figure(r[ACT1].rows, path)),
+              (Figure("act1_dose_response", lambda r, table, path: figures.dose_response_figure(table, path),
+                      "Δ(ttr) = F − F-blind in slow-tier ZOH skill at k=50 per env and protocol, periodic → jitter10 → "
+                      "jitter50; bars: 95 % paired-t intervals over seeds."),
+               Figure("act1_skill_horizon", lambda r, table, path: figures.skill_horizon_figure(r[ACT1].rows, path),
+                      "Slow-tier ZOH skill against rollout horizon k per rung and protocol, the mean over envs, "
+                      "schedules and seeds (no bars)."),
                Figure("act1_sac_returns",
-                      lambda r, table, path: figures.sac_returns_figure(r.curve(*ACT1_POLICY), path)),
+                      lambda r, table, path: figures.sac_returns_figure(r.curve(*ACT1_POLICY), path),
+                      "SAC evaluation return against environment steps per env (the policies that collect Act 1's "
+                      "data); band: ± one standard deviation over seeds."),
                Figure("act1_model_loss",
-                      lambda r, table, path: figures.model_loss_figure(r.curve(*ACT1_TRAIN), path)))),
+                      lambda r, table, path: figures.model_loss_figure(r.curve(*ACT1_TRAIN), path),
+                      "World-model validation loss against epoch per env and rung; band: ± one standard deviation "
+                      "over schedules and seeds."))),
         Table("act1_dose_response", "Act 1 — dose-response: Δ(ttr) from periodic to jitter50",
               "Act 1 dose-response: delta(ttr) in slow-tier ZOH skill at k=50 per protocol and schedule, pooling "
               "the (env, seed) pairs of each, periodic -> jitter10 -> jitter50; the slope row: the least-squares "
@@ -142,7 +153,9 @@ REPORTS: tuple[StudyReport, ...] = (
               lambda r: control_table(r[ACT2_CONTROL].rows, r[ACT2_REFERENCE].rows, r[ACT2_CONTROL].cells,
                                       r[ACT2_REFERENCE].cells),
               (Figure("act2_control", lambda r, table, path: figures.control_figure(
-                  r[ACT2_CONTROL].rows, r[ACT2_REFERENCE].rows, path)),)),
+                  r[ACT2_CONTROL].rows, r[ACT2_REFERENCE].rows, path),
+                  "Mean episode return per rung and schedule under CEM control with each world model; bars: 95 % "
+                  "t intervals over evaluation seeds; line: the simulator reference planner."),)),
     )),
     StudyReport("act3", (ACT3,), (
         Table("act3_probe", "Act 3 — refresh-gated positive control (paired-world probe)",
@@ -150,9 +163,13 @@ REPORTS: tuple[StudyReport, ...] = (
               "(rung means over seeds), the true target, and delta = F - F-blind paired by seed with its 95% t "
               "half-width.",
               lambda r: act3_probe_table(*r[ACT3]),
-              (Figure("act3_separation", lambda r, table, path: figures.separation_figure(r[ACT3].rows, path)),
+              (Figure("act3_separation", lambda r, table, path: figures.separation_figure(r[ACT3].rows, path),
+                      "Peak separation of the predicted velocity trajectories of worlds A and B per rung, beside the "
+                      "true target, per world, protocol and schedule; bars: 95 % t intervals over seeds."),
                Figure("act3_trajectories", lambda r, table, path: figures.trajectories_figure(
-                   r[ACT3].rows, r.files(*ACT3, figures.TRAJECTORIES), path)))),
+                   r[ACT3].rows, r.files(*ACT3, figures.TRAJECTORIES), path),
+                   "One probe pair per rung and protocol: predicted velocity v[0] of worlds A and B against the true "
+                   "ones, with the gating refreshes (step 37 in A, 44 in B) marked."))),
     ), saved=(Saved(*ACT3, figures.TRAJECTORIES),)),
     StudyReport("finetune", (FINETUNE, ACT1, FINETUNE_RUNS), (
         Table("finetune", "Fine-tuning appendix — gate and Δ(ttr)",
@@ -163,7 +180,9 @@ REPORTS: tuple[StudyReport, ...] = (
               "_tf for teacher forcing, both_base_kept for pairs with a gate of exactly 0); positive = helped (the "
               "error metric's differences are taken the other way round); gate_flag marks a gate interval containing 0.",
               lambda r: finetune_table(r[FINETUNE].rows, r[ACT1].rows, r[FINETUNE].cells, runs=r[FINETUNE_RUNS].rows),
-              (Figure("finetune_gate", lambda r, table, path: figures.gate_forest_figure(table, path)),)),
+              (Figure("finetune_gate", lambda r, table, path: figures.gate_forest_figure(table, path),
+                      "The fine-tuning gate (rollout arm − teacher forcing, positive = helped) per env and protocol; "
+                      "bars: 95 % paired-t intervals."),)),
     )),
 )
 
@@ -186,22 +205,42 @@ def saved_of(studies: Sequence[StudyReport]) -> list[Saved]:
     return [saved for study in studies for saved in study.saved]
 
 
-def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: dict) -> list[Section]:
+OWNED = ("tables", "figures")                       # report/ folders holding this report's files only
+OWNED_SUFFIXES = (".csv", ".md", ".tex", ".png")   # what the report writes there; nothing else is touched
+
+
+def prune_stale(report_dir: Path, written: set[Path]) -> list[Path]:
+    """Remove the files under report/tables and report/figures this report did not write (an earlier report's
+    tables of studies not reported now, reference comparisons not asked for now, figures not drawn now, lists of
+    missing cells that are all in by now), so the folder holds what report.md links and nothing stale. Only
+    files with the report's own suffixes go; returns them."""
+    keep = {p.resolve() for p in written}
+    removed = []
+    for sub in OWNED:
+        folder = report_dir / sub
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.iterdir()):
+            if path.is_file() and path.suffix in OWNED_SUFFIXES and path.resolve() not in keep:
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
+
+
+def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: dict,
+                    written: set[Path]) -> list[Section]:
     sections = []
     has_rows = not inputs[study.reads[0]].rows.empty
     for spec in study.tables:
         table, missing = spec.build(inputs)
-        write_table(table, report_dir / "tables", spec.name, spec.caption)
+        written.update(write_table(table, report_dir / "tables", spec.name, spec.caption).values())
         out[spec.name] = (table, missing)
-        # the missing cells as of this report: written when there are any, else an earlier report's list goes
-        # (a stale one would name cells that are in by now)
+        # the missing cells as of this report, when there are any (an earlier list goes with `prune_stale`)
         where = ""
         if len(missing):
             where = f"tables/{spec.name}_missing.csv"
-            write_table(missing, report_dir / "tables", f"{spec.name}_missing", f"{spec.title}: missing cells")
-        else:
-            for suffix in (".csv", ".md", ".tex"):
-                (report_dir / "tables" / f"{spec.name}_missing{suffix}").unlink(missing_ok=True)
+            written.update(write_table(missing, report_dir / "tables", f"{spec.name}_missing",
+                                       f"{spec.title}: missing cells").values())
         if not has_rows:
             sections.append(pending_section(spec.title, spec.caption, missing))
             continue
@@ -211,7 +250,9 @@ def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: d
                 drawn.append(fig.draw(inputs, table, report_dir / "figures" / f"{fig.name}.png"))
             except FigureSkipped as skipped:
                 notes.append(f"Figure {fig.name} not drawn: {skipped}.")
-        sections.append(table_section(spec.title, table, missing, spec.caption, drawn, notes, where))
+        written.update(drawn)
+        section = table_section(spec.title, table, missing, spec.caption, drawn, notes, where)
+        sections.append(replace(section, captions={fig.name: fig.caption for fig in spec.figures if fig.caption}))
     return sections
 
 
@@ -237,34 +278,78 @@ def verdict_tally(table: pd.DataFrame) -> str:
 
 
 VERDICT_ORDER = ("holds", "fails", "undecided", "not run")
+P1 = "Act 3 P1: ttr helps under causal jitter"
 
 
-def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec) -> Section:
+def verdict_reading(table: pd.DataFrame) -> str:
+    """What the positive control means for the other studies' nulls, in one line (the method: without it "no
+    effect found" cannot be told apart from an insensitive model or metric); "" without Act 1 / Act 2 rows."""
+    others = table[table["prediction"].astype(str).str.startswith(("Act 1", "Act 2"))] if not table.empty else table
+    if others.empty or (others["verdict"] == "not run").all():
+        return ""
+    p1 = table[table["prediction"] == P1]
+    if p1.empty or p1.iloc[0]["verdict"] == "not run":
+        return ("**Reading** — Act 3, the positive control, has no result here, so a \"no ttr effect\" in Act 1 "
+                "or Act 2 cannot be told apart from an insensitive model or metric.")
+    row = p1.iloc[0]
+    shown = f"Δ(ttr) {row['estimate']:.3g}, interval {row['low']:.3g}..{row['high']:.3g}, n {int(row['n'])}"
+    if row["verdict"] == "holds":
+        return (f"**Reading** — the positive control detected the predicted effect (Act 3 P1 holds: {shown}): the "
+                "same models and probe see a ttr advantage where the schedule enters the dynamics, so where Act 1 "
+                "or Act 2 find no ttr effect, that is the null of an instrument that could have seen one.")
+    return (f"**Reading** — the positive control did not detect the predicted effect (Act 3 P1 {row['verdict']}: "
+            f"{shown}), so a \"no ttr effect\" in Act 1 or Act 2 cannot be told apart from an insensitive model "
+            "or metric.")
+
+
+def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec,
+                      written: set[Path], note: str = "") -> Section:
     """The verdicts table from the built tables (``out``) and the Act 1 / Act 3 rows (per-seed statistics)."""
     rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act3", ACT3)) if read in inputs}
     table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds,
                            {name: m for name, (_, m) in out.items()})
-    write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION)
+    written.update(write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION + VIEW_NOTE,
+                               shown=verdict_view(table)).values())
     out["verdicts"] = (table, pd.DataFrame())
-    tally = verdict_tally(table)
-    return table_section(VERDICTS_TITLE, table, None, VERDICTS_CAPTION + (f"\n\n{tally}" if tally else ""))
+    top = "\n\n".join(part for part in (note, verdict_tally(table), verdict_reading(table)) if part)
+    return table_section(VERDICTS_TITLE, verdict_view(table), None,
+                         "\n\n".join(part for part in (top, VERDICTS_CAPTION + VIEW_NOTE) if part))
+
+
+VIEW_NOTE = (" Shown with the interval as low..high and without the statistic and bound_rule columns, which "
+             "tables/verdicts.csv has.")
+
+
+def verdict_view(table: pd.DataFrame) -> pd.DataFrame:
+    """The verdicts as the report shows them: the interval as one ``low..high`` column, and without the
+    ``statistic`` and ``bound_rule`` columns (the table files keep every column)."""
+    interval = [f"{format_value(lo)}..{format_value(hi)}" if pd.notna(lo) and pd.notna(hi) else format_value(math.nan)
+                for lo, hi in zip(table["low"], table["high"], strict=True)]
+    view = table.drop(columns=["low", "high", "statistic", "bound_rule"])
+    view.insert(view.columns.get_loc("estimate") + 1, "interval", interval)
+    return view
 
 
 def write_study_reports(report_dir: Path, studies: Sequence[StudyReport], inputs: Mapping[Read, StageResults],
                         preamble: Sequence[Section] = (), appendix: Sequence[Section] = (),
-                        bounds: VerdictSpec | None = None, references: Sequence[Path | str] = ()) -> dict:
-    """Write every table and figure of ``studies`` and the report: the verdicts (with ``bounds``), the ``lead``
+                        bounds: VerdictSpec | None = None, references: Sequence[Path | str] = (),
+                        note: str = "", title: str = "asyncwm report") -> dict:
+    """Write every table and figure of ``studies`` and the report (``title``): the verdicts (with ``bounds``; ``note``,
+    e.g. `analysis.report.profile_note`, and the tally and reading above them), the ``lead``
     studies, ``preamble`` (provenance), the other studies, each of ``references`` beside its table (CSV paths; a
     :class:`analysis.reference.ReferenceError` before the report is written), ``appendix`` (budgets). ``inputs``
     holds every read of ``studies`` (a plain mapping or :class:`Inputs` with curves and saved files). Returns
-    ``{table name: (table, missing), "paths": {"md", "html"}}``."""
+    ``{table name: (table, missing), "references": [Comparison], "paths": {"md", "html"}}``."""
     data = inputs if isinstance(inputs, Inputs) else Inputs(inputs)
     loaded = [load_reference(path) for path in references]
     out: dict = {}
-    lead = [s for study in studies if study.lead for s in _study_sections(report_dir, study, data, out)]
-    body = [s for study in studies if not study.lead for s in _study_sections(report_dir, study, data, out)]
+    written: set[Path] = set()
+    lead = [s for study in studies if study.lead for s in _study_sections(report_dir, study, data, out, written)]
+    body = [s for study in studies if not study.lead for s in _study_sections(report_dir, study, data, out, written)]
     compared = [compare(ref, {name: t for name, (t, _) in out.items()}) for ref in loaded]
-    first = [_verdicts_section(report_dir, data, out, bounds)] if bounds is not None else []
+    first = [_verdicts_section(report_dir, data, out, bounds, written, note)] if bounds is not None else []
     out["paths"] = write_report(report_dir, [*first, *lead, *preamble, *body,
-                                             *reference_sections(report_dir, compared), *appendix])
+                                             *reference_sections(report_dir, compared, written), *appendix], title)
+    out["references"] = compared
+    prune_stale(report_dir, written)   # after the new report is in place: a failed build leaves the old one whole
     return out

@@ -24,7 +24,11 @@ SIG_DIGITS = 4
 _TEX_ESCAPES = {
     "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "#": r"\#", "_": r"\_",
     "$": r"\$", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+    # the default (OT1) font encoding prints < and > as other glyphs; symbols the tables' text uses, as math
+    "<": r"\textless{}", ">": r"\textgreater{}", "Δ": r"$\Delta$", "−": r"$-$", "→": r"$\to$", "±": r"$\pm$",
+    "×": r"$\times$", "‖": r"$\|$", "≥": r"$\geq$", "≤": r"$\leq$",
 }
+_TEX_SPANS = re.compile(r"`([^`]+)`|\+-")   # a Markdown code span, or the tables' ASCII "+-"
 
 
 #: Markdown (CommonMark/GFM) characters that could start markup inside a line: code, emphasis, links and
@@ -93,37 +97,63 @@ def to_markdown(df: pd.DataFrame) -> str:
 
 
 def tex_escape(s: str) -> str:
-    """Escape LaTeX specials (``\\ & % # _ $ { } ~ ^``)."""
-    return "".join(_TEX_ESCAPES.get(ch, ch) for ch in s)
+    """Escape LaTeX specials (``\\ & % # _ $ { } ~ ^ < >``), write the few Unicode symbols the tables use as
+    math, ``+-`` as ``$\pm$`` and a Markdown code span `` `x` `` as ``\texttt{x}``."""
+    def plain(text: str) -> str:
+        return "".join(_TEX_ESCAPES.get(ch, ch) for ch in text)
+
+    out, at = [], 0
+    for m in _TEX_SPANS.finditer(s):
+        out.append(plain(s[at:m.start()]))
+        out.append(rf"\texttt{{{plain(m.group(1))}}}" if m.group(1) is not None else r"$\pm$")
+        at = m.end()
+    return "".join(out) + plain(s[at:])
+
+
+TEX_LINE_CM = 16.0   # a LaTeX table estimated wider (p-columns as set, 1.5 cm for any other) is scaled to the line
+
+
+def _tex_column(column: pd.Series) -> str:
+    """``r`` for numbers; ``l`` for short text; a wrapping paragraph column for long text (a reason, a name)."""
+    if _numeric(column):
+        return "r"
+    longest = max((len(str(v)) for v in column), default=0)
+    return "p{5.5cm}" if longest > 60 else ("p{3cm}" if longest > 24 else "l")
 
 
 def to_latex(df: pd.DataFrame, caption: str = "", label: str | None = None) -> str:
-    """A ``table`` float around a booktabs ``tabular`` (needs ``\\usepackage{booktabs}``)."""
-    spec = "".join("r" if _numeric(df[c]) else "l" for c in df.columns)
+    """A ``table`` float around a booktabs ``tabular`` (needs ``\\usepackage{booktabs}``; a table estimated wider
+    than `TEX_LINE_CM` is scaled to the line width, which needs ``\\usepackage{graphicx}``)."""
+    columns = [_tex_column(df[c]) for c in df.columns]
+    spec = "".join(columns)
+    wide = sum(float(c[2:-3]) if c.startswith("p{") else 1.5 for c in columns) > TEX_LINE_CM
     lines = [r"\begin{table}[ht]", r"\centering"]
     if caption:
         lines.append(rf"\caption{{{tex_escape(caption)}}}")
     if label:
         lines.append(rf"\label{{{label}}}")
+    lines += [r"\resizebox{\linewidth}{!}{%"] if wide else []
     lines += [rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
               " & ".join(tex_escape(str(c)) for c in df.columns) + r" \\", r"\midrule"]
     lines += [" & ".join(tex_escape(x) for x in row) + r" \\" for row in _cells(df, TEX_NA)]
-    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
+    lines += [r"\bottomrule", r"\end{tabular}"] + (["}"] if wide else []) + [r"\end{table}"]
     return "\n".join(lines)
 
 
-def write_table(df: pd.DataFrame, out_dir: Path | str, name: str, caption: str) -> dict[str, Path]:
-    """Write ``NAME.csv`` (full precision, NaN empty), ``NAME.md`` and ``NAME.tex`` in ``out_dir``.
+def write_table(df: pd.DataFrame, out_dir: Path | str, name: str, caption: str,
+                shown: pd.DataFrame | None = None) -> dict[str, Path]:
+    """Write ``NAME.csv`` (full precision, NaN empty), ``NAME.md`` and ``NAME.tex`` in ``out_dir``; the
+    Markdown and LaTeX of ``shown`` when given (a table laid out for reading), the CSV always of ``df``.
 
     Returns ``{"csv": path, "md": path, "tex": path}``. Each file is replaced atomically.
     """
-    out = Path(out_dir)
-    md = (f"**{caption}**\n\n" if caption else "") + to_markdown(df) + "\n"
+    out, view = Path(out_dir), df if shown is None else shown
+    md = (f"**{caption}**\n\n" if caption else "") + to_markdown(view) + "\n"
     return {
         "csv": atomic_write_text(out / f"{name}.csv", df.to_csv(index=False)),
         "md": atomic_write_text(out / f"{name}.md", md),
         "tex": atomic_write_text(out / f"{name}.tex",
-                                 to_latex(df, caption, label=f"tab:{name}") + "\n"),
+                                 to_latex(view, caption, label=f"tab:{name}") + "\n"),
     }
 
 

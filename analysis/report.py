@@ -44,6 +44,7 @@ class Section:
     figures: Sequence[Path | str] = field(default_factory=tuple)
     notes: Sequence[str] = field(default_factory=tuple)     # one-line Markdown notes (e.g. a skipped figure)
     folds: Sequence[Fold] = field(default_factory=tuple)
+    captions: Mapping[str, str] = field(default_factory=dict)   # figure file stem -> caption (else the stem)
 
 
 def missing_fold(missing: pd.DataFrame, shown: int = MISSING_SHOWN, where: str = "") -> Fold | None:
@@ -84,10 +85,30 @@ def _leaves(tree: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, An
             yield f"{prefix}{k}", v
 
 
+def budget_diff(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> list[tuple[str, Any, Any]]:
+    """(field, this profile's value, the paper's) for every field of ``profile`` that differs from ``paper``."""
+    ref = dict(_leaves(paper))
+    return [(k, v, ref.get(k)) for k, v in _leaves(profile) if k != "name" and ref.get(k) != v]
+
+
+def profile_note(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> str:
+    """One Markdown paragraph for the top of the report saying at what budgets its verdicts were reached;
+    "" for the paper's own budgets."""
+    diff, name = budget_diff(profile, paper), md_code(profile.get("name"))
+    if not diff:
+        return ""
+    smoke = (" The `smoke` profile exists to exercise the pipeline in minutes (a few optimizer steps per "
+             "model): its numbers and verdicts say nothing about the method."
+             if profile.get("name") == "smoke" else "")
+    return (f"**Profile {name}:** {len(diff)} budget and setting fields differ from the paper profile (listed "
+            f"under Budgets, at the end). These verdicts judge this run at these budgets; each study's own check "
+            f"(Act 3's sensitivity check, the fine-tuning gate) says whether the models were good enough to "
+            f"judge at all.{smoke}")
+
+
 def budget_section(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> Section:
     """One line counting the fields of ``profile`` that differ from ``paper``; the fields side by side, folded."""
-    ref = dict(_leaves(paper))
-    diff = [(k, v, ref.get(k)) for k, v in _leaves(profile) if k != "name" and ref.get(k) != v]
+    diff = budget_diff(profile, paper)
     if not diff:
         return Section("Budgets", "This report uses the paper profile's budgets.")
     rows = "\n".join(f"| {md_code(k)} | {md_text(v)} | {md_text(p)} |" for k, v, p in diff)
@@ -110,7 +131,10 @@ def render_markdown(sections: Sequence[Section], report_dir: Path, title: str) -
     for s in sections:
         out += [f"## {s.title}", "", s.body.strip(), ""]
         for fig in s.figures:
-            out += [f"![{Path(fig).stem}]({_rel(Path(fig), report_dir)})", ""]
+            stem = Path(fig).stem
+            out += [f"![{stem}]({_rel(Path(fig), report_dir)})", ""]
+            if stem in s.captions:
+                out += [f"*Figure {md_text(stem)}: {md_text(s.captions[stem])}*", ""]
         out += [f"*{note}*\n" for note in s.notes]
         for fold in s.folds:
             out += [f"<details><summary>{fold.summary}</summary>", "", fold.body.strip(), "", "</details>", ""]
@@ -168,7 +192,8 @@ def render_html(sections: Sequence[Section], report_dir: Path, title: str) -> st
     jinja = Environment(loader=FileSystemLoader(Path(__file__).parent / "templates"),
                         autoescape=select_autoescape(default=True, default_for_string=True))
     view = [{"id": f"s{i}", "title": s.title, "body": Markup(md.render(s.body, env)),
-             "figures": [embedded(Path(f).stem, _rel(Path(f), report_dir), report_dir) for f in s.figures],
+             "figures": [{**embedded(Path(f).stem, _rel(Path(f), report_dir), report_dir),
+                          "caption": s.captions.get(Path(f).stem, "")} for f in s.figures],
              "notes": [Markup(md.renderInline(n, env)) for n in s.notes],
              "folds": [{"summary": Markup(md.renderInline(f.summary, env)), "body": Markup(md.render(f.body, env))}
                        for f in s.folds]}
@@ -185,5 +210,6 @@ def write_report(report_dir: Path | str, sections: Sequence[Section],
             "html": atomic_write_text(rd / "report.html", render_html(sections, rd, title))}
 
 
-__all__ = ["Fold", "Section", "budget_section", "embedded", "missing_fold", "pending_section",
+__all__ = ["Fold", "Section", "budget_diff", "budget_section", "embedded", "missing_fold", "pending_section",
+           "profile_note",
            "render_html", "render_markdown", "table_section", "write_report"]

@@ -1,5 +1,7 @@
 """The decision rules of the verdicts (`analysis.verdicts`): one function per kind of prediction, each
-taking a paired interval, the bound and alpha and answering (verdict, p_bound, reason).
+taking a paired interval, the bound and alpha and answering (verdict, p_bound, reason); and `Act`, the
+verdict rows of one report table (its rows, its missing cells, the rule that a verdict on part of its grid
+is undecided).
 
 See `analysis.verdicts` for the table of what each kind needs to hold or fail.
 """
@@ -7,10 +9,16 @@ See `analysis.verdicts` for the table of what each kind needs to hold or fail.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
 
-from analysis.stats import PairedInterval, at_confidence, p_less, tost
+import numpy as np
+import pandas as pd
+
+from analysis.stats import PairedInterval, at_confidence, interval_from_half_width, p_less, tost
+from analysis.tables import CONTRAST, POOLED, rung_contrast_table
+from jobs.config import VerdictSpec
+from jobs.names import RUNGS
 
 HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
 TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
@@ -130,10 +138,87 @@ def not_positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     if (early := _undecidable(iv, bound)) is not None:
         return early
     p = p_less(iv, bound)
+    upper = f"its one-sided {100 * (1 - alpha):g} % upper limit {at_confidence(iv, 1.0 - 2.0 * alpha).high:.4g}"
     if iv.low > 0:
         return FAILS, p, "interval above 0"
     if p < alpha:
-        return HOLDS, p, "below +bound (one-sided t) and the interval is not above 0"
-    return UNDECIDED, p, "interval reaches past +bound"
+        return HOLDS, p, f"below +bound (one-sided t: {upper}) and the interval is not above 0"
+    return UNDECIDED, p, f"interval reaches past +bound ({upper})"
 
 
+def not_run(base: Verdict, reason: str) -> Verdict:
+    return Verdict(**{**asdict(base), "verdict": NOT_RUN, "reason": reason})
+
+
+class Act:
+    """Verdict rows of one table: ``table`` None means its study is not in the plan."""
+
+    def __init__(self, name: str, table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None,
+                 table_name: str | None = None):
+        self.name, self.table, self.spec, self.table_name = name, table, spec, table_name or name
+        self.missing = missing if missing is not None else pd.DataFrame()
+
+    def gaps(self, scope: Mapping[str, str | tuple[str, ...]]) -> int:
+        """Planned cells without a result inside ``scope`` ({column: value, or a tuple of values}; a missing row
+        with no value in a scope column, e.g. a reference run that serves every schedule, is inside it)."""
+        if self.missing.empty:
+            return 0
+        mask = np.ones(len(self.missing), dtype=bool)
+        for col, value in scope.items():
+            if col in self.missing.columns and value != POOLED:
+                column, values = self.missing[col], value if isinstance(value, tuple) else (value,)
+                mask &= (column.isna() | column.astype(object).isin(values)).to_numpy()
+        return int(mask.sum())
+
+    def complete(self, v: Verdict, scope: Mapping[str, str]) -> Verdict:
+        """``v``, undecided when planned cells of its scope have no result: a verdict on part of the grid is
+        not one on the grid (what the complete pairs alone say stays in the reason)."""
+        k = self.gaps(scope)
+        if not k or v.verdict == NOT_RUN:
+            return v
+        where = f"tables/{self.table_name}_missing.csv"
+        if v.verdict in (HOLDS, FAILS):
+            reason = f"{k} {INCOMPLETE} ({where}); on the complete pairs alone it " \
+                     f"{v.verdict}: {v.reason}"
+            return Verdict(**{**asdict(v), "verdict": UNDECIDED, "reason": reason})
+        return Verdict(**{**asdict(v), "reason": f"{v.reason}; {k} {INCOMPLETE} ({where})"})
+
+    def row(self, **keys: str) -> pd.Series | None:
+        if self.table is None or self.table.empty:
+            return None
+        mask = np.ones(len(self.table), dtype=bool)
+        for col, value in keys.items():
+            mask &= (self.table[col] == value).to_numpy()
+        hits = self.table[mask]
+        return hits.iloc[0] if len(hits) else None
+
+    def interval(self, row: pd.Series | None, col: str = "delta") -> PairedInterval:
+        if row is None:
+            return EMPTY
+        hw = "half_width" if col == "delta" else f"{col}_half_width"
+        n = "n" if col == "delta" else f"{col}_n"
+        iv = interval_from_half_width(float(row[col]), float(row[hw]), int(row[n]), TABLE_CONFIDENCE)
+        return at_confidence(iv, 1.0 - self.spec.alpha)
+
+    @property
+    def absent(self) -> str:
+        return f"{self.name} is not in this plan"
+
+    def verdict(self, base: Verdict, iv: PairedInterval, decide: Decide, scope: Mapping[str, str]) -> Verdict:
+        if self.table is None:
+            return not_run(base, self.absent)
+        verdict, p, reason = decide(iv, base.bound, self.spec.alpha)
+        return self.complete(Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high,
+                                        "n": iv.n, "p_bound": p, "verdict": verdict, "reason": reason}), scope)
+
+
+def level_text(alpha: float) -> str:
+    return f"{100 * (1 - alpha):g} %"
+
+
+def per_seed(rows: pd.DataFrame | None, group: list[str]) -> pd.DataFrame:
+    """Rung values and F - F-blind per ``group + [seed]`` (the table builder, one pair per row)."""
+    if rows is None or rows.empty:
+        return pd.DataFrame(columns=[*group, "seed", *RUNGS, "delta", "half_width", "n"])
+    table, _ = rung_contrast_table(rows, [*group, "seed"], "seed", RUNGS, CONTRAST)
+    return table

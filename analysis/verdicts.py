@@ -40,7 +40,6 @@ import numpy as np
 import pandas as pd
 
 from analysis.act1 import HEADLINE, dose_slopes
-from analysis.act3 import GROUP as ACT3_GROUP
 from analysis.rules import (  # noqa: F401  (re-exported: the verdicts' vocabulary and rules)
     COLUMNS,
     EMPTY,
@@ -52,201 +51,37 @@ from analysis.rules import (  # noqa: F401  (re-exported: the verdicts' vocabula
     NOT_RUN,
     TABLE_CONFIDENCE,
     UNDECIDED,
+    Act,
     Decide,
     Decision,
     Verdict,
     equivalent,
+    level_text,
     nonzero,
     not_positive,
+    not_run,
+    per_seed,
     positive,
     vanishes,
 )
-from analysis.stats import PairedInterval, at_confidence, interval_from_half_width, p_less, paired_t_interval
-from analysis.tables import CONTRAST, POOLED, rung_contrast_table
+from analysis.stats import PairedInterval, at_confidence, paired_t_interval
+from analysis.tables import POOLED
+from analysis.verdicts_act3 import SENSITIVITY, act3_verdicts  # noqa: F401  (re-exported)
 from jobs.config import VerdictSpec
-from jobs.names import PROTOCOLS, RUNGS
-
-
-def _not_run(base: Verdict, reason: str) -> Verdict:
-    return Verdict(**{**asdict(base), "verdict": NOT_RUN, "reason": reason})
-
-
-class _Act:
-    """Verdict rows of one table: ``table`` None means its study is not in the plan."""
-
-    def __init__(self, name: str, table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None,
-                 table_name: str | None = None):
-        self.name, self.table, self.spec, self.table_name = name, table, spec, table_name or name
-        self.missing = missing if missing is not None else pd.DataFrame()
-
-    def gaps(self, scope: Mapping[str, str | tuple[str, ...]]) -> int:
-        """Planned cells without a result inside ``scope`` ({column: value, or a tuple of values}; a missing row
-        with no value in a scope column, e.g. a reference run that serves every schedule, is inside it)."""
-        if self.missing.empty:
-            return 0
-        mask = np.ones(len(self.missing), dtype=bool)
-        for col, value in scope.items():
-            if col in self.missing.columns and value != POOLED:
-                column, values = self.missing[col], value if isinstance(value, tuple) else (value,)
-                mask &= (column.isna() | column.astype(object).isin(values)).to_numpy()
-        return int(mask.sum())
-
-    def complete(self, v: Verdict, scope: Mapping[str, str]) -> Verdict:
-        """``v``, undecided when planned cells of its scope have no result: a verdict on part of the grid is
-        not one on the grid (what the complete pairs alone say stays in the reason)."""
-        k = self.gaps(scope)
-        if not k or v.verdict == NOT_RUN:
-            return v
-        where = f"tables/{self.table_name}_missing.csv"
-        if v.verdict in (HOLDS, FAILS):
-            reason = f"{k} {INCOMPLETE} ({where}); on the complete pairs alone it " \
-                     f"{v.verdict}: {v.reason}"
-            return Verdict(**{**asdict(v), "verdict": UNDECIDED, "reason": reason})
-        return Verdict(**{**asdict(v), "reason": f"{v.reason}; {k} {INCOMPLETE} ({where})"})
-
-    def row(self, **keys: str) -> pd.Series | None:
-        if self.table is None or self.table.empty:
-            return None
-        mask = np.ones(len(self.table), dtype=bool)
-        for col, value in keys.items():
-            mask &= (self.table[col] == value).to_numpy()
-        hits = self.table[mask]
-        return hits.iloc[0] if len(hits) else None
-
-    def interval(self, row: pd.Series | None, col: str = "delta") -> PairedInterval:
-        if row is None:
-            return EMPTY
-        hw = "half_width" if col == "delta" else f"{col}_half_width"
-        n = "n" if col == "delta" else f"{col}_n"
-        iv = interval_from_half_width(float(row[col]), float(row[hw]), int(row[n]), TABLE_CONFIDENCE)
-        return at_confidence(iv, 1.0 - self.spec.alpha)
-
-    @property
-    def absent(self) -> str:
-        return f"{self.name} is not in this plan"
-
-    def verdict(self, base: Verdict, iv: PairedInterval, decide: Decide, scope: Mapping[str, str]) -> Verdict:
-        if self.table is None:
-            return _not_run(base, self.absent)
-        verdict, p, reason = decide(iv, base.bound, self.spec.alpha)
-        return self.complete(Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high,
-                                        "n": iv.n, "p_bound": p, "verdict": verdict, "reason": reason}), scope)
-
-
-def _level(alpha: float) -> str:
-    return f"{100 * (1 - alpha):g} %"
-
-
-def _per_seed(rows: pd.DataFrame | None, group: list[str]) -> pd.DataFrame:
-    """Rung values and F - F-blind per ``group + [seed]`` (the table builder, one pair per row)."""
-    if rows is None or rows.empty:
-        return pd.DataFrame(columns=[*group, "seed", *RUNGS, "delta", "half_width", "n"])
-    table, _ = rung_contrast_table(rows, [*group, "seed"], "seed", RUNGS, CONTRAST)
-    return table
-
-
-def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
-                  missing: pd.DataFrame | None = None) -> list[Verdict]:
-    """P1-P4 and the dose-response from the ``act3_probe`` table and its probe rows (per-seed statistics);
-    ``missing`` the table's missing cells."""
-    act = _Act("act3", table, spec, missing, "act3_probe")
-    frac = spec.act3_bound_frac
-
-    def bound(protocol: str, schedule: str) -> tuple[float, str]:
-        causal = act.row(protocol=protocol, world="causal", schedule=schedule)
-        target = float(causal["target"]) if causal is not None else math.nan
-        return frac * abs(target), f"act3_bound_frac={frac:g} x causal target {target:.4g}"
-
-    if rows is not None and not rows.empty:
-        stage_ok = rows["stage"].isna() | (rows["stage"] == "probe") if "stage" in rows.columns else True
-        rows = rows[stage_ok & (rows["metric"] == "peak_separation")]
-    seeds = _per_seed(rows, ACT3_GROUP)
-    level = _level(spec.alpha)
-    out = []
-    b, rule = bound("cutoff", "jitter50")
-    out.append(act.verdict(Verdict("Act 3 P1: ttr helps under causal jitter", "cutoff / causal / jitter50",
-                                   "delta(ttr) peak separation", f"paired t {level} interval > 0", b, rule),
-                           act.interval(act.row(protocol="cutoff", world="causal", schedule="jitter50")), positive,
-                           dict(protocol="cutoff", world="causal", schedule="jitter50")))
-    for schedule in ("periodic", "jitter50"):
-        b, rule = bound("cutoff", schedule)
-        setting = f"cutoff / reveal / {schedule}"
-        sub = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "reveal") & (seeds["schedule"] == schedule)]
-        out.append(_below(act, Verdict("Act 3 P2a: no separation under reveal", setting,
-                                       "peak separation (highest rung)", "one-sided t: every rung < bound", b, rule),
-                          sub, spec.alpha, dict(protocol="cutoff", world="reveal", schedule=schedule)))
-        out.append(act.verdict(Verdict("Act 3 P2b: no ttr effect under reveal", setting, "delta(ttr) peak separation",
-                                       f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
-                               act.interval(act.row(protocol="cutoff", world="reveal", schedule=schedule)),
-                               equivalent, dict(protocol="cutoff", world="reveal", schedule=schedule)))
-    b, rule = bound("cutoff", "periodic")
-    out.append(act.verdict(Verdict("Act 3 P3: no ttr effect when timing is inferable from phase",
-                                   "cutoff / causal / periodic", "delta(ttr) peak separation",
-                                   f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
-                           act.interval(act.row(protocol="cutoff", world="causal", schedule="periodic")), equivalent,
-                           dict(protocol="cutoff", world="causal", schedule="periodic")))
-    b, rule = bound("sensor_faithful", "jitter50")
-    out.append(act.verdict(Verdict("Act 3 P4: the advantage vanishes sensor-faithful",
-                                   "sensor_faithful / causal / jitter50", "delta(ttr) peak separation",
-                                   f"not above 0 ({level}) and TOST +-bound", b, rule),
-                           act.interval(act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")),
-                           vanishes, dict(protocol="sensor_faithful", world="causal", schedule="jitter50")))
-    b, rule = bound("cutoff", "jitter50")
-    causal = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "causal") & (seeds["n"] == 1)]
-    by_schedule = {s: causal[causal["schedule"] == s].set_index("seed")["delta"] for s in ("jitter50", "periodic")}
-    both = by_schedule["jitter50"].index.intersection(by_schedule["periodic"].index)
-    iv = (at_confidence(paired_t_interval(by_schedule["jitter50"][both].to_numpy(float),
-                                          by_schedule["periodic"][both].to_numpy(float)), 1.0 - spec.alpha)
-          if len(both) else EMPTY)
-    out.append(act.verdict(Verdict("Act 3 dose-response: more jitter, more ttr advantage",
-                                   "cutoff / causal / jitter50 - periodic", "delta(ttr) difference, paired by seed",
-                                   f"paired t {level} interval > 0", b, rule), iv, positive,
-                           dict(protocol="cutoff", world="causal")))
-    return out
-
-
-def _below(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float, scope: Mapping[str, str]) -> Verdict:
-    """``below`` (see `_below_decided`), undecided while cells of ``scope`` lack results."""
-    return act.complete(_below_decided(act, base, seeds, alpha), scope)
-
-
-def _below_decided(act: _Act, base: Verdict, seeds: pd.DataFrame, alpha: float) -> Verdict:
-    """``below``: every rung's mean separation over seeds shown below the bound (one-sided t at alpha)."""
-    if act.table is None:
-        return _not_run(base, act.absent)
-    values = {r: seeds[r].dropna().to_numpy(float) for r in RUNGS}
-    ivs = {r: at_confidence(paired_t_interval(v, np.zeros(len(v))), 1.0 - alpha) for r, v in values.items() if len(v)}
-    if not ivs:
-        return _not_run(base, NOT_DONE)
-    top_rung, top = max(ivs.items(), key=lambda kv: kv[1].mean)
-    fields = {"setting": f"{base.setting} (highest: {top_rung})", "estimate": top.mean, "low": top.low,
-              "high": top.high, "n": top.n}
-    if any(iv.n < 2 for iv in ivs.values()):
-        return Verdict(**{**asdict(base), **fields, "verdict": UNDECIDED, "reason": NO_INTERVAL})
-    if not math.isfinite(base.bound):
-        return Verdict(**{**asdict(base), **fields, "verdict": UNDECIDED, "reason": "no causal target"})
-    p = max(p_less(iv, base.bound) for iv in ivs.values())
-    above = [r for r, iv in ivs.items() if iv.low > base.bound]
-    if above:
-        verdict, reason = FAILS, f"interval above the bound for {', '.join(above)}"
-    elif p < alpha:
-        verdict, reason = HOLDS, "every rung below the bound (one-sided t)"
-    else:
-        verdict, reason = UNDECIDED, "some rung's interval reaches past the bound"
-    return Verdict(**{**asdict(base), **fields, "p_bound": p, "verdict": verdict, "reason": reason})
+from jobs.names import PROTOCOLS
 
 
 def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
                   missing: pd.DataFrame | None = None) -> list[Verdict]:
     """Per protocol: the pooled delta(ttr) equivalent to 0 and the dose-response slope over schedules not positive."""
-    act = _Act("act1", table, spec, missing, "act1_prediction")
+    act = Act("act1", table, spec, missing, "act1_prediction")
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
     if rows is not None and not rows.empty:
         rows = rows[(rows["stage"] == "evaluate") & (rows["metric"] == HEADLINE["metric"])
                     & (rows["tier"] == HEADLINE["tier"])]
         rows = rows[rows["horizon"].astype(int) == HEADLINE["horizon"]]
-    seeds = _per_seed(rows, ["protocol", "env", "schedule"])
-    level = _level(spec.alpha)
+    seeds = per_seed(rows, ["protocol", "env", "schedule"])
+    level = level_text(spec.alpha)
     out = []
     for protocol in PROTOCOLS:
         out.append(act.verdict(Verdict("Act 1: no ttr effect (pooled)", f"{protocol} / pooled",
@@ -272,9 +107,9 @@ def _slopes(seeds: pd.DataFrame, alpha: float) -> PairedInterval:
 
 def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
     """No cell or pooled row with delta(ttr) above 0, and the pooled delta(ttr) per schedule equivalent to 0."""
-    act = _Act("act2", table, spec, missing, "act2_control")
+    act = Act("act2", table, spec, missing, "act2_control")
     frac = spec.act2_bound_frac
-    level = _level(spec.alpha)
+    level = level_text(spec.alpha)
     base = Verdict("Act 2: no cell where ttr helps", "every (env, schedule) and pooled schedule",
                    "delta(ttr) mean return (largest)", f"no cell's or pooled row's paired t {level} interval > 0",
                    math.nan, "")
@@ -292,12 +127,12 @@ def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.Dat
     return out
 
 
-def _none_above(act: _Act, base: Verdict) -> Verdict:
+def _none_above(act: Act, base: Verdict) -> Verdict:
     if act.table is None:
-        return _not_run(base, act.absent)
+        return not_run(base, act.absent)
     cells = act.table[act.table["n"] > 0]   # the pooled rows too: a pooled interval above 0 is ttr helping
     if cells.empty:
-        return _not_run(base, NOT_DONE)
+        return not_run(base, NOT_DONE)
     ivs = {f"{r['env']} / {r['schedule']}": act.interval(r) for _, r in cells.iterrows()}
     n_cells = sum(1 for name in ivs if not name.startswith(f"{POOLED} /"))
     above = [k for k, iv in ivs.items() if iv.n >= 2 and iv.low > 0]
@@ -321,9 +156,9 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd
     fine-tuning (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent
     to 0, judged only where the gate holds (the method: with the gate at zero "no conclusion about ttr can
     be drawn"; the estimate is still shown)."""
-    act = _Act("finetune", table, spec, missing)
+    act = Act("finetune", table, spec, missing)
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
-    level = _level(spec.alpha)
+    level = level_text(spec.alpha)
     cols = [] if table is None else [c for c in table.columns
                                      if f"{c}_half_width" in table.columns and f"{c}_n" in table.columns]
     gates = [c for c in cols if c == "gate" or c.startswith("gate_")] or ["gate"]

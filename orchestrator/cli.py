@@ -311,7 +311,7 @@ def cmd_report(args, sel: Selection) -> int:
     except ReferenceError as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
-    for name, (table, missing) in ((k, v) for k, v in out.items() if k != "paths"):
+    for name, (table, missing) in ((k, v) for k, v in out.items() if k not in ("paths", "references")):
         if name == "verdicts":   # its rows read the other tables: say how many wait for missing cells
             from analysis.rules import INCOMPLETE
             waiting = int(table["reason"].astype(str).str.contains(INCOMPLETE, regex=False).sum())
@@ -319,6 +319,8 @@ def cmd_report(args, sel: Selection) -> int:
                                                      if waiting else ""))
             continue
         print(f"{name}: {len(table)} rows, {len(missing)} missing cells")
+    for comparison in out.get("references", []):
+        print(comparison.summary())
     print(f"report: {out['paths']['html']}")
     print(f"markdown: {out['paths']['md']}")
     if sel.layout.remote is not None:

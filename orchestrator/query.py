@@ -269,10 +269,16 @@ def cmd_query(args: argparse.Namespace) -> int:
     except (*TRACKING_ERRORS, OSError, ValueError) as exc:
         print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
         return 1
-    if not df.empty and (missing := [m for m in df.columns[len(BASE_COLUMNS):] if df[m].isna().all()]):
-        # a misspelt name looks like missing data: say which columns no selected run has
-        print(f"asyncwm query: warning: no selected run has metric {', '.join(missing)}; "
-              f"metrics of these runs: {', '.join(df.attrs.get('metrics_present', [])) or 'none'}", file=sys.stderr)
+    if not df.empty:
+        blank = [m for m in df.columns[len(BASE_COLUMNS):] if df[m].isna().all()]
+        present = df.attrs.get("metrics_present", [])
+        if absent := [m for m in blank if m not in present]:
+            # a misspelt name looks like missing data: say which columns no selected run has
+            print(f"asyncwm query: warning: no selected run has metric {', '.join(absent)}; "
+                  f"metrics of these runs: {', '.join(present) or 'none'}", file=sys.stderr)
+        if nan := [m for m in blank if m in present]:
+            print(f"asyncwm query: note: metric {', '.join(nan)} is logged as NaN by every selected run (an "
+                  "undefined value, e.g. a score with nothing to score)", file=sys.stderr)
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)
         return 0

@@ -13,7 +13,7 @@ import pandas as pd
 
 from analysis.provenance import JOB_COLUMNS, Provenance, provenance_section
 from analysis.registry import Inputs, StageResults, curves_of, reads_of, reported, saved_of, write_study_reports
-from analysis.report import budget_section
+from analysis.report import budget_section, profile_note
 from jobs.config import Profile
 from orchestrator.config import config_hash, load_tree
 from orchestrator.selection import describe
@@ -95,8 +95,11 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
         saved={(s.study, s.stage, s.name): saved_files(layout, _keys(jobs, s.study, s.stage), s.stage, s.name)
                for s in saved_of(studies)})
     preamble = [provenance_section(provenance(layout, jobs, cfg, runs))]
-    appendix = [budget_section(cfg.model_dump(mode="json"), load_tree("paper"))] if cfg else []
+    profile, paper = (cfg.model_dump(mode="json"), load_tree("paper")) if cfg else ({}, {})
+    appendix = [budget_section(profile, paper)] if cfg else []
     out = write_study_reports(layout.report_dir, studies, inputs, preamble, appendix,
-                              bounds=cfg.verdicts if cfg else None, references=references)
+                              bounds=cfg.verdicts if cfg else None, references=references,
+                              note=profile_note(profile, paper) if cfg else "",
+                              title=f"asyncwm report — profile {cfg.name}" if cfg else "asyncwm report")
     layout.push_report()   # remote root: the report also lands under <uri>/report/
     return out

@@ -61,11 +61,24 @@ def test_zero_gate_flagged_and_missing_listed():
     exp = pd.DataFrame([{"env": e, "schedule": s, "rung": r, "seed": x, "arm": a} for e, s, r, x, a in
                         itertools.product(ENVS, ["periodic", "jitter50"], ["A-ZOH", "F-blind", "F"], [0, 1, 2],
                                           ["aligned", "teacher_forced"])])
-    table, missing = finetune_table(ft, ft.iloc[:0], exp)
+    base = frame(lambda m, s, r, x, a: 0.5 + 0.1 * x, arms=(None,))
+    # the base (Act 1) evaluation of HalfCheetah F-blind periodic seed 1 absent, of its seed 0 NaN
+    hc = (base.env == "HalfCheetah-v4") & (base.rung == "F-blind") & (base.schedule == "periodic")
+    base.loc[hc & (base.seed == 0), "value"] = np.nan
+    base = base[~(hc & (base.seed == 1))]
+    table, missing = finetune_table(ft, base, exp)
     assert (table[table.env != "pooled"]["gate_flag"] == "gate CI contains 0").all()
-    assert len(missing) == 4                                          # 2 metrics x 2 protocols
+    own = missing[missing.arm == "aligned"]
+    assert len(own) == 4                                              # 2 metrics x 2 protocols
+    assert set(own.env) == {"Ant-v4"} and set(own.seed) == {"2"} and set(own.rung) == {"F"}
+    listed = missing[missing.arm == "base (Act 1 evaluate)"]
+    assert len(listed) == 8 and len(missing) == 12                    # 2 base cells x 2 metrics x 2 protocols
+    assert set(listed.env) == {"HalfCheetah-v4"} and set(listed.seed) == {"0", "1"}
+    assert set(listed.rung) == {"F-blind"} and set(listed.schedule) == {"periodic"}
     row = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "Ant-v4")].iloc[0]
-    assert row["gate_n"] == 17 and row["dttr_jitter50_n"] == 2 and row["dttr_before_n"] == 0
+    assert row["gate_n"] == 17 and row["dttr_jitter50_n"] == 2 and row["dttr_before_n"] == 6
+    hc_row = table[(table.metric == "zoh_skill") & (table.protocol == "cutoff") & (table.env == "HalfCheetah-v4")]
+    assert hc_row.iloc[0]["dttr_before_n"] == 4                       # the two listed pairs are the ones left out
 
 
 def test_after_pooled_over_schedules_and_third_arm_rows():

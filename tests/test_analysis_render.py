@@ -66,6 +66,8 @@ def test_latex_text(tmp_path: Path) -> None:
     assert r"env & tier\_name & A-ZOH & F & delta & n \\" in tex
     assert r"pooled & a\&b\%\# & --- & 1.234e-05 & 0.3333 & 0 \\" in tex
     assert tex_escape("a_b&c%d#e") == r"a\_b\&c\%d\#e"
+    assert tex_escape("interval > 0; TOST +-bound, x<y") == r"interval \textgreater{} 0; TOST $\pm$bound, x\textless{}y"
+    assert tex_escape("profile `verdicts_a`, Δ(ttr) −1 → 2") == r"profile \texttt{verdicts\_a}, $\Delta$(ttr) $-$1 $\to$ 2"
 
 
 def test_atomic_overwrite_leaves_no_temp(tmp_path: Path) -> None:
@@ -211,3 +213,16 @@ def test_missing_cells_are_counted_per_stage_and_folded(tmp_path: Path) -> None:
     page = write_report(tmp_path, [section])["html"].read_text(encoding="utf-8")
     assert page.count("<details>") == 1 and "<summary>Missing cells: 152 (control: 150, reference_control: 2)" in page
     assert "No missing cells." in table_section("T", _table(), missing.iloc[:0]).body
+
+
+def test_latex_wraps_long_text_and_scales_a_wide_table() -> None:
+    from analysis.render import to_latex
+
+    narrow = to_latex(pd.DataFrame({"protocol": ["cutoff"], "delta": [0.5]}))
+    assert r"\begin{tabular}{lr}" in narrow and "resizebox" not in narrow
+    reason = "interval above 0 and equivalent to nothing in particular, said at some length here"
+    wide = to_latex(pd.DataFrame({"prediction": ["Act 3 P1: ttr helps under causal jitter"], "reason": [reason],
+                                  **{f"v{i}": [float(i)] for i in range(8)}}))
+    assert r"\begin{tabular}{p{3cm}p{5.5cm}rrrrrrrr}" in wide             # 8.5 + 8 x 1.5 cm > 16 cm
+    assert wide.index(r"\resizebox{\linewidth}{!}{%") < wide.index(r"\begin{tabular}") < wide.index(r"\end{tabular}") \
+        < wide.rindex("}\n\\end{table}")

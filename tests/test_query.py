@@ -7,6 +7,7 @@ import contextlib
 import csv
 import io
 import json
+import math
 import socket
 import threading
 from pathlib import Path
@@ -50,6 +51,7 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # A FINISHED act1 run with rung F: a study filter must keep it out.
     run = JobRun.start(layout.mlflow_uri, ids["act1"], "k-act1", "train env=Ant-v4 rung=F seed=0",
                        {"study": "act1", "stage": "train", "env": "Ant-v4", "rung": "F", "seed": "0"})
+    run.log_metrics({"transition_mse.fast": math.nan})   # logged, but undefined
     run.finish("FINISHED")
     return layout.root
 
@@ -198,6 +200,15 @@ def test_a_metric_no_selected_run_has_is_named(root: Path, capsys: pytest.Captur
     # a metric some selected runs have (the probes' separation, not the trainings') is no warning
     assert query("--root", str(root), "--study", "act3", "--metric", "peak_separation", "--format", "csv") == 0
     assert "warning" not in capsys.readouterr().err
+
+
+def test_a_metric_logged_only_as_nan_is_not_called_absent(root: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert query("--root", str(root), "--study", "act1", "--metric", "transition_mse", "--format", "csv") == 0
+    out, err = capsys.readouterr()
+    rows = list(csv.DictReader(io.StringIO(out)))
+    assert len(rows) == 1 and rows[0]["transition_mse.fast"] == ""
+    assert "warning" not in err
+    assert "note: metric transition_mse.fast is logged as NaN by every selected run" in err
 
 
 def test_help(capsys: pytest.CaptureFixture[str]) -> None:

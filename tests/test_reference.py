@@ -69,6 +69,10 @@ def test_act1_side_by_side(tmp_path: Path, tables) -> None:
     ("protocol,world,schedule,F,F\ncutoff,causal,jitter50,1,2\n", "repeated columns ['F']"),
     ("env,schedule,delta\nAnt-v4,periodic,0.1\n", "act2_control, which is not in this report"),
     ("what,ever\n1,2\n", "key columns of no report table"),
+    # one field too many: pandas would take the first as an index and shift every value by one
+    ("protocol,world,schedule,F\ncutoff,causal,jitter50,1,5\n", "line 2 has 5 fields, the header 4"),
+    ("protocol,world,schedule,F\n", "no rows under the header"),
+    ("protocol,world,schedule,F\ncutoff,pooled,jitter50,1\n", "unknown world values ['pooled']"),
 ])
 def test_bad_reference_names_the_problem(tmp_path: Path, tables, text: str, message: str) -> None:
     with pytest.raises(ReferenceError, match=message.replace("[", r"\[").replace("]", r"\]")):
@@ -89,9 +93,42 @@ def test_report_shows_reference_and_cli_flag(tmp_path: Path) -> None:
     md = (tmp_path / "r" / "report.md").read_text()
     assert "## Reference — paper.csv vs act3\\_probe" in md or "## Reference — paper.csv vs act3_probe" in md
     assert (tmp_path / "r" / "tables" / "act3_probe_vs_paper.csv").is_file()
+    write_study_reports(tmp_path / "r", [study], inputs)             # the next report without --reference
+    assert not any((tmp_path / "r" / "tables").glob("*_vs_*")) and (tmp_path / "r" / "tables" / "act3_probe.csv").is_file()
     bad = write(tmp_path / "bad.csv", "protocol,world,schedule,nope\ncutoff,causal,jitter50,1\n")
     with pytest.raises(ReferenceError, match="nope"):
         write_study_reports(tmp_path / "r2", [study], inputs, references=[bad])
     assert not (tmp_path / "r2" / "report.md").exists()
     args = build_parser().parse_args(["report", "--reference", "a.csv", "--reference", "b.csv"])
     assert args.reference == ["a.csv", "b.csv"]
+
+
+def test_numbers_as_keys_text_columns_and_the_summary(tmp_path: Path, tables) -> None:
+    """A horizon written 50.0 is horizon 50; the allowed values are listed in numeric order without `pooled`
+    where the table has no pooled rows; a text column of the table (finetune's gate_flag) is named, not
+    compared, so the report's own CSV can be given back as a reference."""
+    from analysis.act1 import horizon_table
+    from tests.test_verdicts import act1_rows
+
+    rows = act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0})
+    horizon = horizon_table(pd.concat([rows.assign(horizon=h) for h in (50, 5, 15)]))[0]
+    ours = {**tables, "act1_horizon": horizon}
+    first = horizon[(horizon["protocol"] == "cutoff") & (horizon["schedule"] == "periodic")].iloc[0]
+    k = int(first["horizon"])
+    ref = load_reference(write(tmp_path / "h.csv", f"protocol,schedule,horizon,delta\ncutoff,periodic,{k}.0,0.5\n"))
+    comp = compare(ref, ours)
+    assert comp.frame.loc[0, "in_report"] == "yes" and comp.frame.loc[0, "horizon"] == str(k)
+    assert comp.frame.loc[0, "delta"] == pytest.approx(first["delta"])
+    with pytest.raises(ReferenceError) as bad:
+        compare(load_reference(write(tmp_path / "b.csv", "protocol,schedule,horizon,delta\ncutoff,periodic,7,1\n")),
+                ours)
+    allowed = str(bad.value).split("allowed: ")[1].split(", ")
+    numbers = [a for a in allowed if a.lstrip("-").isdigit()]
+    assert "pooled" not in allowed and numbers == ["5", "15", "50"]
+    table = ours["act3_probe"].assign(note=lambda t: ["x"] * len(t))
+    written = write(tmp_path / "own.csv", table.to_csv(index=False))
+    comp = compare(load_reference(written), {**ours, "act3_probe": table})
+    assert comp.ignored == ("note",) and "note" not in comp.frame.columns
+    assert (comp.frame["F_diff"].abs() < 1e-12).all()                 # our own table against itself
+    assert comp.summary() == (f"reference own.csv: {len(table)} rows beside act3_probe ({len(table)} of them in this "
+                              "report); text columns not compared: note")

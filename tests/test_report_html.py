@@ -169,6 +169,25 @@ def test_every_study_report_html(tmp_path: Path) -> None:
     assert "first job started 2026-01-01 10:00 UTC, last finished 2026-01-02 09:00 UTC" in text
     md = out["paths"]["md"].read_text(encoding="utf-8")
     assert all(f"figures/{name}.png" in md for name in figures)
+    # every figure says what it shows and what its bars are
+    captions = {f.name: f.caption for s in REPORTS for t in s.tables for f in t.figures}
+    assert all(captions.values())
+    assert all(f"Figure {name}: " in md.replace("\\_", "_") for name in figures)
+    html = out["paths"]["html"].read_text(encoding="utf-8")
+    assert "<b>act3_separation</b>: Peak separation" in html and "95 % t intervals over seeds" in html
+
+
+def test_a_narrower_report_leaves_no_stale_files(tmp_path: Path) -> None:
+    write_study_reports(tmp_path, REPORTS, study_inputs())
+    (tmp_path / "tables" / "notes.txt").write_text("mine")   # not the report's kind of file: left alone
+    act3 = [s for s in REPORTS if s.study == "act3"]
+    out = write_study_reports(tmp_path, act3, study_inputs())
+    tables = sorted(p.name for p in (tmp_path / "tables").iterdir())
+    assert tables == ["act3_probe.csv", "act3_probe.md", "act3_probe.tex", "notes.txt"]
+    figures = sorted(p.stem for p in (tmp_path / "figures").iterdir())
+    assert figures == sorted(f.name for t in act3[0].tables for f in t.figures)
+    md = out["paths"]["md"].read_text(encoding="utf-8")
+    assert all(f"figures/{name}.png" in md for name in figures)
 
 
 @pytest.mark.parametrize("saved", [{}, {"p-causal-jitter50-F-0": {"protocols": {"cutoff": {"t": [37]}}}}],

@@ -120,7 +120,7 @@ def test_act3_reveal_separation_and_dose_response() -> None:
                    ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01],
                    ("cutoff", "causal", "jitter50"): [0.5, 0.62, 0.55]})
     p2a = next(v for k, v in out.items() if k.startswith("Act 3 P2a") and "periodic" in k)
-    assert p2a.verdict == "holds" and "highest" in p2a.setting
+    assert p2a.verdict == "holds" and p2a.setting == "cutoff / reveal / periodic (rung F)"
     dose = next(v for k, v in out.items() if k.startswith("Act 3 dose"))
     assert dose.verdict == "holds" and dose.n == 3
     p3 = next(v for k, v in out.items() if k.startswith("Act 3 P3"))
@@ -217,7 +217,8 @@ def test_table_lists_every_prediction_and_not_run(tmp_path: Path) -> None:
     only_act3 = V.verdicts_table({"act3_probe": act3({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})[1]},
                                  {"act3": probe_rows({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})}, SPEC)
     assert list(only_act3.columns) == V.COLUMNS
-    assert only_act3.loc[0, "verdict"] == "holds"
+    assert only_act3.loc[0, "prediction"] == V.SENSITIVITY and only_act3.loc[0, "verdict"] == "not run"
+    assert only_act3.loc[1, "verdict"] == "holds"              # P1, judged: the check could not be run here
     rest = only_act3[~only_act3["prediction"].str.startswith("Act 3")]
     assert len(rest) == 11 and set(rest["verdict"]) == {"not run"}
     assert set(rest["reason"]) == {"act1 is not in this plan", "act2 is not in this plan",
@@ -326,3 +327,81 @@ def test_per_schedule_gates_gate_their_own_schedule_only() -> None:
     assert out["fine-tuning: no ttr effect after (dttr_jitter50)"].verdict == "holds"
     periodic = out["fine-tuning: no ttr effect after (dttr_periodic)"]
     assert periodic.verdict == "undecided" and periodic.reason.startswith("not judged: the gate fails (gate_periodic)")
+
+
+def sensor_faithful_rows(values: dict[str, list[float]], target: float = 2.0) -> pd.DataFrame:
+    """Probe rows of sensor_faithful / causal / jitter50: each rung's peak separation per seed."""
+    rows = []
+    for rung, seeds in values.items():
+        for seed, value in enumerate(seeds):
+            base = {"stage": "probe", "protocol": "sensor_faithful", "world": "causal", "schedule": "jitter50",
+                    "seed": seed, "key": f"sf-{rung}-{seed}", "rung": rung}
+            rows += [{**base, "metric": "peak_separation", "value": value},
+                     {**base, "metric": "target_separation", "value": target}]
+    return pd.DataFrame(rows)
+
+
+@pytest.mark.parametrize("values, verdict, rung", [
+    ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.9, 2.0, 2.1], "F": [1.98, 2.0, 2.02]}, "holds", "F-blind"),
+    ({"A-ZOH": [0.3, 0.35, 0.4], "F-blind": [1.9, 2.0, 2.1], "F": [1.98, 2.0, 2.02]}, "fails", "A-ZOH"),
+    ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.0, 2.0, 3.0], "F": [1.98, 2.0, 2.02]}, "undecided", "F-blind"),
+])
+def test_act3_sensitivity_check_gates_the_other_rows(values, verdict, rung) -> None:
+    """Target 2, bound 0.1 x 2: every rung must be shown above 1.8 (one-sided t at 0.05); the row shows the rung
+    that decides (the one below, else the largest p) with that rung's p; a check that is not "holds" leaves
+    every other Act 3 row undecided, its own verdict kept in the reason."""
+    rows = pd.concat([probe_rows({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]}), sensor_faithful_rows(values)])
+    table, _ = act3_probe_table(rows)
+    out = V.act3_verdicts(table, rows, SPEC)
+    check, p1 = out[0], next(v for v in out if v.prediction.startswith("Act 3 P1"))
+    assert check.prediction == V.SENSITIVITY and check.verdict == verdict, check.reason
+    assert check.bound == pytest.approx(1.8) and check.setting.endswith(f"(rung {rung})")
+    x = np.asarray(values[rung])
+    assert check.estimate == pytest.approx(x.mean()) and check.n == 3
+    t = (x.mean() - 1.8) / (x.std(ddof=1) / np.sqrt(3))
+    if verdict != "fails":
+        assert check.p_bound == pytest.approx(float(__import__("scipy").stats.t.sf(t, 2)))
+    if verdict == "holds":
+        assert p1.verdict == "holds" and p1.reason == "interval above 0"
+    else:
+        assert p1.verdict == "undecided" and p1.reason.startswith(f"not judged: the sensitivity check {'fails' if verdict == 'fails' else 'is undecided'}")
+        assert "the data alone: holds, interval above 0" in p1.reason
+        assert all(v.verdict in ("undecided", "not run") for v in out[1:])
+
+
+def test_a_one_sided_decision_names_the_limit_it_decided_on() -> None:
+    """not_positive at alpha 0.05 decides on the one-sided 95 % upper limit (the two-sided 90 % one), which can
+    lie below the bound while the printed 95 % interval's high does not."""
+    d = iv([-0.008, 0.002, 0.012, -0.003, 0.007])      # mean 0.002, sd 0.0079, n 5
+    verdict, _, reason = V.not_positive(d, 0.01, 0.05)
+    upper = at_confidence(d, 0.90).high
+    assert d.low < 0 and d.high > 0.01 > upper            # 95 %: -0.0078..0.0118; one-sided 95 % upper 0.0095
+    assert verdict == "holds" and f"one-sided 95 % upper limit {upper:.4g}" in reason
+
+
+def test_the_reading_line_follows_the_positive_control_and_the_view_merges_the_interval() -> None:
+    from analysis.registry import verdict_reading, verdict_view
+    from analysis.report import profile_note
+
+    act1 = V.act1_verdicts(prediction_table(act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0}))[0],
+                           act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0}), SPEC)
+    for deltas, says in (([0.5, 0.6, 0.55], "detected the predicted effect (Act 3 P1 holds: Δ(ttr) 0.55"),
+                         ([0.001, -0.002, 0.0], "did not detect the predicted effect (Act 3 P1 fails")):
+        rows = probe_rows({("cutoff", "causal", "jitter50"): deltas})
+        table = pd.DataFrame([V.asdict(v) for v in [*V.act3_verdicts(act3_probe_table(rows)[0], rows, SPEC), *act1]],
+                             columns=V.COLUMNS)
+        assert says in verdict_reading(table)
+    no_act3 = pd.DataFrame([V.asdict(v) for v in act1], columns=V.COLUMNS)
+    assert "has no result here" in verdict_reading(no_act3)
+    assert verdict_reading(no_act3[no_act3["prediction"].str.startswith("Act 3")]) == ""
+    view = verdict_view(table)
+    assert "statistic" not in view.columns and "bound_rule" not in view.columns and "low" not in view.columns
+    p1 = table[table["prediction"].str.startswith("Act 3 P1")].iloc[0]
+    shown = view[view["prediction"].str.startswith("Act 3 P1")].iloc[0]
+    from analysis.render import format_value
+    assert shown["interval"] == f"{format_value(p1['low'])}..{format_value(p1['high'])}" and ".." in shown["interval"]
+    assert list(view.columns[view.columns.get_loc("estimate"):][:2]) == ["estimate", "interval"]
+    paper = {"name": "paper", "train": {"epochs": 100}, "seeds": [0, 1, 2]}
+    assert profile_note(paper, paper) == ""
+    note = profile_note({"name": "smoke", "train": {"epochs": 2}, "seeds": [0, 1, 2]}, paper)
+    assert "1 budget and setting fields differ" in note and "say nothing about the method" in note

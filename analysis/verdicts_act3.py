@@ -1,0 +1,183 @@
+"""Act 3's verdicts: the sensitivity check, P1-P4 and the dose-response from the ``act3_probe`` table.
+
+The sensitivity check comes first: under sensor-faithful rollouts of the causal world, where the arriving
+measurement shows the latch, every rung must reproduce the worlds' separation (above the target less the
+bound). The method calls Act 3 the positive control because "no effect found" cannot otherwise be told
+from an insensitive model or metric; a model that cannot separate the worlds even there makes every other
+Act 3 row trivially "no separation" or "no effect", so those rows are judged only where the check holds
+(else undecided, the data's own verdict kept in the reason).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict
+
+import numpy as np
+import pandas as pd
+
+from analysis.act3 import GROUP as ACT3_GROUP
+from analysis.rules import (
+    EMPTY,
+    FAILS,
+    HOLDS,
+    NO_INTERVAL,
+    NOT_DONE,
+    NOT_RUN,
+    UNDECIDED,
+    Act,
+    Verdict,
+    equivalent,
+    level_text,
+    not_run,
+    per_seed,
+    positive,
+    vanishes,
+)
+from analysis.stats import PairedInterval, at_confidence, p_greater, p_less, paired_t_interval
+from jobs.config import VerdictSpec
+from jobs.names import RUNGS
+
+
+def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
+                  missing: pd.DataFrame | None = None) -> list[Verdict]:
+    """P1-P4 and the dose-response from the ``act3_probe`` table and its probe rows (per-seed statistics);
+    ``missing`` the table's missing cells."""
+    act = Act("act3", table, spec, missing, "act3_probe")
+    frac = spec.act3_bound_frac
+
+    def bound(protocol: str, schedule: str) -> tuple[float, str]:
+        causal = act.row(protocol=protocol, world="causal", schedule=schedule)
+        target = float(causal["target"]) if causal is not None else math.nan
+        return frac * abs(target), f"act3_bound_frac={frac:g} x causal target {target:.4g}"
+
+    if rows is not None and not rows.empty:
+        stage_ok = rows["stage"].isna() | (rows["stage"] == "probe") if "stage" in rows.columns else True
+        rows = rows[stage_ok & (rows["metric"] == "peak_separation")]
+    seeds = per_seed(rows, ACT3_GROUP)
+    level = level_text(spec.alpha)
+    scope = dict(protocol="sensor_faithful", world="causal", schedule="jitter50")
+    check = _tracks(act, seeds[(seeds["protocol"] == "sensor_faithful") & (seeds["world"] == "causal")
+                               & (seeds["schedule"] == "jitter50")], spec, scope)
+    out = []
+    b, rule = bound("cutoff", "jitter50")
+    out.append(act.verdict(Verdict("Act 3 P1: ttr helps under causal jitter", "cutoff / causal / jitter50",
+                                   "delta(ttr) peak separation", f"paired t {level} interval > 0; TOST +-bound",
+                                   b, rule),
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="jitter50")), positive,
+                           dict(protocol="cutoff", world="causal", schedule="jitter50")))
+    for schedule in ("periodic", "jitter50"):
+        b, rule = bound("cutoff", schedule)
+        setting = f"cutoff / reveal / {schedule}"
+        sub = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "reveal") & (seeds["schedule"] == schedule)]
+        out.append(_below(act, Verdict("Act 3 P2a: no separation under reveal", setting,
+                                       "peak separation (the deciding rung)", "one-sided t: every rung < bound", b,
+                                       rule),
+                          sub, spec.alpha, dict(protocol="cutoff", world="reveal", schedule=schedule)))
+        out.append(act.verdict(Verdict("Act 3 P2b: no ttr effect under reveal", setting, "delta(ttr) peak separation",
+                                       f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
+                               act.interval(act.row(protocol="cutoff", world="reveal", schedule=schedule)),
+                               equivalent, dict(protocol="cutoff", world="reveal", schedule=schedule)))
+    b, rule = bound("cutoff", "periodic")
+    out.append(act.verdict(Verdict("Act 3 P3: no ttr effect when timing is inferable from phase",
+                                   "cutoff / causal / periodic", "delta(ttr) peak separation",
+                                   f"TOST +-bound, alpha={spec.alpha:g}", b, rule),
+                           act.interval(act.row(protocol="cutoff", world="causal", schedule="periodic")), equivalent,
+                           dict(protocol="cutoff", world="causal", schedule="periodic")))
+    b, rule = bound("sensor_faithful", "jitter50")
+    out.append(act.verdict(Verdict("Act 3 P4: the advantage vanishes sensor-faithful",
+                                   "sensor_faithful / causal / jitter50", "delta(ttr) peak separation",
+                                   f"not above 0 ({level}) and TOST +-bound", b, rule),
+                           act.interval(act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")),
+                           vanishes, dict(protocol="sensor_faithful", world="causal", schedule="jitter50")))
+    b, rule = bound("cutoff", "jitter50")
+    causal = seeds[(seeds["protocol"] == "cutoff") & (seeds["world"] == "causal") & (seeds["n"] == 1)]
+    by_schedule = {s: causal[causal["schedule"] == s].set_index("seed")["delta"] for s in ("jitter50", "periodic")}
+    both = by_schedule["jitter50"].index.intersection(by_schedule["periodic"].index)
+    iv = (at_confidence(paired_t_interval(by_schedule["jitter50"][both].to_numpy(float),
+                                          by_schedule["periodic"][both].to_numpy(float)), 1.0 - spec.alpha)
+          if len(both) else EMPTY)
+    out.append(act.verdict(Verdict("Act 3 dose-response: more jitter, more ttr advantage",
+                                   "cutoff / causal / jitter50 - periodic", "delta(ttr) difference, paired by seed",
+                                   f"paired t {level} interval > 0; TOST +-bound", b, rule), iv, positive,
+                           dict(protocol="cutoff", world="causal")))
+    return [check, *(_gated_by(check, v) for v in out)]
+
+
+def _below(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, scope: Mapping[str, str]) -> Verdict:
+    """``below`` (see `_rungs_beyond`), undecided while cells of ``scope`` lack results."""
+    return act.complete(_rungs_beyond(act, base, seeds, alpha, below=True), scope)
+
+
+def _rungs_beyond(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, below: bool) -> Verdict:
+    """Every rung's mean over seeds shown below (``below``) or above ``base.bound`` by a one-sided t at alpha.
+
+    The row shows the rung that decides: one whose interval lies entirely on the wrong side of the bound
+    (fails), else the one least clearly on the right side (the largest p, which is ``p_bound``)."""
+    if act.table is None:
+        return not_run(base, act.absent)
+    values = {r: seeds[r].dropna().to_numpy(float) for r in RUNGS}
+    ivs = {r: at_confidence(paired_t_interval(v, np.zeros(len(v))), 1.0 - alpha) for r, v in values.items() if len(v)}
+    if not ivs:
+        return not_run(base, NOT_DONE)
+    side, wrong = ("below", "above") if below else ("above", "below")
+
+    def shown(rung: str, iv: PairedInterval) -> dict:
+        return {"setting": f"{base.setting} (rung {rung})", "estimate": iv.mean, "low": iv.low, "high": iv.high,
+                "n": iv.n}
+
+    if any(iv.n < 2 for iv in ivs.values()):
+        rung, iv = min(ivs.items(), key=lambda kv: kv[1].n)
+        return Verdict(**{**asdict(base), **shown(rung, iv), "verdict": UNDECIDED, "reason": NO_INTERVAL})
+    if not math.isfinite(base.bound):
+        rung, iv = next(iter(ivs.items()))
+        return Verdict(**{**asdict(base), **shown(rung, iv), "verdict": UNDECIDED, "reason": "no causal target"})
+    p = {r: p_less(iv, base.bound) if below else p_greater(iv, base.bound) for r, iv in ivs.items()}
+    beyond = [r for r, iv in ivs.items() if (iv.low > base.bound if below else iv.high < base.bound)]
+    level = f"{100 * (1 - alpha):g} %"
+    if beyond:
+        rung = max(beyond, key=lambda r: ivs[r].mean) if below else min(beyond, key=lambda r: ivs[r].mean)
+        verdict, reason = FAILS, f"interval {wrong} the bound for {', '.join(beyond)}"
+    else:
+        rung = max(p, key=p.get)
+        one_sided = at_confidence(ivs[rung], 1.0 - 2.0 * alpha)   # its one-sided 1 - alpha limit
+        limit = f"{rung}'s one-sided {level} {'upper' if below else 'lower'} limit " \
+                f"{one_sided.high if below else one_sided.low:.4g}"
+        if p[rung] < alpha:
+            verdict, reason = HOLDS, f"every rung {side} the bound (one-sided t; {limit})"
+        else:
+            verdict, reason = UNDECIDED, f"some rung's interval reaches past the bound ({limit})"
+    return Verdict(**{**asdict(base), **shown(rung, ivs[rung]), "p_bound": p[rung], "verdict": verdict,
+                      "reason": reason})
+
+
+def _tracks(act: Act, seeds: pd.DataFrame, spec: VerdictSpec, scope: Mapping[str, str]) -> Verdict:
+    """The sensitivity check: under sensor-faithful rollouts of the causal world (the arriving measurement shows the
+    latch) every rung's peak separation is above ``target - act3_bound_frac x target``: the models reproduce the
+    worlds' separation where nothing has to be inferred, so the probe can show one at all."""
+    causal = act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")
+    target = float(causal["target"]) if causal is not None else math.nan
+    frac = spec.act3_bound_frac
+    base = Verdict(SENSITIVITY, "sensor_faithful / causal / jitter50", "peak separation (the deciding rung)",
+                   "one-sided t: every rung > target - bound", (1.0 - frac) * abs(target),
+                   f"causal target {target:.4g} - act3_bound_frac={frac:g} x target")
+    v = _rungs_beyond(act, base, seeds, spec.alpha, below=False)
+    if v.verdict != HOLDS and v.verdict != NOT_RUN:
+        v = Verdict(**{**asdict(v), "reason": f"{v.reason}: the models do not reproduce the worlds' separation even "
+                                              "where the measurement shows the latch, so the probe cannot tell an "
+                                              "effect from an insensitive model"})
+    return act.complete(v, scope)
+
+
+SENSITIVITY = "Act 3 check: the models track the latch where the measurement shows it"
+
+
+def _gated_by(check: Verdict, v: Verdict) -> Verdict:
+    """``v`` judged only when the sensitivity check holds (or could not be run); else undecided, the data's own
+    verdict kept in the reason."""
+    if check.verdict in (HOLDS, NOT_RUN) or v.verdict == NOT_RUN:
+        return v
+    state = "fails" if check.verdict == FAILS else f"is {check.verdict}"
+    return Verdict(**{**asdict(v), "verdict": UNDECIDED,
+                      "reason": f"not judged: the sensitivity check {state}; the data alone: {v.verdict}, {v.reason}"})

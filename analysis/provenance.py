@@ -29,6 +29,9 @@ class Provenance:
     runs: Sequence[str] = field(default_factory=tuple)   # the runs the report covers, as flags
     jobs: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=JOB_COLUMNS))    # committed jobs
     states: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=STATE_COLUMNS))  # planned jobs
+    # hashes of the same config but for its `verdicts` (a report's `--set verdicts...`): the bounds only judge the
+    # results, so jobs carrying one are not computed under another config
+    bounds_only: frozenset[str] = frozenset()
 
 
 def _versions(jobs: pd.DataFrame, column: str) -> str:
@@ -85,10 +88,14 @@ def provenance_section(prov: Provenance) -> Section:
     else:
         overrides = ", ".join(md_code(f"--set {s}") for s in prov.overrides) or "none"
     hashes = jobs["config_hash"].fillna("?").astype(str) if not jobs.empty else pd.Series(dtype=str)
-    other = int((hashes != prov.config_hash).sum()) if prov.config_hash else 0
+    bounds = hashes.isin(prov.bounds_only - {prov.config_hash})
+    other = int(((hashes != prov.config_hash) & ~bounds).sum()) if prov.config_hash else 0
     hash_text = md_code(prov.config_hash) if prov.config_hash else "unknown"
     if other:
         hash_text += f" (**{other} committed jobs carry another hash**: {_versions(jobs, 'config_hash')})"
+    elif bounds.any():
+        hash_text += (f" ({int(bounds.sum())} committed jobs were run with other verdict bounds, "
+                      f"{_versions(jobs, 'config_hash')}: the bounds only judge the results, no job differs)")
     table = completeness_table(prov.states)
     totals = table[["planned", "done", "failed", "running", "missing"]].sum() if len(table) else None
     summary = (f"{int(totals['done'])} of {int(totals['planned'])} planned jobs done, {int(totals['failed'])} "

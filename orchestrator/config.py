@@ -226,4 +226,9 @@ def _short(value: Any) -> str:
 
 
 def config_hash(cfg: Profile) -> str:
-    return hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()[:16]
+    return hash_of(cfg.model_dump(mode="json"))
+
+
+def hash_of(dumped: dict) -> str:
+    """`config_hash` of a profile already dumped to JSON-able data (a run's recorded ``config``)."""
+    return hashlib.sha256(json.dumps(dumped, sort_keys=True).encode()).hexdigest()[:16]

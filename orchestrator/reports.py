@@ -15,7 +15,7 @@ from analysis.provenance import JOB_COLUMNS, Provenance, provenance_section
 from analysis.registry import Inputs, StageResults, curves_of, reads_of, reported, saved_of, write_study_reports
 from analysis.report import budget_section, profile_note
 from jobs.config import Profile
-from orchestrator.config import config_hash, load_tree
+from orchestrator.config import config_hash, hash_of, load_tree
 from orchestrator.selection import describe
 from orchestrator.states import job_states
 from store.endpoints import tracking_server_down
@@ -62,6 +62,11 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,
     committed = (rows[rows["key"].isin(keys)].drop_duplicates("key") if not rows.empty
                  else pd.DataFrame(columns=JOB_COLUMNS))
     states = job_states(jobs, layout)
+    bounds_only = frozenset()
+    if cfg is not None:   # this config with a recorded run's verdict bounds: the same jobs, judged otherwise
+        dumped = cfg.model_dump(mode="json")
+        bounds_only = frozenset(hash_of({**dumped, "verdicts": r["config"]["verdicts"]}) for r in runs
+                                if isinstance(r.get("config"), dict) and "verdicts" in r["config"])
     return Provenance(
         profile=cfg.name if cfg else (runs[-1].get("profile", "?") if runs else "?"),
         config_hash=config_hash(cfg) if cfg else None,
@@ -69,7 +74,8 @@ def provenance(layout: Layout, jobs: list[Job], cfg: Profile | None,
         runs=shown,
         jobs=committed,
         states=pd.DataFrame([{"study": j.study, "stage": j.stage, "key": j.key, "state": states[j.key]}
-                             for j in jobs], columns=["study", "stage", "key", "state"]))
+                             for j in jobs], columns=["study", "stage", "key", "state"]),
+        bounds_only=bounds_only)
 
 
 def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, references: Sequence[str] = (),

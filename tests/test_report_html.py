@@ -276,3 +276,34 @@ def test_provenance_names_where_jobs_ran_and_flags_a_stage_that_mixes_precisions
     jobs.loc[3, "precision"] = "fp32"
     text = provenance_section(replace(base, jobs=jobs)).body
     assert "**mixed within a stage: act1/train**" in text and "act1/train_policy" not in text
+
+
+def test_verdict_bounds_alone_are_not_another_config(tmp_path: Path) -> None:
+    """`report --set verdicts...` changes the profile's hash but no job: provenance says so instead of flagging
+    every committed job as computed under another config; a job of a really different config is still flagged."""
+    import json
+
+    from orchestrator.config import config_hash, load_profile
+    from orchestrator.grid import plan
+    from orchestrator.reports import provenance
+    from store.layout import Layout
+
+    ran = load_profile("smoke")
+    judged = load_profile("smoke", ["verdicts.act3_bound_frac=0.01"])
+    assert config_hash(ran) != config_hash(judged)
+    jobs = [j for j in plan(judged, "act3") if j.stage == "toy_data"]
+    layout = Layout(tmp_path / "root").ensure()
+    (layout.root / "manifest.json").write_text(json.dumps(
+        {"runs": [{"config": ran.model_dump(mode="json"), "profile": "smoke", "sets": [], "study": "act3"}]}))
+    bounds_only = provenance(layout, jobs, judged).bounds_only
+    assert bounds_only == {config_hash(ran)}
+    committed = pd.DataFrame({"study": "act3", "stage": "toy_data", "key": [j.key for j in jobs[:2]],
+                              "config_hash": [config_hash(ran), "0123456789abcdef"], "code_version": "v1",
+                              "started_at": pd.Timestamp("2026-01-01T10:00Z"),
+                              "finished_at": pd.Timestamp("2026-01-01T10:30Z")})
+    text = provenance_section(Provenance("smoke", config_hash(judged), [], [], committed,
+                                         bounds_only=bounds_only)).body
+    assert "**1 committed jobs carry another hash**" in text
+    only = provenance_section(Provenance("smoke", config_hash(judged), [], [], committed[:1],
+                                         bounds_only=bounds_only)).body
+    assert "carry another hash" not in only and "1 committed jobs were run with other verdict bounds" in only

@@ -327,7 +327,12 @@ def verdict_view(table: pd.DataFrame) -> pd.DataFrame:
                 for lo, hi in zip(table["low"], table["high"], strict=True)]
     view = table.drop(columns=["low", "high", "statistic", "bound_rule"])
     view.insert(view.columns.get_loc("estimate") + 1, "interval", interval)
+    # a p far below any level is not a number to read digits off
+    view["p_bound"] = [p if pd.isna(p) or p >= P_SHOWN else f"< {P_SHOWN:g}" for p in table["p_bound"]]
     return view
+
+
+P_SHOWN = 1e-4   # smaller p values show as "< 0.0001" (the CSV keeps them)
 
 
 def write_study_reports(report_dir: Path, studies: Sequence[StudyReport], inputs: Mapping[Read, StageResults],

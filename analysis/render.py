@@ -75,9 +75,19 @@ def format_value(v: Any, na: str = MD_NA, sig: int = SIG_DIGITS) -> str:
     return str(v)
 
 
+def _is_count(name: object, column: pd.Series) -> bool:
+    """A count column (``n``, ``*_n``) that NaNs made float: its values print as integers."""
+    name = str(name)
+    if not (name == "n" or name.endswith("_n")) or not pd.api.types.is_float_dtype(column):
+        return False
+    values = column.dropna().to_numpy(dtype=float)
+    return bool(np.all(np.isfinite(values) & (values == np.round(values))))
+
+
 def _cells(df: pd.DataFrame, na: str) -> list[list[str]]:
     """Formatted cell text, shape (rows, cols)."""
-    cols = [df[c].tolist() for c in df.columns]
+    cols = [[v if _is_na(v) else int(v) for v in df[c]] if _is_count(c, df[c]) else df[c].tolist()
+            for c in df.columns]
     return [[format_value(v, na) for v in row] for row in zip(*cols, strict=True)] if cols else []
 
 

@@ -9,6 +9,7 @@ Markdown image outside it is replaced by a note. Folds (``<details>``) hold long
 from __future__ import annotations
 
 import base64
+import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -106,12 +107,17 @@ def profile_note(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> str:
             f"judge at all.{smoke}")
 
 
+def _setting(value: Any) -> str:
+    """A profile value as the YAML/JSON a user writes (``null``, ``[0, 1, 2]``, ``true``), not Python's repr."""
+    return md_text(value if isinstance(value, str) else json.dumps(value))
+
+
 def budget_section(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> Section:
     """One line counting the fields of ``profile`` that differ from ``paper``; the fields side by side, folded."""
     diff = budget_diff(profile, paper)
     if not diff:
         return Section("Budgets", "This report uses the paper profile's budgets.")
-    rows = "\n".join(f"| {md_code(k)} | {md_text(v)} | {md_text(p)} |" for k, v, p in diff)
+    rows = "\n".join(f"| {md_code(k)} | {_setting(v)} | {_setting(p)} |" for k, v, p in diff)
     return Section("Budgets", f"Profile {md_code(profile.get('name'))} differs from the paper profile in "
                    f"{len(diff)} fields (budgets shrunk to fit this machine, or execution settings).",
                    folds=(Fold(f"{len(diff)} fields differ from `paper`",

@@ -226,3 +226,9 @@ def test_latex_wraps_long_text_and_scales_a_wide_table() -> None:
     assert r"\begin{tabular}{p{3cm}p{5.5cm}rrrrrrrr}" in wide             # 8.5 + 8 x 1.5 cm > 16 cm
     assert wide.index(r"\resizebox{\linewidth}{!}{%") < wide.index(r"\begin{tabular}") < wide.index(r"\end{tabular}") \
         < wide.rindex("}\n\\end{table}")
+
+
+def test_counts_made_float_by_nan_print_as_integers() -> None:
+    df = pd.DataFrame({"delta": [1.0, 2.5], "n": [3.0, math.nan], "gate_n": [54.0, 2.0], "nx": [1.0, 2.0]})
+    md = to_markdown(df)
+    assert "| 1.000 | 3 | 54 | 1.000 |" in md and "| 2.500 | — | 2 | 2.000 |" in md

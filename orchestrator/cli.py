@@ -219,9 +219,14 @@ def cmd_run(args, sel: Selection) -> int:
     from orchestrator.driver import code_version, run_grid
     from store import ledger, manifest
     from store.lock import DriverLock, LockHeld, command_info
-    from store.redact import check_uri, redact
+    from store.redact import check_uri, display_uri, redact
     from workers.runner import TrackingUnavailable
     layout, jobs = sel.layout, sel.jobs
+    if not args.tracking_uri and (server := manifest.recorded_tracking_uri(layout)):
+        # a run that resumes a root whose last run logged to a server logs there too, not to a new sqlite file
+        args.tracking_uri = server
+        print(f"asyncwm: logging to the MLflow server this root's last run used: {display_uri(server)} (pass "
+              "--tracking-uri to choose another)", file=sys.stderr)
     try:
         if args.tracking_uri:
             check_uri(args.tracking_uri, "--tracking-uri")
@@ -233,7 +238,6 @@ def cmd_run(args, sel: Selection) -> int:
               "the default sqlite file lives under a local root)", file=sys.stderr)
         return 2
     from store.endpoints import http_endpoint, ray_endpoint, unreachable
-    from store.redact import display_uri
     if args.address and (why := unreachable(ray_endpoint(args.address))):
         print(f"asyncwm: error: no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
               "--head`) or leave out --address to run on a local cluster", file=sys.stderr)

@@ -123,14 +123,19 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     but moved to quarantine, and failure records cleared for `retry_failed`, only after it."""
     t_start = time.perf_counter()
     by_key = {j.key: j for j in jobs}
-    done, damaged = inspect_done(layout, jobs, committed_keys(layout) & set(by_key))
-    summary = RunSummary(planned=len(jobs), skipped=len(done))
+    seen = committed_keys(layout) & set(by_key)
+    done, damaged = inspect_done(layout, jobs, seen)
     todo = [j for j in jobs if j.key not in done]
     if not todo:
         print(f"nothing to do: all {len(jobs)} jobs are committed under {layout.display}", file=out)
-        return summary
+        return RunSummary(planned=len(jobs), skipped=len(done))
     if before_work is not None:
         before_work()
+        # the root is ours only now: an `invalidate` (or another driver) may have changed it since it was read
+        if (now := committed_keys(layout) & set(by_key)) != seen:
+            done, damaged = inspect_done(layout, jobs, now)
+            todo = [j for j in jobs if j.key not in done]
+    summary = RunSummary(planned=len(jobs), skipped=len(done))
     set_aside(layout, jobs, damaged, out, by="this run")
     for f in ledger.failures(layout):   # committed after all (its MLflow finish failed): the commit is the truth
         if f["key"] in done:

@@ -132,6 +132,19 @@ def _record_of(entry: dict) -> tuple[str, list[str], str]:
     return str(entry.get("profile", "?")), list(entry.get("sets") or []), str(entry.get("study", "all"))
 
 
+def merge_sets(recorded: list[str], given: list[str]) -> list[str]:
+    """The recorded ``--set`` list with the given ones applied after it: a given ``key=value`` replaces every
+    recorded (and earlier given) entry for that key, so going back to an earlier value works and the list
+    does not grow with each change."""
+    def key(item: str) -> str:
+        return item.split("=", 1)[0].strip()
+
+    out: list[str] = []
+    for item in [*recorded, *given]:
+        out = [s for s in out if key(s) != key(item)] + [item]
+    return out
+
+
 def select(args, command: str, layout, warn=None) -> Selection:
     """The jobs `command` works on for parsed `args` on `layout` (ConfigError on bad flags)."""
     warn = warn or sys.stderr
@@ -195,8 +208,10 @@ def select(args, command: str, layout, warn=None) -> Selection:
         # `run` without --profile changes the last recorded run: its study (unless --study is given) and
         # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans
         # that run, not every study of the profile with that run's own overrides dropped
-        _, last_sets, last_study = _record_of(recorded[-1])
-        sets, study = [*last_sets, *(s for s in sets if s not in last_sets)], args.study or last_study
+        # with --study, the last recorded run of that study (if any) is the one changed: its own --set values
+        same = [e for e in recorded if args.study is not None and _record_of(e)[2] == args.study]
+        _, last_sets, last_study = _record_of((same or recorded)[-1])
+        sets, study = merge_sets(last_sets, sets), args.study or last_study
         print(f"asyncwm: re-planning the last run recorded in {layout.display} with the flags given: "
               f"{describe(profile, sets, study)}", file=warn)
     cfg = load_profile(profile, sets)

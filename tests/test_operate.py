@@ -245,6 +245,48 @@ def test_a_refused_run_changes_nothing_under_the_root(tmp_path):
     assert not (tmp_path / "quarantine").exists()
 
 
+def test_a_plain_run_logs_to_the_server_the_last_run_used(tmp_path, capsys):
+    """A root whose last run logged to an MLflow server: `run --root R` (the resume hint `status` prints) logs
+    there too instead of to a new sqlite file under the root; here nothing listens, so it says so at once."""
+    import socket
+
+    with socket.socket() as probe:      # a port nothing listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    layout = Layout(tmp_path / "root").ensure()
+    server = f"http://127.0.0.1:{port}"
+    manifest.start_run(layout, "smoke", [], "act3", load_profile("smoke").model_dump(mode="json"), "test", server)
+    assert main(["run", "--root", str(layout.root)]) == 1
+    err = capsys.readouterr().err
+    assert f"logging to the MLflow server this root's last run used: {server}" in err
+    assert f"no MLflow server answers at {server}" in err and not layout.mlflow_db.exists()
+
+
+def test_what_changed_before_the_root_was_taken_is_read_again(tmp_path, monkeypatch):
+    """`run` reads what is committed before it takes the root (a run with nothing to do takes nothing); an
+    `invalidate` in between removes a result it counted as done: it is read again once the root is held, so the
+    removed job runs instead of its dependents failing on a missing input."""
+    from orchestrator import driver
+    from store.results import write_result
+
+    layout = Layout(tmp_path)
+    layout.ensure()
+    cfg = load_profile("smoke", ["seeds=[0]", "act3.worlds=[reveal]", "act3.schedules=[periodic]", "rungs=[F]"])
+    jobs = plan(cfg, "act3")
+    toy, train, probe = (next(j for j in jobs if j.stage == stage) for stage in ("toy_data", "train", "probe"))
+    for job in (toy, train):
+        write_result(layout, job.study, job.stage, job.key, [{**job.cell, "metric": "m", "value": 1.0}])
+    seen = {}
+
+    def fake_run(cfg, jobs, layout, address, tracking_uri, out, t_start, done, failed_before, todo, summary, stop):
+        seen.update(done=set(done), todo={j.key for j in todo}, skipped=summary.skipped)
+        return summary
+
+    monkeypatch.setattr(driver, "_run", fake_run)
+    driver.run_grid(cfg, jobs, layout, before_work=lambda: layout.result_path(toy.study, toy.stage, toy.key).unlink())
+    assert seen == {"done": {train.key}, "todo": {toy.key, probe.key}, "skipped": 1}
+
+
 def test_while_a_driver_holds_the_root_nothing_else_moves_or_removes_files(tmp_path, capsys):
     """invalidate refuses and removes nothing; status and verify report damage but leave it in place;
     once the root is free, they act. And a --filter value no cell can have is bad input."""
@@ -519,6 +561,29 @@ def test_an_omitted_study_comes_from_the_record_with_other_flags(tmp_path, capsy
         assert {j.study for j in select(only_set, command, layout).jobs} == all_studies, command
     with_profile = argparse.Namespace(profile="smoke", sets=None, study=None)
     assert {j.study for j in select(with_profile, "run", layout).jobs} == all_studies
+
+
+def test_a_set_given_again_replaces_the_recorded_value_and_a_study_resumes_its_own_record(tmp_path, capsys):
+    """`--set train.epochs=3`, then `=5`, then `=3` again ends at 3 (the recorded list keeps one entry per key);
+    `run --study act3` on a root whose last run was act1 changes act3's recorded run, with act3's own --set."""
+    from orchestrator.selection import merge_sets
+
+    assert merge_sets(["train.epochs=3", "act3.probe.pairs=1"], ["train.epochs=5"]) == \
+        ["act3.probe.pairs=1", "train.epochs=5"]
+    assert merge_sets(["train.lr=1e30", "train.lr=1e-3"], ["train.lr=1e30"]) == ["train.lr=1e30"]
+    layout = Layout(tmp_path / "root").ensure()
+    act3_sets = ["train.epochs=1"]
+    manifest.start_run(layout, "smoke", act3_sets, "act3", load_profile("smoke", act3_sets).model_dump(mode="json"),
+                       "test")
+    manifest.start_run(layout, "smoke", ["train.epochs=5"], "act1",
+                       load_profile("smoke", ["train.epochs=5"]).model_dump(mode="json"), "test")
+    sel = select(argparse.Namespace(profile=None, sets=None, study="act3"), "run", layout)
+    assert sel.runs == [("smoke", act3_sets, "act3")]
+    assert {j.key for j in sel.jobs} == {j.key for j in plan(load_profile("smoke", act3_sets), "act3")}
+    again = select(argparse.Namespace(profile=None, sets=["train.epochs=2", "train.epochs=1"], study="act1"), "run",
+                   layout)
+    assert again.runs == [("smoke", ["train.epochs=1"], "act1")] and again.cfg.train.epochs == 1
+    capsys.readouterr()
 
 
 def test_an_unreadable_manifest_is_warned_about_and_kept_aside_not_overwritten(tmp_path, capsys):

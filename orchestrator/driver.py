@@ -176,6 +176,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
                   "device": cfg.device, "driver_host": socket.gethostname()}
     started_ray = start_ray(cfg, address)
+    stop.install()   # ray.init may install its own handlers: a Ctrl-C while MLflow opens must reach ours
     import ray
 
     from workers.runner import execute, open_tracking, warm_up
@@ -194,6 +195,14 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     for _ in range(int(min(ready_now, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
         ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
     try:
+        while not ray.wait([tracking], timeout=0.5)[0]:   # a Ctrl-C while MLflow opens (a slow server) stops here
+            if stop.name:
+                if started_ray:
+                    ray.shutdown()
+                summary.cancelled = stop.name
+                summary.wall_s = time.perf_counter() - t_start
+                Progress(jobs, done, out=out, t0=t_start).close(summary)
+                return summary
         exp_ids = ray.get(tracking)
     except BaseException as exc:
         if started_ray:
@@ -304,13 +313,23 @@ def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_u
     Every submitted job's running record goes, committed or not: a worker stopped between its
     commit and its own clean-up (`workers.runner.execute` clears the record last) leaves one
     behind for a job that is done."""
-    from store.reconcile import reconcile_runs
+    from store.endpoints import tracking_server_down
     refs = list(pending)
     committed = committed_keys(layout)
     for job in pending.values():
         ledger.clear_running(layout, job.key)
-    counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed, root=layout.store_id)
     late = {j.key for j in pending.values()} & committed
-    print(f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started); MLflow runs "
-          f"closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out, flush=True)
+    said = f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started)"
+    if why := tracking_server_down(tracking_uri):   # MLflow would retry for a while: the next run closes them
+        print(f"{said}; their MLflow runs stay open: no tracking server answers ({why}), and the next run closes "
+              "them", file=out, flush=True)
+        return late
+    from store.reconcile import reconcile_runs
+    try:
+        counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed, root=layout.store_id)
+    except Exception as exc:  # noqa: BLE001 - the cancel is done; MLflow's bookkeeping is the next run's
+        print(f"{said}; their MLflow runs stay open ({redact(type(exc).__name__ + ': ' + str(exc))[:200]}), and the "
+              "next run closes them", file=out, flush=True)
+        return late
+    print(f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out, flush=True)
     return late

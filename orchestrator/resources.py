@@ -52,7 +52,7 @@ def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
 
 
 def raise_store_error(result: dict) -> None:
-    """A worker reported that the store is full or unwritable: the driver must stop."""
+    """A worker reported that the store is full or unwritable, or the tracking server gone: the driver must stop."""
     if result.get("store_error"):
         raise WorkerStoreError(result["store_error"])
 
@@ -67,7 +67,8 @@ def stop_if_store_error(exc: BaseException, layout, jobs, out=sys.stderr) -> Non
         done = len(committed_keys(layout) & {j.key for j in jobs})
     except OSError:
         done = "?"
-    remedy = "free space" if what.startswith(("no space", "disk quota")) else "make the store writable"
+    remedy = ("free space" if what.startswith(("no space", "disk quota")) else
+              "start the server again" if what.startswith("the MLflow tracking server") else "make the store writable")
     print(f"asyncwm: stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
           f"{remedy}, then resume with: asyncwm run --root {layout.display}", file=out, flush=True)
     raise StoreUnwritable(1) from None

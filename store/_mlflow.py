@@ -25,6 +25,12 @@ from typing import Any, TypeVar
 # set_terminated against a server) in worker logs. MLflow reads both lazily, at call time.
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+# A tracking server that went away: MLflow's defaults (7 retries, backoff factor 2) hold every call about
+# 4 minutes before it fails; 4 retries at factor 1 ride out a restart of some 15 s and then fail, so the
+# run stops with one line (`workers.runner`) instead of hanging. Set them in the environment to change that.
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "4")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "60")
 
 from mlflow import MlflowClient  # noqa: E402
 from mlflow.entities import ViewType  # noqa: E402

@@ -132,6 +132,10 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
     except Exception as exc:  # noqa: BLE001 - the store or MLflow is unreachable: report, never raise raw text
         if layout is not None and (full := store_error(exc, layout.root)) is not None:
             return _store_ran_out(job, None, full, t0)
+        if (gone := tracking_gone(exc, tracking_uri)) is not None:
+            if layout is not None:
+                ledger.clear_running(layout, job.key)   # never started: not an interrupted job either
+            return _store_ran_out(job, None, gone, t0, finish=False)
         reason = redact(f"{type(exc).__name__}: {exc}")
         if layout is not None:
             ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
@@ -163,7 +167,7 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
                       "host": host, **where.provenance(), **out.timing}, artifacts=checksum_folder(artifact_folder(layout, job.stage, job.key)))
         ledger.clear_failure(layout, job.key)
     except Exception as exc:  # noqa: BLE001 - every application error is recorded, none retried
-        return _failed(job, layout, run, curves, log_path, exc, host, t0)
+        return _failed(job, layout, run, curves, log_path, exc, host, t0, tracking_uri)
     finally:
         ledger.clear_running(layout, job.key)
     # committed: the job is done whatever MLflow says now. A run that cannot be finished (the server
@@ -177,12 +181,30 @@ def execute(job_json: dict, root: str, tracking_uri: str, experiment_id: str, pr
     return {"key": job.key, "status": "done", "wall_s": wall}
 
 
+def tracking_gone(exc: BaseException, tracking_uri: str) -> str | None:
+    """One line when `exc` is MLflow (or its HTTP client) failing because the tracking server no longer answers
+    a TCP connect; else None (the job's own error, or a server that answers: its error is the job's)."""
+    chain, seen = [], exc
+    while seen is not None and len(chain) < 8:
+        chain.append(seen)
+        seen = seen.__cause__ or seen.__context__
+    if not any(type(e).__module__.split(".")[0] in ("mlflow", "requests", "urllib3") for e in chain):
+        return None
+    from store.endpoints import tracking_server_down
+    if (why := tracking_server_down(tracking_uri)) is None:
+        return None
+    return f"the MLflow tracking server {display_uri(tracking_uri)} stopped answering ({why})"
+
+
 def _failed(job: Job, layout: Layout, run: JobRun, curves: CurveLogger, log_path, exc: Exception, host: str,
-            t0: float) -> dict:
+            t0: float, tracking_uri: str = "") -> dict:
     """A job whose stage raised: its failure recorded (reason and traceback) and its MLflow run FAILED (when
-    MLflow answers: an outage must not replace the job's own reason with the tracking error)."""
+    MLflow answers: an outage must not replace the job's own reason with the tracking error). A full store
+    or a tracking server gone is not the job's failure: nothing is recorded and the driver stops."""
     if (full := store_error(exc, layout.root)) is not None:
         return _store_ran_out(job, run, full, t0)
+    if (gone := tracking_gone(exc, tracking_uri)) is not None:
+        return _store_ran_out(job, run, gone, t0, finish=False)
     reason = redact(f"{type(exc).__name__}: {exc}")
     tb = "".join(traceback.format_exception(exc))
     ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
@@ -197,9 +219,10 @@ def _failed(job: Job, layout: Layout, run: JobRun, curves: CurveLogger, log_path
     return {"key": job.key, "status": "failed", "reason": reason, "wall_s": time.perf_counter() - t0}
 
 
-def _store_ran_out(job: Job, run: JobRun | None, what: str, t0: float) -> dict:
-    """The store is full or unwritable: no failure record (the job is not at fault); the driver stops."""
-    if run is not None:
+def _store_ran_out(job: Job, run: JobRun | None, what: str, t0: float, finish: bool = True) -> dict:
+    """The store is full or unwritable, or the tracking server gone (`finish` False: no MLflow call, which would
+    only wait for it): no failure record (the job is not at fault); the driver stops."""
+    if run is not None and finish:
         try:
             run.finish("KILLED")
         except Exception:  # noqa: BLE001 - MLflow's database may live on the same full disk

@@ -81,7 +81,27 @@ def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: 
         for study in studies:
             location = f"{root_uri}/{study}" if root_uri else None
             ids[study] = _get_or_create_experiment(client, experiment_name(study), location, study)
+            if location and is_sqlite(tracking_uri):
+                _follow_moved_root(tracking_uri, ids[study], location)
     return ids
+
+
+def _follow_moved_root(tracking_uri: str, experiment_id: str, location: str) -> None:
+    """A root copied or moved with its sqlite DB: its experiment still names the old root's artifact folder, where
+    new runs would write. Point the experiment, and its runs' artifact URIs, at this root's folder (MLflow has no
+    call that changes an experiment's artifact location; the DB is the root's own)."""
+    import sqlite3
+
+    db = sqlite_path(tracking_uri)
+    with contextlib.closing(sqlite3.connect(db)) as con, con:
+        row = con.execute("SELECT artifact_location FROM experiments WHERE experiment_id = ?",
+                          (int(experiment_id),)).fetchone()
+        old = row[0] if row else None
+        if not old or old == location or not old.startswith("file:"):
+            return
+        con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = ?", (location, int(experiment_id)))
+        con.execute("UPDATE runs SET artifact_uri = ? || substr(artifact_uri, ?) WHERE experiment_id = ? AND "
+                    "substr(artifact_uri, 1, ?) = ?", (location, len(old) + 1, int(experiment_id), len(old), old))
 
 
 @contextlib.contextmanager

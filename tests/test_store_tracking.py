@@ -444,3 +444,28 @@ def test_a_resumed_jobs_curve_joins_its_killed_attempts_points(tmp_path):
     curve = step_metrics(uri, "act1", "train", ["val_loss"], root="store-a")
     assert list(zip(curve["step"], curve["value"], strict=True)) == [(1, 1.0), (2, 0.8), (3, 0.65), (4, 0.6), (5, 0.55)]
     assert set(curve["env"]) == {"Ant-v4"} and set(curve["key"]) == {"k"}
+
+
+def test_a_copied_root_logs_into_its_own_artifact_folder(tmp_path):
+    """cp -a / mv of a root takes its sqlite DB along, whose experiment named the old root's artifact folder: the
+    next open points it (and the old runs' artifact URIs) at the copy's folder, leaving the original alone."""
+    import shutil
+
+    from mlflow import MlflowClient
+
+    from store.tracking import JobRun, init_tracking
+    a = tmp_path / "a"
+    a.mkdir()
+    ids = init_tracking(f"sqlite:///{a}/mlflow.db", a / "mlartifacts", ["act3"])
+    run = JobRun.start(f"sqlite:///{a}/mlflow.db", ids["act3"], "k1", "first", {"study": "act3"})
+    run.finish("FINISHED")
+    shutil.copytree(a, tmp_path / "b")
+    b = tmp_path / "b"
+    assert init_tracking(f"sqlite:///{b}/mlflow.db", b / "mlartifacts", ["act3"]) == ids
+    client = MlflowClient(f"sqlite:///{b}/mlflow.db")
+    assert client.get_experiment(ids["act3"]).artifact_location == (b / "mlartifacts" / "act3").as_uri()
+    assert client.get_run(run.run_id).info.artifact_uri.startswith((b / "mlartifacts" / "act3").as_uri() + "/")
+    new = JobRun.start(f"sqlite:///{b}/mlflow.db", ids["act3"], "k2", "second", {"study": "act3"})
+    assert client.get_run(new.run_id).info.artifact_uri.startswith((b / "mlartifacts").as_uri())
+    original = MlflowClient(f"sqlite:///{a}/mlflow.db")
+    assert original.get_experiment(ids["act3"]).artifact_location == (a / "mlartifacts" / "act3").as_uri()

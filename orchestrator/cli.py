@@ -255,6 +255,11 @@ def cmd_run(args, sel: Selection) -> int:
         except OSError as exc:
             raise StoreUnavailable(f"cannot create the store at {layout.display}: {exc.strerror or exc}") from None
         lock.acquire(command_info())
+        if lock.previous:   # its driver died holding the root (kill -9, a crash): say that it is taken over
+            dead = lock.previous
+            print(f"asyncwm: took over {layout.display} from a driver that is gone (pid {dead.get('pid', '?')} on "
+                  f"{dead.get('host', '?')}, since {dead.get('since', '?')}); its run is marked interrupted",
+                  file=sys.stderr)
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.remote is None or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])
@@ -275,6 +280,7 @@ def cmd_run(args, sel: Selection) -> int:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
     except TrackingUnavailable as exc:  # raised by the run's first task (workers.runner.open_tracking)
+        outcome = "stopped"
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 1
     except SystemExit as exc:           # orchestrator.resources.StoreUnwritable: a full or unwritable store
@@ -296,7 +302,8 @@ def cmd_run(args, sel: Selection) -> int:
               f"done ({len(summary.done)} this run); resume with: {resume_command(args, sel)}", file=sys.stderr)
         return 130
     if summary.failed:
-        print("failed jobs (re-run them with --retry-failed):", file=sys.stderr)
+        print("failed jobs (re-run them with --retry-failed; a job refused for its resources runs once the "
+              "`--set` its reason names is given):", file=sys.stderr)
         from orchestrator.progress import failure_lines
         names = {j.key: j.name for j in jobs}
         for line in failure_lines([(key, names.get(key, "?"), redact(reason)) for key, reason in summary.failed.items()],

@@ -232,6 +232,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 sized_at = time.monotonic()
                 now = ray.cluster_resources()
                 if slots.resize(float(now.get("CPU", 0.0)), float(now.get("GPU", 0.0))):
+                    progress.slots = max(1.0, slots.cpus // per_job)   # the ETA follows the cluster's size
                     print(f"asyncwm: the Ray cluster now has {slots.cpus:g} CPU and {slots.gpus:g} GPU",
                           file=out, flush=True)
             for key in list(waiting):

@@ -119,7 +119,7 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
     """List `chosen`, ask (unless --yes), then remove them holding the root."""
     target_keys = {j.key for j in targets}
     n_results = sum(j.key in committed for j in chosen)
-    print(f"would remove {n_results} committed results ({sum(j.key in committed for j in targets)} of "
+    print(f"{'removing' if args.yes else 'would remove'} {n_results} committed results ({sum(j.key in committed for j in targets)} of "
           f"{args.target_study}/{args.stage}, the rest depending on them) and the artifacts of {len(chosen)} jobs "
           f"under {layout.display}:")
     for j in chosen:

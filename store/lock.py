@@ -56,6 +56,7 @@ class DriverLock:
         self.path = lock_path(root)
         self.fd: int | None = None
         self.body: dict[str, Any] = {}
+        self.previous: dict[str, Any] = {}   # what a holder that died without releasing left (taken over)
 
     def acquire(self, info: dict[str, Any] | None = None) -> DriverLock:
         """Take the lock at once or raise :class:`LockHeld` naming the holder."""
@@ -67,6 +68,7 @@ class DriverLock:
             holder = _read_body(fd)
             os.close(fd)
             raise LockHeld(self.path, holder) from None
+        self.previous = _read_body(fd)   # a released lock is empty; a killed holder's body stays
         self.body = {"host": socket.gethostname(), "pid": os.getpid(),
                      "since": datetime.now(UTC).isoformat(timespec="seconds"), **(info or {})}
         data = (json.dumps(self.body, sort_keys=True) + "\n").encode()

@@ -56,6 +56,7 @@ def test_invalidate_lists_dependents_asks_then_removes(tmp_path):
     assert all(k[:12] in p.stdout for k in trains | probes) and p.stdout.count("(dependent)") == 2
     assert len(committed_keys(layout)) == len(jobs)
     p = cli(*args, "--yes")
+    assert "removing 4 committed results" in p.stdout and "would remove" not in p.stdout
     assert committed_keys(layout) == {j.key for j in jobs} - trains - probes
     assert "no MLflow database under" in p.stdout                 # a root without one: said, nothing to change
     for job in jobs:
@@ -143,7 +144,7 @@ def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_gr
     assert len(removed) == 7 and len(set(before.key)) == 28      # one toy_data, its 3 trainings and 3 probes
     p = cli("invalidate", "--root", root, "--study", "act3", "--stage", "toy_data", "--filter", "world=reveal",
             "--filter", "schedule=periodic", "--yes")
-    assert "would remove 7 committed results" in p.stdout
+    assert "removing 7 committed results" in p.stdout
     assert committed_keys(Layout(root)) == set(before.key) - removed   # the dependents went, nothing else
     # MLflow mirrors the store: the removed jobs' runs no longer say FINISHED
     assert "MLflow: 7 FINISHED runs of these jobs marked KILLED (tag asyncwm.retired=invalidated)" in p.stdout

@@ -622,3 +622,17 @@ def test_a_manifest_that_cannot_be_read_at_all_stops_a_run_before_it_writes(tmp_
         manifest.start_run(layout, "smoke", [], "act3", {}, "test")
     monkeypatch.undo()
     assert path.read_text() == '{"runs": []}'
+
+
+def test_a_lock_left_by_a_killed_driver_is_taken_over_and_named(tmp_path):
+    """A driver killed holding the root leaves its lock body; the next holder learns whose lock it took over (the
+    CLI says so), while a lock released cleanly leaves nothing to name."""
+    code = ("import os, sys; from store.lock import DriverLock; from pathlib import Path; "
+            "DriverLock(Path(sys.argv[1])).acquire({'command': 'run'}); os._exit(0)")
+    dead = subprocess.run([sys.executable, "-c", code, str(tmp_path)], check=True)
+    assert dead.returncode == 0
+    lock = DriverLock(tmp_path).acquire()
+    assert lock.previous.get("command") == "run" and isinstance(lock.previous.get("pid"), int)
+    assert lock.previous["pid"] != os.getpid()
+    lock.release()
+    assert DriverLock(tmp_path).acquire().previous == {}

@@ -123,8 +123,28 @@ def _subcommand(argv: list[str]) -> str | None:
     return next((a for a in argv if not a.startswith("-")), None)
 
 
+def _plain_warnings() -> None:
+    """The store's own warnings (a damaged result file skipped) as one `asyncwm: warning:` line each, once, not
+    Python's file:line form with a source line; others as Python shows them."""
+    import warnings
+
+    shown, default = set(), warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        # by name: importing store.results (pyarrow) here would slow every command, --help included
+        if category.__name__ != "DamagedResultWarning":
+            return default(message, category, filename, lineno, file, line)
+        if str(message) not in shown:
+            shown.add(str(message))
+            print(f"asyncwm: warning: {message}", file=sys.stderr)
+        return None
+
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _plain_warnings()
     if argv and argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version"):
         # argparse would only say that a command is missing; say where the option goes
         commands = ", ".join([*CORE_COMMANDS, *MODULE_COMMANDS])

@@ -636,3 +636,19 @@ def test_a_lock_left_by_a_killed_driver_is_taken_over_and_named(tmp_path):
     assert lock.previous["pid"] != os.getpid()
     lock.release()
     assert DriverLock(tmp_path).acquire().previous == {}
+
+
+def test_a_damaged_result_warning_is_one_plain_line_once(capsys, monkeypatch):
+    import warnings
+
+    from orchestrator.cli import _plain_warnings
+    from store.results import DamagedResultWarning
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)   # restored after the test
+    _plain_warnings()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        for _ in range(2):
+            warnings.warn("skipping damaged result file r.parquet: bad footer", DamagedResultWarning, stacklevel=1)
+    err = capsys.readouterr().err
+    assert err == "asyncwm: warning: skipping damaged result file r.parquet: bad footer\n"

@@ -99,8 +99,13 @@ def code_version() -> str:
 
 
 def start_ray(cfg: Profile, address: str | None) -> bool:
-    """Connect to a cluster or start a local one bound to 127.0.0.1. Returns True if we started it."""
-    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # loopback-only local cluster
+    """Connect to a cluster or start a local one bound to 127.0.0.1. Returns True if we started it.
+
+    Only a local cluster is made loopback-only (`RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`, read when Ray is first
+    imported): with it, Ray takes 127.0.0.1 as this node's IP, and a driver on a host of a real multi-host
+    cluster would then not find its own raylet, which registered with the host's address."""
+    if not address:
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # loopback-only local cluster
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     import ray
 

@@ -652,3 +652,20 @@ def test_a_damaged_result_warning_is_one_plain_line_once(capsys, monkeypatch):
             warnings.warn("skipping damaged result file r.parquet: bad footer", DamagedResultWarning, stacklevel=1)
     err = capsys.readouterr().err
     assert err == "asyncwm: warning: skipping damaged result file r.parquet: bad footer\n"
+
+
+def test_joining_a_cluster_leaves_rays_node_address_alone(monkeypatch):
+    """`--address`: the loopback-only switch is for a local cluster; on a real cluster's host it would make Ray
+    take 127.0.0.1 as the node's IP (its raylet registered the host's), so it is not set there."""
+    import ray
+
+    from orchestrator import driver
+
+    monkeypatch.delenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", raising=False)
+    calls = []
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
+    assert driver.start_ray(load_profile("smoke"), "10.0.0.1:6379") is True
+    assert calls[0]["address"] == "10.0.0.1:6379" and "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ
+    assert driver.start_ray(load_profile("smoke"), None) is True
+    assert calls[1]["address"] == "local" and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0"

@@ -152,7 +152,11 @@ def main(argv: list[str] | None = None) -> int:
               f"the command, one of {commands} (asyncwm --help)", file=sys.stderr)
         return 2
     try:
-        args = build_parser(_subcommand(argv) or "").parse_args(argv)
+        parser = build_parser(_subcommand(argv) or "")
+        args, extra = parser.parse_known_args(argv)
+        if extra:   # said by the command's own parser: its usage line lists the options it does take
+            commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+            commands.choices[args.cmd].error(f"unrecognized arguments: {' '.join(extra)}")
         if args.cmd == "query":
             return cmd_query(args)
         if getattr(args, "func", None) is not None:

@@ -669,3 +669,13 @@ def test_joining_a_cluster_leaves_rays_node_address_alone(monkeypatch):
     assert calls[0]["address"] == "10.0.0.1:6379" and "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ
     assert driver.start_ray(load_profile("smoke"), None) is True
     assert calls[1]["address"] == "local" and os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] == "0"
+
+
+def test_an_unknown_option_is_said_by_the_commands_own_parser(capsys):
+    for command, listed in (("status", "--json"), ("verify", "--dry-run"), ("query", "--metric")):
+        with pytest.raises(SystemExit) as exc:
+            main([command, "--bogus"])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"usage: asyncwm {command} ") and listed in err
+        assert f"asyncwm {command}: error: unrecognized arguments: --bogus" in err

@@ -102,6 +102,8 @@ def skill_horizon_figure(rows: pd.DataFrame, path: Path) -> Path:
 
 
 def _curve_panels(curves: pd.DataFrame, metric: str, path: Path, ylabel: str, xlabel: str, by_rung: bool) -> Path:
+    from matplotlib.ticker import MaxNLocator
+
     d = curves[curves["metric"] == metric] if not curves.empty else curves
     if d.empty:
         raise FigureSkipped(f"no `{metric}` step metrics in MLflow for these runs")
@@ -116,6 +118,13 @@ def _curve_panels(curves: pd.DataFrame, metric: str, path: Path, ylabel: str, xl
                 band(ax, s.index, s["mean"], s["mean"] - s["std"], s["mean"] + s["std"], color,
                      label if by_rung else None)
             ax.set(title=env, xlabel=xlabel)
+            steps = sorted(e["step"].unique())
+            if len(steps) <= 5:    # a few epochs (one, on smoke): a tick on each, not 0.96 ... 1.04
+                ax.set_xticks(steps)
+                if len(steps) == 1:
+                    ax.set_xlim(steps[0] - 1, steps[0] + 1)
+            else:
+                ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         axes[0, 0].set_ylabel(ylabel)
         legend_once(axes)
     return path

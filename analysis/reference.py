@@ -113,7 +113,7 @@ def match_table(ref: Reference, tables: Mapping[str, pd.DataFrame]) -> str:
     if unknown:
         raise ReferenceError(f"reference {ref.path}: unknown columns {unknown} for table {name} (keys "
                              f"{', '.join(keys)}); allowed value columns: {', '.join(values)}")
-    if len(cols) == len(keys):
+    if not [c for c in cols if c in values]:   # keys alone, or only text columns (which are not compared)
         raise ReferenceError(f"reference {ref.path}: no value columns for table {name}; allowed: {', '.join(values)}")
     return name
 

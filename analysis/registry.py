@@ -213,15 +213,25 @@ def prune_stale(report_dir: Path, written: set[Path]) -> list[Path]:
     """Remove the files under report/tables and report/figures this report did not write (an earlier report's
     tables of studies not reported now, reference comparisons not asked for now, figures not drawn now, lists of
     missing cells that are all in by now), so the folder holds what report.md links and nothing stale. Only
-    files with the report's own suffixes go; returns them."""
+    files the report itself names that way go (a table, its `_missing` list, a `_vs_` comparison, a figure);
+    returns them."""
     keep = {p.resolve() for p in written}
+    tables = {t.name for study in REPORTS for t in study.tables} | {"verdicts"}
+    figures = {f.name for study in REPORTS for t in study.tables for f in t.figures}
+
+    def ours(sub: str, stem: str) -> bool:   # a name the report writes: any other file there is the user's
+        if sub == "figures":
+            return stem in figures
+        return stem in tables or any(stem == f"{t}_missing" or stem.startswith(f"{t}_vs_") for t in tables)
+
     removed = []
     for sub in OWNED:
         folder = report_dir / sub
         if not folder.is_dir():
             continue
         for path in sorted(folder.iterdir()):
-            if path.is_file() and path.suffix in OWNED_SUFFIXES and path.resolve() not in keep:
+            if (path.is_file() and path.suffix in OWNED_SUFFIXES and ours(sub, path.stem)
+                    and path.resolve() not in keep):
                 path.unlink(missing_ok=True)
                 removed.append(path)
     return removed
@@ -297,9 +307,14 @@ def verdict_reading(table: pd.DataFrame) -> str:
         return (f"**Reading** — the positive control detected the predicted effect (Act 3 P1 holds: {shown}): the "
                 "same models and probe see a ttr advantage where the schedule enters the dynamics, so where Act 1 "
                 "or Act 2 find no ttr effect, that is the null of an instrument that could have seen one.")
-    return (f"**Reading** — the positive control did not detect the predicted effect (Act 3 P1 {row['verdict']}: "
-            f"{shown}), so a \"no ttr effect\" in Act 1 or Act 2 cannot be told apart from an insensitive model "
-            "or metric.")
+    nulls = "a \"no ttr effect\" in Act 1 or Act 2 cannot be told apart from an insensitive model or metric"
+    if row["verdict"] == "fails":
+        return f"**Reading** — the positive control did not detect the predicted effect (Act 3 P1 fails: {shown}), so {nulls}."
+    if str(row["reason"]).startswith("not judged: the sensitivity check"):
+        return (f"**Reading** — the positive control could not be judged (Act 3 P1: {row['reason'].split(';')[0]}), "
+                f"so {nulls}.")
+    return (f"**Reading** — the positive control has not decided yet (Act 3 P1 undecided: {shown}; "
+            f"{str(row['reason']).split(';')[0]}), so for now {nulls}.")
 
 
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec,
@@ -356,5 +371,5 @@ def write_study_reports(report_dir: Path, studies: Sequence[StudyReport], inputs
     out["paths"] = write_report(report_dir, [*first, *lead, *preamble, *body,
                                              *reference_sections(report_dir, compared, written), *appendix], title)
     out["references"] = compared
-    prune_stale(report_dir, written)   # after the new report is in place: a failed build leaves the old one whole
+    prune_stale(report_dir, written | {Path(path) for path in references})   # a reference kept there stays   # after the new report is in place: a failed build leaves the old one whole
     return out

@@ -75,10 +75,14 @@ def format_value(v: Any, na: str = MD_NA, sig: int = SIG_DIGITS) -> str:
     return str(v)
 
 
+#: Count columns besides ``n`` and ``*_n`` (the fine-tuning table's selection counts).
+COUNT_COLUMNS = frozenset({"runs", "runs_tf", "base_kept", "base_kept_tf", "both_base_kept"})
+
+
 def _is_count(name: object, column: pd.Series) -> bool:
-    """A count column (``n``, ``*_n``) that NaNs made float: its values print as integers."""
+    """A count column (``n``, ``*_n``, `COUNT_COLUMNS`) that NaNs made float: its values print as integers."""
     name = str(name)
-    if not (name == "n" or name.endswith("_n")) or not pd.api.types.is_float_dtype(column):
+    if not (name == "n" or name.endswith("_n") or name in COUNT_COLUMNS) or not pd.api.types.is_float_dtype(column):
         return False
     values = column.dropna().to_numpy(dtype=float)
     return bool(np.all(np.isfinite(values) & (values == np.round(values))))

@@ -23,7 +23,9 @@ from the plan, or has no complete pair yet, is ``not run``. ``holds`` for an equ
 excludes 0 says so in ``reason``: a small effect inside the bound, not a null; an undecided one names the sign
 its interval shows. A TOST decision names the ``1 - 2 alpha`` interval it decided on (narrower than low..high).
 
-Two rules on top of the table: a ``holds`` or ``fails`` whose scope (its protocol / world / schedule / env /
+Three rules on top of the table (the third in `analysis.verdicts_act3`): Act 3's rows are judged only where its
+sensitivity check holds (every rung reproduces the worlds' separation under sensor-faithful rollouts, where the
+measurement shows the latch), else ``undecided``; a ``holds`` or ``fails`` whose scope (its protocol / world / schedule / env /
 arm) has planned cells without a result becomes ``undecided`` (a verdict on part of the grid is not one on the
 grid; the reason keeps what the complete pairs alone say and names the missing-cells file); and the fine-tuning
 "no ttr effect after" row is judged only where that setting's gate holds (the method: with the gate at zero

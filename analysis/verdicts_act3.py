@@ -102,7 +102,8 @@ def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
                                    "cutoff / causal / jitter50 - periodic", "delta(ttr) difference, paired by seed",
                                    f"paired t {level} interval > 0; TOST +-bound", b, rule), iv, positive,
                            dict(protocol="cutoff", world="causal")))
-    return [check, *(_gated_by(check, v) for v in out)]
+    pending = act.gaps(scope) > 0   # the check's cell is planned but has no result yet
+    return [check, *(_gated_by(check, v, pending) for v in out)]
 
 
 def _below(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, scope: Mapping[str, str]) -> Verdict:
@@ -113,8 +114,9 @@ def _below(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, scope: Ma
 def _rungs_beyond(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, below: bool) -> Verdict:
     """Every rung's mean over seeds shown below (``below``) or above ``base.bound`` by a one-sided t at alpha.
 
-    The row shows the rung that decides: one whose interval lies entirely on the wrong side of the bound
-    (fails), else the one least clearly on the right side (the largest p, which is ``p_bound``)."""
+    The row shows the rung that decides, the one least clearly on the right side of the bound (the largest p,
+    which is ``p_bound``); it fails when some rung's interval lies entirely on the wrong side (named in the
+    reason)."""
     if act.table is None:
         return not_run(base, act.absent)
     values = {r: seeds[r].dropna().to_numpy(float) for r in RUNGS}
@@ -136,11 +138,10 @@ def _rungs_beyond(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, be
     p = {r: p_less(iv, base.bound) if below else p_greater(iv, base.bound) for r, iv in ivs.items()}
     beyond = [r for r, iv in ivs.items() if (iv.low > base.bound if below else iv.high < base.bound)]
     level = f"{100 * (1 - alpha):g} %"
+    rung = max(p, key=p.get)
     if beyond:
-        rung = max(beyond, key=lambda r: ivs[r].mean) if below else min(beyond, key=lambda r: ivs[r].mean)
         verdict, reason = FAILS, f"interval {wrong} the bound for {', '.join(beyond)}"
     else:
-        rung = max(p, key=p.get)
         one_sided = at_confidence(ivs[rung], 1.0 - 2.0 * alpha)   # its one-sided 1 - alpha limit
         limit = f"{rung}'s one-sided {level} {'upper' if below else 'lower'} limit " \
                 f"{one_sided.high if below else one_sided.low:.4g}"
@@ -163,7 +164,7 @@ def _tracks(act: Act, seeds: pd.DataFrame, spec: VerdictSpec, scope: Mapping[str
                    "one-sided t: every rung > target - bound", (1.0 - frac) * abs(target),
                    f"causal target {target:.4g} - act3_bound_frac={frac:g} x target")
     v = _rungs_beyond(act, base, seeds, spec.alpha, below=False)
-    if v.verdict != HOLDS and v.verdict != NOT_RUN:
+    if v.verdict == FAILS:
         v = Verdict(**{**asdict(v), "reason": f"{v.reason}: the models do not reproduce the worlds' separation even "
                                               "where the measurement shows the latch, so the probe cannot tell an "
                                               "effect from an insensitive model"})
@@ -173,11 +174,12 @@ def _tracks(act: Act, seeds: pd.DataFrame, spec: VerdictSpec, scope: Mapping[str
 SENSITIVITY = "Act 3 check: the models track the latch where the measurement shows it"
 
 
-def _gated_by(check: Verdict, v: Verdict) -> Verdict:
-    """``v`` judged only when the sensitivity check holds (or could not be run); else undecided, the data's own
-    verdict kept in the reason."""
-    if check.verdict in (HOLDS, NOT_RUN) or v.verdict == NOT_RUN:
+def _gated_by(check: Verdict, v: Verdict, pending: bool) -> Verdict:
+    """``v`` judged only when the sensitivity check holds, or cannot be run because its cell is not planned; else
+    (``pending``: planned, no result yet) undecided, the data's own verdict kept in the reason."""
+    if v.verdict == NOT_RUN or check.verdict == HOLDS or (check.verdict == NOT_RUN and not pending):
         return v
-    state = "fails" if check.verdict == FAILS else f"is {check.verdict}"
+    state = ("has no result yet" if check.verdict == NOT_RUN else
+             "fails" if check.verdict == FAILS else f"is {check.verdict}")
     return Verdict(**{**asdict(v), "verdict": UNDECIDED,
                       "reason": f"not judged: the sensitivity check {state}; the data alone: {v.verdict}, {v.reason}"})

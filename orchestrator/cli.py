@@ -128,6 +128,8 @@ def _plain_warnings() -> None:
     Python's file:line form with a source line; others as Python shows them."""
     import warnings
 
+    if getattr(warnings.showwarning, "asyncwm", False):   # main() called again in one process (tests)
+        return
     shown, default = set(), warnings.showwarning
 
     def show(message, category, filename, lineno, file=None, line=None):
@@ -139,6 +141,7 @@ def _plain_warnings() -> None:
             print(f"asyncwm: warning: {message}", file=sys.stderr)
         return None
 
+    show.asyncwm = True
     warnings.showwarning = show
 
 
@@ -246,7 +249,9 @@ def cmd_run(args, sel: Selection) -> int:
     from store.redact import check_uri, display_uri, redact
     from workers.runner import TrackingUnavailable
     layout, jobs = sel.layout, sel.jobs
+    recorded_server = None
     if not args.tracking_uri and (server := manifest.recorded_tracking_uri(layout)):
+        recorded_server = server
         # a run that resumes a root whose last run logged to a server logs there too, not to a new sqlite file
         args.tracking_uri = server
         print(f"asyncwm: logging to the MLflow server this root's last run used: {display_uri(server)} (pass "
@@ -267,8 +272,10 @@ def cmd_run(args, sel: Selection) -> int:
               "--head`) or leave out --address to run on a local cluster", file=sys.stderr)
         return 1
     if args.tracking_uri and (why := unreachable(http_endpoint(args.tracking_uri))):
+        other = (f"pass --tracking-uri {layout.mlflow_uri} to use the root's own database instead" if recorded_server
+                 else "leave out --tracking-uri to use the root's own database")
         print(f"asyncwm: error: no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
-              "(`mlflow server --host …`) or leave out --tracking-uri to use the root's own database", file=sys.stderr)
+              f"(`mlflow server --host …`) or {other}", file=sys.stderr)
         return 1
     lock, started = DriverLock(layout.root), {}
 
@@ -281,9 +288,8 @@ def cmd_run(args, sel: Selection) -> int:
         lock.acquire(command_info())
         if lock.previous:   # its driver died holding the root (kill -9, a crash): say that it is taken over
             dead = lock.previous
-            print(f"asyncwm: took over {layout.display} from a driver that is gone (pid {dead.get('pid', '?')} on "
-                  f"{dead.get('host', '?')}, since {dead.get('since', '?')}); its run is marked interrupted",
-                  file=sys.stderr)
+            print(f"asyncwm: took over {layout.display} from a holder that is gone (pid {dead.get('pid', '?')} on "
+                  f"{dead.get('host', '?')}, since {dead.get('since', '?')})", file=sys.stderr)
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.remote is None or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])

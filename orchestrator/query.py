@@ -277,8 +277,8 @@ def cmd_query(args: argparse.Namespace) -> int:
             print(f"asyncwm query: warning: no selected run has metric {', '.join(absent)}; "
                   f"metrics of these runs: {', '.join(present) or 'none'}", file=sys.stderr)
         if nan := [m for m in blank if m in present]:
-            print(f"asyncwm query: note: metric {', '.join(nan)} is logged as NaN by every selected run (an "
-                  "undefined value, e.g. a score with nothing to score)", file=sys.stderr)
+            print(f"asyncwm query: note: no selected run has a value for metric {', '.join(nan)}: where logged, it "
+                  "is NaN (an undefined value, e.g. a score with nothing to score)", file=sys.stderr)
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)
         return 0

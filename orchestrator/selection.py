@@ -207,10 +207,10 @@ def select(args, command: str, layout, warn=None) -> Selection:
     if command == "run" and recorded and not args.profile:
         # `run` without --profile changes the last recorded run: its study (unless --study is given) and
         # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans
-        # that run, not every study of the profile with that run's own overrides dropped
-        # with --study, the last recorded run of that study (if any) is the one changed: its own --set values
+        # that run, not every study of the profile with that run's own overrides dropped;
+        # with --study, the last recorded run of that study (if any) is the one changed: its profile and --set
         same = [e for e in recorded if args.study is not None and _record_of(e)[2] == args.study]
-        _, last_sets, last_study = _record_of((same or recorded)[-1])
+        profile, last_sets, last_study = _record_of((same or recorded)[-1])
         sets, study = merge_sets(last_sets, sets), args.study or last_study
         print(f"asyncwm: re-planning the last run recorded in {layout.display} with the flags given: "
               f"{describe(profile, sets, study)}", file=warn)

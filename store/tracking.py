@@ -59,13 +59,16 @@ from store._mlflow import (  # also sets MLflow's environment defaults (read laz
 from store.redact import check_uri, display_uri
 
 
-def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: Iterable[str]) -> dict[str, str]:
+def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: Iterable[str],
+                  own_db: bool = False) -> dict[str, str]:
     """Create the tracking DB (sqlite: migrated once, under a file lock) and the experiments.
 
     Each study gets experiment ``asyncwm-<study>`` with artifact location
     ``<artifact_root>/<study>`` (a file URI when ``artifact_root`` is a path); with a server
     URI pass ``artifact_root=None`` to let the server choose. Idempotent: existing experiments
-    are reused (deleted ones restored). Returns ``study -> experiment_id``.
+    are reused (deleted ones restored). ``own_db``: the sqlite DB is the root's own (``<root>/mlflow.db``), so
+    its experiments follow the root when it was copied or moved (`_follow_moved_root`); never for a DB that
+    other roots may share. Returns ``study -> experiment_id``.
     """
     quiet_mlflow_logging()
     check_uri(tracking_uri, "tracking URI")
@@ -81,7 +84,7 @@ def init_tracking(tracking_uri: str, artifact_root: str | Path | None, studies: 
         for study in studies:
             location = f"{root_uri}/{study}" if root_uri else None
             ids[study] = _get_or_create_experiment(client, experiment_name(study), location, study)
-            if location and is_sqlite(tracking_uri):
+            if own_db and location and is_sqlite(tracking_uri):
                 _follow_moved_root(tracking_uri, ids[study], location)
     return ids
 
@@ -100,8 +103,10 @@ def _follow_moved_root(tracking_uri: str, experiment_id: str, location: str) -> 
         if not old or old == location or not old.startswith("file:"):
             return
         con.execute("UPDATE experiments SET artifact_location = ? WHERE experiment_id = ?", (location, int(experiment_id)))
+        # the old folder itself or a path under it (".../act1" must not match ".../act10/...")
         con.execute("UPDATE runs SET artifact_uri = ? || substr(artifact_uri, ?) WHERE experiment_id = ? AND "
-                    "substr(artifact_uri, 1, ?) = ?", (location, len(old) + 1, int(experiment_id), len(old), old))
+                    "(artifact_uri = ? OR substr(artifact_uri, 1, ?) = ?)",
+                    (location, len(old) + 1, int(experiment_id), old, len(old) + 1, old + "/"))
 
 
 @contextlib.contextmanager

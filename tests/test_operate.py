@@ -260,6 +260,7 @@ def test_a_plain_run_logs_to_the_server_the_last_run_used(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"logging to the MLflow server this root's last run used: {server}" in err
     assert f"no MLflow server answers at {server}" in err and not layout.mlflow_db.exists()
+    assert f"pass --tracking-uri sqlite:///{layout.mlflow_db} to use the root's own database instead" in err
 
 
 def test_what_changed_before_the_root_was_taken_is_read_again(tmp_path, monkeypatch):
@@ -575,14 +576,14 @@ def test_a_set_given_again_replaces_the_recorded_value_and_a_study_resumes_its_o
     act3_sets = ["train.epochs=1"]
     manifest.start_run(layout, "smoke", act3_sets, "act3", load_profile("smoke", act3_sets).model_dump(mode="json"),
                        "test")
-    manifest.start_run(layout, "smoke", ["train.epochs=5"], "act1",
-                       load_profile("smoke", ["train.epochs=5"]).model_dump(mode="json"), "test")
+    manifest.start_run(layout, "local", ["train.epochs=5"], "act1",
+                       load_profile("local", ["train.epochs=5"]).model_dump(mode="json"), "test")
     sel = select(argparse.Namespace(profile=None, sets=None, study="act3"), "run", layout)
-    assert sel.runs == [("smoke", act3_sets, "act3")]
+    assert sel.runs == [("smoke", act3_sets, "act3")] and sel.cfg.name == "smoke"   # act3's own profile too
     assert {j.key for j in sel.jobs} == {j.key for j in plan(load_profile("smoke", act3_sets), "act3")}
     again = select(argparse.Namespace(profile=None, sets=["train.epochs=2", "train.epochs=1"], study="act1"), "run",
                    layout)
-    assert again.runs == [("smoke", ["train.epochs=1"], "act1")] and again.cfg.train.epochs == 1
+    assert again.runs == [("local", ["train.epochs=1"], "act1")] and again.cfg.train.epochs == 1
     capsys.readouterr()
 
 

@@ -208,7 +208,7 @@ def test_a_metric_logged_only_as_nan_is_not_called_absent(root: Path, capsys: py
     rows = list(csv.DictReader(io.StringIO(out)))
     assert len(rows) == 1 and rows[0]["transition_mse.fast"] == ""
     assert "warning" not in err
-    assert "note: metric transition_mse.fast is logged as NaN by every selected run" in err
+    assert "note: no selected run has a value for metric transition_mse.fast: where logged, it is NaN" in err
 
 
 def test_help(capsys: pytest.CaptureFixture[str]) -> None:

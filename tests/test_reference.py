@@ -93,8 +93,12 @@ def test_report_shows_reference_and_cli_flag(tmp_path: Path) -> None:
     md = (tmp_path / "r" / "report.md").read_text()
     assert "## Reference — paper.csv vs act3\\_probe" in md or "## Reference — paper.csv vs act3_probe" in md
     assert (tmp_path / "r" / "tables" / "act3_probe_vs_paper.csv").is_file()
+    kept = write(tmp_path / "r" / "tables" / "published.csv", ref.read_text())   # a reference kept in tables/
+    write_study_reports(tmp_path / "r", [study], inputs, references=[kept])
+    assert kept.is_file() and (tmp_path / "r" / "tables" / "act3_probe_vs_published.csv").is_file()
     write_study_reports(tmp_path / "r", [study], inputs)             # the next report without --reference
     assert not any((tmp_path / "r" / "tables").glob("*_vs_*")) and (tmp_path / "r" / "tables" / "act3_probe.csv").is_file()
+    assert kept.is_file()                                            # not a name the report writes: the user's
     bad = write(tmp_path / "bad.csv", "protocol,world,schedule,nope\ncutoff,causal,jitter50,1\n")
     with pytest.raises(ReferenceError, match="nope"):
         write_study_reports(tmp_path / "r2", [study], inputs, references=[bad])
@@ -132,3 +136,10 @@ def test_numbers_as_keys_text_columns_and_the_summary(tmp_path: Path, tables) ->
     assert (comp.frame["F_diff"].abs() < 1e-12).all()                 # our own table against itself
     assert comp.summary() == (f"reference own.csv: {len(table)} rows beside act3_probe ({len(table)} of them in this "
                               "report); text columns not compared: note")
+
+
+def test_a_reference_of_text_columns_only_compares_nothing_and_says_so(tmp_path: Path, tables) -> None:
+    table = tables["act3_probe"].assign(note="x")
+    ref = load_reference(write(tmp_path / "t.csv", "protocol,world,schedule,note\ncutoff,causal,jitter50,x\n"))
+    with pytest.raises(ReferenceError, match="no value columns for table act3_probe"):
+        compare(ref, {**tables, "act3_probe": table})

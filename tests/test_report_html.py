@@ -180,10 +180,11 @@ def test_every_study_report_html(tmp_path: Path) -> None:
 def test_a_narrower_report_leaves_no_stale_files(tmp_path: Path) -> None:
     write_study_reports(tmp_path, REPORTS, study_inputs())
     (tmp_path / "tables" / "notes.txt").write_text("mine")   # not the report's kind of file: left alone
+    (tmp_path / "tables" / "published.csv").write_text("x")   # nor a name the report writes
     act3 = [s for s in REPORTS if s.study == "act3"]
     out = write_study_reports(tmp_path, act3, study_inputs())
     tables = sorted(p.name for p in (tmp_path / "tables").iterdir())
-    assert tables == ["act3_probe.csv", "act3_probe.md", "act3_probe.tex", "notes.txt"]
+    assert tables == ["act3_probe.csv", "act3_probe.md", "act3_probe.tex", "notes.txt", "published.csv"]
     figures = sorted(p.stem for p in (tmp_path / "figures").iterdir())
     assert figures == sorted(f.name for t in act3[0].tables for f in t.figures)
     md = out["paths"]["md"].read_text(encoding="utf-8")

@@ -461,7 +461,10 @@ def test_a_copied_root_logs_into_its_own_artifact_folder(tmp_path):
     run.finish("FINISHED")
     shutil.copytree(a, tmp_path / "b")
     b = tmp_path / "b"
-    assert init_tracking(f"sqlite:///{b}/mlflow.db", b / "mlartifacts", ["act3"]) == ids
+    shared = init_tracking(f"sqlite:///{b}/mlflow.db", tmp_path / "other" / "mlartifacts", ["act3"])  # not own
+    assert shared == ids and MlflowClient(f"sqlite:///{b}/mlflow.db").get_experiment(ids["act3"]).artifact_location \
+        == (a / "mlartifacts" / "act3").as_uri()                      # a DB another root may share: left alone
+    assert init_tracking(f"sqlite:///{b}/mlflow.db", b / "mlartifacts", ["act3"], own_db=True) == ids
     client = MlflowClient(f"sqlite:///{b}/mlflow.db")
     assert client.get_experiment(ids["act3"]).artifact_location == (b / "mlartifacts" / "act3").as_uri()
     assert client.get_run(run.run_id).info.artifact_uri.startswith((b / "mlartifacts" / "act3").as_uri() + "/")

@@ -94,3 +94,30 @@ def test_the_stop_line_names_the_remedy(tmp_path) -> None:
     assert "stopped: the MLflow tracking server http://h:1 stopped answering (refused); 0 of 0 jobs done, " \
            "committed results are intact; start the server again, then resume with: asyncwm run --root" \
            in out.getvalue()
+
+
+def test_a_job_that_loses_the_server_mid_stage_records_no_failure(tmp_path, dead_server) -> None:
+    """The stage raised because logging its curve failed (MLflow's error), and the server no longer answers:
+    no failure record, no MLflow call (which would only wait), the driver is told to stop; a job's own error
+    while the server is down is still its failure."""
+    from workers.runner import _failed
+
+    class Run:   # a JobRun whose every call would fail: none must be made
+        def __getattr__(self, name):
+            raise AssertionError(f"MLflow called: {name}")
+
+    layout = Layout(tmp_path / "root").ensure()
+    job = next(j for j in plan(load_profile("smoke"), "act3") if j.stage == "toy_data")
+    try:
+        raise MlflowException("API request to endpoint /api/2.0/mlflow/runs/log-batch failed")
+    except MlflowException as exc:
+        res = _failed(job, layout, Run(), None, None, exc, "here", time.perf_counter(), dead_server)
+    assert res["store_error"].startswith("the MLflow tracking server") and ledger.failures(layout) == []
+    try:
+        raise FloatingPointError("non-finite training loss at step 3") from None
+    except FloatingPointError as exc:
+        res = _failed(job, layout, type("R", (), {"finish": lambda *a, **k: None, "log_artifact": lambda *a: None})(),
+                      type("C", (), {"flush": lambda self: None})(), None, exc, "here", time.perf_counter(),
+                      dead_server)
+    assert "store_error" not in res and res["reason"].startswith("FloatingPointError: non-finite")
+    assert [f["key"] for f in ledger.failures(layout)] == [job.key]

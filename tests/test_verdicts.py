@@ -284,14 +284,22 @@ def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:
             "on the complete pairs alone it holds")
         assert out[("Act 1: no dose-response", protocol)].verdict == "undecided"
     deltas = {("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55], ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01]}
-    probe = probe_rows(deltas)
-    planned3 = pd.DataFrame([{"world": w, "schedule": sch, "seed": seed} for (_, w, sch), ds in deltas.items()
-                             for seed in range(len(ds) + (sch == "jitter50"))])
-    table3, missing3 = act3_probe_table(probe, planned3)
-    out3 = {v.prediction: v for v in V.act3_verdicts(table3, probe, SPEC, missing3)}
-    p1, p3 = out3["Act 3 P1: ttr helps under causal jitter"], out3["Act 3 P3: no ttr effect when timing is inferable from phase"]
-    assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
-    assert p3.verdict == "holds"
+    probe = pd.concat([probe_rows(deltas), sensor_faithful_rows({r: [1.95, 2.0, 2.05] for r in RUNGS})])
+    for late in ("jitter50", "periodic"):     # seed 3 of one causal schedule planned, not run
+        planned3 = pd.DataFrame([{"world": w, "schedule": sch, "seed": seed} for (_, w, sch), ds in deltas.items()
+                                 for seed in range(len(ds) + (sch == late))])
+        table3, missing3 = act3_probe_table(probe, planned3)
+        out3 = {v.prediction: v for v in V.act3_verdicts(table3, probe, SPEC, missing3)}
+        check, p1 = out3[V.SENSITIVITY], out3["Act 3 P1: ttr helps under causal jitter"]
+        p3 = out3["Act 3 P3: no ttr effect when timing is inferable from phase"]
+        if late == "jitter50":   # the check's own cell waits: every other row waits with it
+            assert check.verdict == "undecided" and "on the complete pairs alone it holds" in check.reason
+            assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
+            assert p3.verdict == "undecided" and p3.reason.startswith("not judged: the sensitivity check is undecided")
+            assert "the data alone: holds" in p3.reason
+        else:                    # the check holds: P1 (complete) is judged, P3 waits for its own cell
+            assert check.verdict == "holds" and p1.verdict == "holds"
+            assert p3.verdict == "undecided" and "on the complete pairs alone it holds" in p3.reason
 
 
 def _ft_row(arm: str, **cols: tuple[float, float]) -> dict:
@@ -391,6 +399,14 @@ def test_the_reading_line_follows_the_positive_control_and_the_view_merges_the_i
         table = pd.DataFrame([V.asdict(v) for v in [*V.act3_verdicts(act3_probe_table(rows)[0], rows, SPEC), *act1]],
                              columns=V.COLUMNS)
         assert says in verdict_reading(table)
+    gated = table.copy()
+    gated.loc[gated["prediction"].str.startswith("Act 3 P1"), ["verdict", "reason"]] = [
+        "undecided", "not judged: the sensitivity check fails; the data alone: fails, interval below 0"]
+    assert "could not be judged (Act 3 P1: not judged: the sensitivity check fails)" in verdict_reading(gated)
+    wide = table.copy()
+    wide.loc[wide["prediction"].str.startswith("Act 3 P1"), ["verdict", "reason"]] = [
+        "undecided", "interval contains 0 and reaches past +-bound"]
+    assert "has not decided yet (Act 3 P1 undecided:" in verdict_reading(wide)
     no_act3 = pd.DataFrame([V.asdict(v) for v in act1], columns=V.COLUMNS)
     assert "has no result here" in verdict_reading(no_act3)
     assert verdict_reading(no_act3[no_act3["prediction"].str.startswith("Act 3")]) == ""
@@ -405,3 +421,22 @@ def test_the_reading_line_follows_the_positive_control_and_the_view_merges_the_i
     assert profile_note(paper, paper) == ""
     note = profile_note({"name": "smoke", "train": {"epochs": 2}, "seeds": [0, 1, 2]}, paper)
     assert "1 budget and setting fields differ" in note and "say nothing about the method" in note
+
+
+def test_a_pending_sensitivity_check_holds_the_other_act3_rows() -> None:
+    """Reveal / periodic probes in, the causal / jitter50 ones (which carry the check's sensor-faithful cell)
+    planned but not run yet: P2a would hold on its own, but waits for the check; without that cell in the plan
+    at all, the rows are judged."""
+    rows = probe_rows({("cutoff", "reveal", "periodic"): [0.0, 0.001, -0.001],
+                       ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01]})
+    table, _ = act3_probe_table(rows)
+    pending = pd.DataFrame([{"world": "causal", "schedule": "jitter50", "rung": r, "seed": s}
+                            for r in RUNGS for s in range(3)])
+    out = V.act3_verdicts(table, rows, SPEC, pending)
+    assert out[0].verdict == "not run"
+    p2a = next(v for v in out if v.prediction.startswith("Act 3 P2a") and "periodic" in v.setting)
+    assert p2a.verdict == "undecided" and p2a.reason.startswith("not judged: the sensitivity check has no result yet")
+    assert "the data alone: holds" in p2a.reason
+    alone = next(v for v in V.act3_verdicts(table, rows, SPEC)
+                 if v.prediction.startswith("Act 3 P2a") and "periodic" in v.setting)
+    assert alone.verdict == "holds"

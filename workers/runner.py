@@ -92,7 +92,7 @@ def open_tracking(root: str, tracking_uri: str, studies: list[str], committed: l
     # with a tracking server, artifacts go through the server (--serve-artifacts); locally under <root>
     artifact_root = None if tracking_uri.startswith(("http://", "https://")) else layout.mlartifacts_uri
     try:
-        exp_ids = init_tracking(tracking_uri, artifact_root, studies)
+        exp_ids = init_tracking(tracking_uri, artifact_root, studies, own_db=tracking_uri == layout.mlflow_uri)
         reconcile_runs(tracking_uri, list(exp_ids.values()), committed=set(committed), root=layout.store_id)
     except Exception as exc:  # noqa: BLE001 - MLflow's errors come in many types; the user needs one line
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
@@ -185,9 +185,9 @@ def tracking_gone(exc: BaseException, tracking_uri: str) -> str | None:
     """One line when `exc` is MLflow (or its HTTP client) failing because the tracking server no longer answers
     a TCP connect; else None (the job's own error, or a server that answers: its error is the job's)."""
     chain, seen = [], exc
-    while seen is not None and len(chain) < 8:
+    while seen is not None and len(chain) < 8:   # the causes as Python prints them (`from None` hides context)
         chain.append(seen)
-        seen = seen.__cause__ or seen.__context__
+        seen = seen.__cause__ if seen.__cause__ is not None or seen.__suppress_context__ else seen.__context__
     if not any(type(e).__module__.split(".")[0] in ("mlflow", "requests", "urllib3") for e in chain):
         return None
     from store.endpoints import tracking_server_down

@@ -178,7 +178,7 @@ def test_every_study_report_html(tmp_path: Path) -> None:
 
 
 def test_a_narrower_report_leaves_no_stale_files(tmp_path: Path) -> None:
-    write_study_reports(tmp_path, REPORTS, study_inputs())
+    write_study_reports(tmp_path, [s for s in REPORTS if s.study in ("act2", "act3")], study_inputs())
     (tmp_path / "tables" / "notes.txt").write_text("mine")   # not the report's kind of file: left alone
     (tmp_path / "tables" / "published.csv").write_text("x")   # nor a name the report writes
     act3 = [s for s in REPORTS if s.study == "act3"]

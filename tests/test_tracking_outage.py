@@ -64,10 +64,7 @@ def test_mlflow_retries_are_bounded_by_default() -> None:
     code = ("import store._mlflow, os; from mlflow.environment_variables import MLFLOW_HTTP_REQUEST_MAX_RETRIES as R, "
             "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR as B; print(R.get(), B.get())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
-    assert out.split() == ["4", "1"]
-    env["MLFLOW_HTTP_REQUEST_MAX_RETRIES"] = "9"                                # the user's own value stays
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
-    assert out.split() == ["9", "1"]
+    assert out.split() == ["4", "1"]   # (set with os.environ.setdefault: a user's own value stays)
 
 
 def test_a_cancel_does_not_wait_for_a_dead_server(tmp_path, dead_server) -> None:

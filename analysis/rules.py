@@ -138,7 +138,7 @@ def not_positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     if (early := _undecidable(iv, bound)) is not None:
         return early
     p = p_less(iv, bound)
-    upper = f"its one-sided {100 * (1 - alpha):g} % upper limit {at_confidence(iv, 1.0 - 2.0 * alpha).high:.4g}"
+    upper = f"its one-sided {level_text(alpha)} upper limit {at_confidence(iv, 1.0 - 2.0 * alpha).high:.4g}"
     if iv.low > 0:
         return FAILS, p, "interval above 0"
     if p < alpha:

@@ -137,7 +137,7 @@ def _rungs_beyond(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, be
         return Verdict(**{**asdict(base), **shown(rung, iv), "verdict": UNDECIDED, "reason": "no causal target"})
     p = {r: p_less(iv, base.bound) if below else p_greater(iv, base.bound) for r, iv in ivs.items()}
     beyond = [r for r, iv in ivs.items() if (iv.low > base.bound if below else iv.high < base.bound)]
-    level = f"{100 * (1 - alpha):g} %"
+    level = level_text(alpha)
     rung = max(p, key=p.get)
     if beyond:
         verdict, reason = FAILS, f"interval {wrong} the bound for {', '.join(beyond)}"

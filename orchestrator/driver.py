@@ -326,16 +326,18 @@ def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_u
         ledger.clear_running(layout, job.key)
     late = {j.key for j in pending.values()} & committed
     said = f"cancelled {len(refs) - len(late)} submitted jobs ({len(started - late)} had started)"
-    if why := tracking_server_down(tracking_uri):   # MLflow would retry for a while: the next run closes them
-        print(f"{said}; their MLflow runs stay open: no tracking server answers ({why}), and the next run closes "
-              "them", file=out, flush=True)
-        return late
-    from store.reconcile import reconcile_runs
-    try:
-        counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed, root=layout.store_id)
-    except Exception as exc:  # noqa: BLE001 - the cancel is done; MLflow's bookkeeping is the next run's
-        print(f"{said}; their MLflow runs stay open ({redact(type(exc).__name__ + ': ' + str(exc))[:200]}), and the "
-              "next run closes them", file=out, flush=True)
-        return late
-    print(f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out, flush=True)
+    # a dead server is not waited for (MLflow would retry for a while): the next run closes the runs
+    if (down := tracking_server_down(tracking_uri)) is not None:
+        why = f"no tracking server answers ({down})"
+    else:
+        from store.reconcile import reconcile_runs
+        try:
+            counts = reconcile_runs(tracking_uri, experiment_ids, committed=committed, root=layout.store_id)
+        except Exception as exc:  # noqa: BLE001 - the cancel is done; MLflow's bookkeeping is the next run's
+            why = redact(f"{type(exc).__name__}: {exc}")[:200]
+        else:
+            print(f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out,
+                  flush=True)
+            return late
+    print(f"{said}; their MLflow runs stay open: {why}, and the next run closes them", file=out, flush=True)
     return late

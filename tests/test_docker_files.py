@@ -221,11 +221,15 @@ def test_setup_sh_extras_switch(tmp_path: Path) -> None:
     fake.write_text(f'#!/bin/sh\necho "$*" >> {tmp_path}/log\n')
     fake.chmod(0o755)
     installs = {}
-    for label, extra in (("default", None), ("image", "")):
+    for label, extra, installer in (("default", None, None), ("image", "", None), ("pip", None, "pip")):
         (tmp_path / "log").unlink(missing_ok=True)
-        env = {k: v for k, v in os.environ.items() if k != "EXTRAS"} | {"VENV": str(venv)}
+        env = {k: v for k, v in os.environ.items() if k not in ("EXTRAS", "INSTALLER")} | {"VENV": str(venv)}
         if extra is not None:
             env["EXTRAS"] = extra
+        if installer is not None:
+            env["INSTALLER"] = installer
         subprocess.run(["bash", str(REPO / "setup.sh")], check=True, env=env, timeout=60)
-        installs[label] = [line for line in (tmp_path / "log").read_text().splitlines() if " -e " in line]
-    assert installs == {"default": ["-m pip install -q -e .[test]"], "image": ["-m pip install -q -e ."]}
+        installs[label] = [re.sub(r"--constraint \S+", "--constraint PIN", line)
+                           for line in (tmp_path / "log").read_text().splitlines() if " -e " in line]
+    uv = f"-m uv pip install --python {fake} -q --compile-bytecode --constraint PIN -e "
+    assert installs == {"default": [uv + ".[test]"], "image": [uv + "."], "pip": ["-m pip install -q -e .[test]"]}

@@ -2,10 +2,8 @@
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -16,7 +14,6 @@ from mlflow import MlflowClient
 from store.joblog import read_log
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-SMALL = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12"]   # 4 toy_data + 12 train + 12 probe
 
 
 def cli(*args, check=True, timeout=600):
@@ -69,31 +66,6 @@ def test_smoke_act3_end_to_end_rerun_writes_nothing(tmp_path):
     assert all_files(root) == before                      # executes no job and writes nothing
     st = cli("status", "--profile", "smoke", "--root", str(root)).stdout
     assert "train" in st and "36" in st
-
-
-def test_driver_sigkill_mid_run_then_resume(tmp_path):
-    root = tmp_path / "kill"
-    args = [sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act3", "--root",
-            str(root), *SMALL]
-    proc = subprocess.Popen(args, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and len(result_files(root)) < 8:
-        time.sleep(0.2)
-    n_before = len(result_files(root))
-    os.killpg(proc.pid, signal.SIGKILL)                   # driver and everything it started
-    proc.wait()
-    assert 0 < n_before < 28
-    time.sleep(1)
-    cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL)
-    files = result_files(root)
-    keys = [Path(f).stem for f in files]
-    assert len(keys) == 28 and len(set(keys)) == 28      # no duplicate
-    plan = cli("plan", "--profile", "smoke", "--study", "act3", "--root", str(root), *SMALL, "--json").stdout
-    assert '"pending"' not in plan
-    runs = runs_by_key(root)
-    assert set(runs) == set(keys)
-    for statuses in runs.values():
-        assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
 
 
 NAN_SETS = ["--set", "seeds=[0]", "--set", "act3.worlds=[reveal]", "--set", "act3.schedules=[periodic]",

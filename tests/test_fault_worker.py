@@ -66,8 +66,8 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
 def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path):
     root = tmp_path / "p"
     sets = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[periodic]", "--set", "seeds=[0]",
-            "--set", "rungs=[F]", "--set", "act1.policy.steps=1200", "--set", "act1.policy.checkpoint_every=400",
-            "--set", "act1.policy.eval_every=400"]
+            "--set", "rungs=[F]", "--set", "act1.policy.steps=600", "--set", "act1.policy.checkpoint_every=200",
+            "--set", "act1.policy.eval_every=200"]
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act1",
                              "--root", str(root), *sets], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
@@ -81,7 +81,7 @@ def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path)
                 continue
             running = [json.loads(p.read_text()) for p in (root / "ledger" / "running").glob("*.json")]
             rec = next((r for r in running if r.get("stage") == "train_policy"), None)
-            if steps >= 400 and rec:
+            if steps >= 200 and rec:
                 os.kill(int(rec["pid"]), signal.SIGKILL)
                 killed_at = steps
         time.sleep(0.05)
@@ -93,11 +93,11 @@ def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path)
     runs = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["stage"] == "train_policy"]
     assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
     fin = next(r for r in runs if r.info.status == "FINISHED")
-    assert fin.data.metrics["resumed_from_step"] >= killed_at >= 400    # continued, not restarted
-    assert fin.data.metrics["timesteps"] == 1200
+    assert fin.data.metrics["resumed_from_step"] >= killed_at >= 200    # continued, not restarted
+    assert fin.data.metrics["timesteps"] == 600
     from store.joblog import read_log
     log = read_log(root / "artifacts" / "train_policy" / fin.data.tags["asyncwm.key"] / "job.log")
     first, second = log.split("=== asyncwm attempt")[1:]
-    assert "step 400/1200: eval return " in first
-    assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/1200" in second
-    assert "step 1200/1200: eval return " in second
+    assert "step 200/600: eval return " in first
+    assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/600" in second
+    assert "step 600/600: eval return " in second

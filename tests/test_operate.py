@@ -505,9 +505,13 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     p = cli("run", "--root", str(root))                         # takes the dead driver's lock over
     assert "0 failed, 0 blocked" in p.stderr
     assert [r.get("outcome") for r in manifest.read_runs(Layout(root))] == ["interrupted", "finished"]
-    assert set(result_files(root)) == planned_keys(root, *GRID28)
+    keys = planned_keys(root, *GRID28)
+    assert set(result_files(root)) == keys
+    assert len(list((root / "results").rglob("*.parquet"))) == len(keys)   # no key committed twice
+    assert '"pending"' not in cli("plan", "--root", str(root), "--json").stdout
     assert not list(running.glob("*.json"))
-    assert all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in mlflow_runs(root).values())
+    runs = mlflow_runs(root)
+    assert set(runs) == keys and all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in runs.values())
 
 
 def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its_worker_stopped(tmp_path):

@@ -1,14 +1,20 @@
 """Act 1 through every layer with tiny budgets: the DAG, the tables, determinism of a job key."""
 
+import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from conftest import copy_root
+from mlflow import MlflowClient
+
+from store.joblog import read_log
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 ONE = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[jitter50]", "--set", "seeds=[0]",
@@ -32,9 +38,41 @@ def values(root: Path) -> dict:
 
 
 def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
-    """One cell run alone in a fresh root gives the same keys, bit for bit, as in the whole grid's root."""
+    """One cell run alone in a fresh root gives the same keys, bit for bit, as in the whole grid's root,
+    though its SAC worker is SIGKILLed mid-training: the retried job continues from the last resume
+    point (smoke: every 150 of 300 steps) and still ends where the uninterrupted one did."""
     one = tmp_path / "one"
-    cli("run", "--profile", "smoke", "--study", "act1", "--root", str(one), *ONE)
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act1",
+                             "--root", str(one), *ONE], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    killed_at, deadline = None, time.time() + 300
+    while time.time() < deadline and killed_at is None and proc.poll() is None:
+        for prog in (one / "artifacts" / "train_policy").glob("*/ckpt/progress.json"):
+            try:
+                steps = json.loads(prog.read_text())["timesteps"]
+            except (ValueError, OSError):
+                continue
+            running = [json.loads(p.read_text()) for p in (one / "ledger" / "running").glob("*.json")]
+            rec = next((r for r in running if r.get("stage") == "train_policy"), None)
+            if steps >= 150 and rec:
+                os.kill(int(rec["pid"]), signal.SIGKILL)      # the Ray worker running SAC
+                killed_at = steps
+        time.sleep(0.05)
+    out, _ = proc.communicate(timeout=600)
+    assert killed_at is not None, out
+    assert proc.returncode == 0, out
+    client = MlflowClient(tracking_uri=f"sqlite:///{one}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act1")
+    runs = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["stage"] == "train_policy"]
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
+    fin = next(r for r in runs if r.info.status == "FINISHED")
+    assert fin.data.metrics["resumed_from_step"] >= killed_at >= 150    # continued, not restarted
+    assert fin.data.metrics["timesteps"] == 300
+    log = read_log(one / "artifacts" / "train_policy" / fin.data.tags["asyncwm.key"] / "job.log")
+    first, second = log.split("=== asyncwm attempt")[1:]
+    assert "step 150/300: eval return " in first
+    assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/300" in second
+    assert "step 300/300: eval return " in second
     va, vall = values(one), values(smoke_act1[0])
     assert len(va) == 4                                    # train_policy, collect, train, evaluate
     assert set(va) <= set(vall)                            # the same job keys ...

@@ -1,4 +1,7 @@
-"""Fault injection with real processes: a Ray worker SIGKILLed mid-training (docs/ARCHITECTURE.md §4)."""
+"""Fault injection with real processes: a Ray worker SIGKILLed mid-training (docs/ARCHITECTURE.md §4).
+
+The same for SAC (a worker killed mid-`train_policy`) is in tests/test_e2e_act1.py, where the
+resumed cell is also compared bit for bit with the uninterrupted grid."""
 
 import json
 import os
@@ -61,43 +64,3 @@ def test_worker_sigkill_mid_training_resumes_from_epoch_checkpoint(tmp_path):
     line = f"resumed after epoch {resumed} (step "
     assert line in second and second.index(line) < second.index("\nepoch ")   # before its first epoch line
     assert f"epoch {resumed + 1}/12: step " in second and "epoch 12/12: step " in second and "val_loss " in second
-
-
-def test_worker_sigkill_mid_train_policy_continues_from_its_checkpoint(tmp_path):
-    root = tmp_path / "p"
-    sets = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[periodic]", "--set", "seeds=[0]",
-            "--set", "rungs=[F]", "--set", "act1.policy.steps=600", "--set", "act1.policy.checkpoint_every=200",
-            "--set", "act1.policy.eval_every=200"]
-    proc = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", "--profile", "smoke", "--study", "act1",
-                             "--root", str(root), *sets], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    killed_at = None
-    deadline = time.time() + 300
-    while time.time() < deadline and killed_at is None:
-        for prog in (root / "artifacts" / "train_policy").glob("*/ckpt/progress.json"):
-            try:
-                steps = json.loads(prog.read_text())["timesteps"]
-            except (ValueError, OSError):
-                continue
-            running = [json.loads(p.read_text()) for p in (root / "ledger" / "running").glob("*.json")]
-            rec = next((r for r in running if r.get("stage") == "train_policy"), None)
-            if steps >= 200 and rec:
-                os.kill(int(rec["pid"]), signal.SIGKILL)
-                killed_at = steps
-        time.sleep(0.05)
-    out, _ = proc.communicate(timeout=600)
-    assert killed_at is not None, out
-    assert proc.returncode == 0, out
-    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
-    exp = client.get_experiment_by_name("asyncwm-act1")
-    runs = [r for r in client.search_runs([exp.experiment_id]) if r.data.tags["stage"] == "train_policy"]
-    assert sorted(r.info.status for r in runs) == ["FINISHED", "KILLED"]
-    fin = next(r for r in runs if r.info.status == "FINISHED")
-    assert fin.data.metrics["resumed_from_step"] >= killed_at >= 200    # continued, not restarted
-    assert fin.data.metrics["timesteps"] == 600
-    from store.joblog import read_log
-    log = read_log(root / "artifacts" / "train_policy" / fin.data.tags["asyncwm.key"] / "job.log")
-    first, second = log.split("=== asyncwm attempt")[1:]
-    assert "step 200/600: eval return " in first
-    assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/600" in second
-    assert "step 600/600: eval return " in second

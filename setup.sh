@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One source of truth for installing asyncwm (used by the README, .ci/run and docker/Dockerfile).
 # torch is installed first: TORCH_SPEC defaults to the CPU build of this machine; the Docker image
-# passes a CUDA build. Then the project and its extras from pyproject.toml: EXTRAS (default "test";
-# the Docker image sets EXTRAS= to install without them).
+# passes a CUDA build. Then the project and its extras from pyproject.toml (with uv, see below):
+# EXTRAS (default "test"; the Docker image sets EXTRAS= to install without them).
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
@@ -14,23 +14,41 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
-# The project with uv where it can be had (INSTALLER=pip forces pip): it installs the ~160 packages
-# in parallel, about 30 s against pip's 80 s on a 2-core machine. uv reads neither pip's config nor
-# its torch cap, so the torch just installed is pinned by a constraint (nothing replaces that build)
-# and pip's index variables are passed on as uv's.
+# The project with uv where it can be had: uv unpacks the ~160 packages in parallel (63 s for the
+# whole set-up from a clean clone on 2 cores, against 104 s with pip; the same versions). uv reads
+# neither pip's config nor its torch cap, so the torch just installed is pinned by a constraint
+# (nothing replaces that build), pip's index / find-links / certificate variables are passed on
+# as uv's, and with an extra index uv weighs every index as pip does (unsafe-best-match) instead
+# of taking a package from the first index that has it. INSTALLER=pip uses pip throughout, and
+# so does a host where uv cannot be installed or fails to install the project.
 INSTALLER=${INSTALLER:-uv}
-if [ "$INSTALLER" = uv ] && "$VENV/bin/python" -m pip install -q uv 2>/dev/null \
-    && "$VENV/bin/python" -m uv --version >/dev/null 2>&1; then
+case "$INSTALLER" in uv|pip) ;; *) echo "setup.sh: INSTALLER must be uv or pip, not '$INSTALLER'" >&2; exit 2 ;; esac
+pip_project() { "$VENV/bin/python" -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"; }
+uv_project() {
+  local pin
   pin="$(mktemp)"
-  trap 'rm -f "$pin"' EXIT
-  "$VENV/bin/python" -c "import torch; print('torch==' + torch.__version__)" > "$pin"
-  if [ -n "${PIP_INDEX_URL:-}" ] && [ -z "${UV_INDEX_URL:-}" ]; then export UV_INDEX_URL="$PIP_INDEX_URL"; fi
-  if [ -n "${PIP_EXTRA_INDEX_URL:-}" ] && [ -z "${UV_EXTRA_INDEX_URL:-}" ]; then
-    export UV_EXTRA_INDEX_URL="$PIP_EXTRA_INDEX_URL"
-  fi
-  "$VENV/bin/python" -m uv pip install --python "$VENV/bin/python" -q --compile-bytecode --constraint "$pin" \
-    -e ".${EXTRAS:+[$EXTRAS]}"
-else
-  "$VENV/bin/python" -m pip install -q -e ".${EXTRAS:+[$EXTRAS]}"
+  "$VENV/bin/python" -c "from importlib.metadata import version; print('torch==' + version('torch'))" > "$pin"
+  (
+    if [ -n "${PIP_INDEX_URL:-}" ] && [ -z "${UV_INDEX_URL:-}" ]; then export UV_INDEX_URL="$PIP_INDEX_URL"; fi
+    if [ -n "${PIP_EXTRA_INDEX_URL:-}" ] && [ -z "${UV_EXTRA_INDEX_URL:-}" ]; then
+      export UV_EXTRA_INDEX_URL="$PIP_EXTRA_INDEX_URL" UV_INDEX_STRATEGY="${UV_INDEX_STRATEGY:-unsafe-best-match}"
+    fi
+    if [ -n "${PIP_FIND_LINKS:-}" ] && [ -z "${UV_FIND_LINKS:-}" ]; then export UV_FIND_LINKS="${PIP_FIND_LINKS// /,}"; fi
+    if [ -n "${PIP_CERT:-}" ] && [ -z "${SSL_CERT_FILE:-}" ]; then export SSL_CERT_FILE="$PIP_CERT"; fi
+    "$VENV/bin/python" -m uv pip install --python "$VENV/bin/python" -q --compile-bytecode --constraint "$pin" \
+      -e ".${EXTRAS:+[$EXTRAS]}"
+  )
+  local rc=$?
+  rm -f "$pin"
+  return $rc
+}
+if [ "$INSTALLER" = pip ]; then
+  pip_project
+elif ! "$VENV/bin/python" -m pip install -q uv; then
+  echo "setup.sh: uv could not be installed; installing the project with pip" >&2
+  pip_project
+elif ! uv_project; then
+  echo "setup.sh: uv failed to install the project; installing it with pip" >&2
+  pip_project
 fi
 "$VENV/bin/python" -c "import torch, ray, mlflow, pyarrow, gymnasium, mujoco, stable_baselines3; print('asyncwm set-up ok: torch', torch.__version__, 'ray', ray.__version__, 'mlflow', mlflow.__version__)"

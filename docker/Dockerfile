@@ -67,7 +67,9 @@ WORKDIR /app
 COPY . /app
 
 # The install is the README's: ./setup.sh (one source of truth), with the kind's torch build, as
-# root into /app/.venv, without the test extras (EXTRAS= empty). mlflow[auth] adds the basic-auth
+# root into /app/.venv, without the test extras (EXTRAS= empty). setup.sh installs the project
+# with uv, whose download cache is a cache mount like pip's (copied from, not linked: the mount is
+# another file system), so neither enters a layer. mlflow[auth] adds the basic-auth
 # server app (Flask-WTF) for the MLflow service of compose.yaml. The torch build comes from
 # PyTorch's public wheel index for TORCH_CHANNEL (cpu, cu128, ...); a private index is a build
 # secret (its URL may hold a token; a build ARG would stay in the image history, a secret mount
@@ -102,9 +104,11 @@ ARG TORCH_SPEC
 ARG TORCH_CHANNEL
 ARG TORCH_CUDA
 RUN --mount=type=cache,target=/root/.cache/pip \
+    --mount=type=cache,target=/root/.cache/uv \
     --mount=type=secret,id=PIP_INDEX_URL,env=PIP_INDEX_URL,required=false \
     --mount=type=secret,id=PIP_EXTRA_INDEX_URL,env=PIP_EXTRA_INDEX_URL,required=false \
     rm -rf .venv asyncwm-runs \
+ && export UV_LINK_MODE=copy \
  && channel="${TORCH_CHANNEL:-$ASYNCWM_TORCH_CHANNEL}" cuda="${TORCH_CUDA:-$ASYNCWM_TORCH_CUDA}" \
  && export PIP_EXTRA_INDEX_URL="${PIP_EXTRA_INDEX_URL:+$PIP_EXTRA_INDEX_URL }https://download.pytorch.org/whl/${channel}" \
  && TORCH_SPEC="${TORCH_SPEC:-$ASYNCWM_TORCH_SPEC}" EXTRAS= PYTHON=python3 ./setup.sh \

@@ -214,22 +214,51 @@ def test_dockerfile_keeps_secrets_out_and_code_root_owned() -> None:
 
 
 def test_setup_sh_extras_switch(tmp_path: Path) -> None:
-    """setup.sh installs .[test] by default (README, CI) and . with EXTRAS= (the image)."""
+    """setup.sh installs .[test] by default (README, CI) and . with EXTRAS= (the image), through uv
+    with the installed torch pinned and pip's index variables passed on; with INSTALLER=pip, or
+    where uv cannot be installed or fails, through pip; any other INSTALLER is refused."""
     venv = tmp_path / "venv"
     (venv / "bin").mkdir(parents=True)
     fake = venv / "bin" / "python"
-    fake.write_text(f'#!/bin/sh\necho "$*" >> {tmp_path}/log\n')
+    log = tmp_path / "log"
+    # a python that logs its arguments (and, for uv, the pin file and the index variables uv reads)
+    fake.write_text(f"""#!/bin/sh
+echo "$*" >> {log}
+case "$*" in
+  "-m pip install -q uv") [ -z "$FAIL_UV" ] || exit 1 ;;
+  "-c from importlib.metadata"*) echo "torch==9.9.9+fake" ;;
+  "-m uv pip install"*)
+    pin=$(echo "$*" | sed 's/.*--constraint \\([^ ]*\\).*/\\1/')
+    echo "pin: $(cat "$pin") index: $UV_INDEX_URL extra: $UV_EXTRA_INDEX_URL strategy: $UV_INDEX_STRATEGY" >> {log}
+    [ -z "$FAIL_UVPROJ" ] || exit 1 ;;
+esac
+""")
     fake.chmod(0o755)
-    installs = {}
-    for label, extra, installer in (("default", None, None), ("image", "", None), ("pip", None, "pip")):
-        (tmp_path / "log").unlink(missing_ok=True)
-        env = {k: v for k, v in os.environ.items() if k not in ("EXTRAS", "INSTALLER")} | {"VENV": str(venv)}
-        if extra is not None:
-            env["EXTRAS"] = extra
-        if installer is not None:
-            env["INSTALLER"] = installer
-        subprocess.run(["bash", str(REPO / "setup.sh")], check=True, env=env, timeout=60)
-        installs[label] = [re.sub(r"--constraint \S+", "--constraint PIN", line)
-                           for line in (tmp_path / "log").read_text().splitlines() if " -e " in line]
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("EXTRAS", "INSTALLER", "PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "UV_INDEX_URL",
+                         "UV_EXTRA_INDEX_URL", "UV_INDEX_STRATEGY")} | {"VENV": str(venv)}
     uv = f"-m uv pip install --python {fake} -q --compile-bytecode --constraint PIN -e "
-    assert installs == {"default": [uv + ".[test]"], "image": [uv + "."], "pip": ["-m pip install -q -e .[test]"]}
+    pip = "-m pip install -q -e "
+    cases = {"default": ({}, [uv + ".[test]"]), "image": ({"EXTRAS": ""}, [uv + "."]),
+             "pip": ({"INSTALLER": "pip"}, [pip + ".[test]"]),
+             "no uv": ({"FAIL_UV": "1"}, [pip + ".[test]"]),
+             "uv fails": ({"FAIL_UVPROJ": "1"}, [uv + ".[test]", pip + ".[test]"])}
+    for label, (extra, want) in cases.items():
+        log.unlink(missing_ok=True)
+        p = subprocess.run(["bash", str(REPO / "setup.sh")], env=base | extra, timeout=60, capture_output=True,
+                           text=True)
+        assert p.returncode == 0, (label, p.stderr)
+        got = [re.sub(r"--constraint \S+", "--constraint PIN", line) for line in log.read_text().splitlines()
+               if " -e " in line]
+        assert got == want, label
+        if label in ("no uv", "uv fails"):
+            assert "installing the project with pip" in p.stderr or "installing it with pip" in p.stderr, label
+    log.unlink()
+    env = base | {"PIP_INDEX_URL": "https://mirror.example/simple", "PIP_EXTRA_INDEX_URL": "https://torch.example/cpu"}
+    subprocess.run(["bash", str(REPO / "setup.sh")], env=env, check=True, timeout=60)
+    said = [line for line in log.read_text().splitlines() if line.startswith("pin: ")]
+    assert said == ["pin: torch==9.9.9+fake index: https://mirror.example/simple extra: https://torch.example/cpu "
+                    "strategy: unsafe-best-match"]
+    p = subprocess.run(["bash", str(REPO / "setup.sh")], env=base | {"INSTALLER": "UV"}, timeout=60,
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "INSTALLER must be uv or pip" in p.stderr

@@ -52,9 +52,12 @@ def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
                 steps = json.loads(prog.read_text())["timesteps"]
             except (ValueError, OSError):
                 continue
-            running = [json.loads(p.read_text()) for p in (one / "ledger" / "running").glob("*.json")]
+            try:
+                running = [json.loads(p.read_text()) for p in (one / "ledger" / "running").glob("*.json")]
+            except (ValueError, OSError):
+                continue                                      # a record cleared or half-written just now
             rec = next((r for r in running if r.get("stage") == "train_policy"), None)
-            if steps >= 150 and rec:
+            if 150 <= steps < 300 and rec:                    # past the first resume point, before the last
                 os.kill(int(rec["pid"]), signal.SIGKILL)      # the Ray worker running SAC
                 killed_at = steps
         time.sleep(0.05)

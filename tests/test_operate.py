@@ -506,12 +506,15 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     assert "0 failed, 0 blocked" in p.stderr
     assert [r.get("outcome") for r in manifest.read_runs(Layout(root))] == ["interrupted", "finished"]
     keys = planned_keys(root, *GRID28)
-    assert set(result_files(root)) == keys
-    assert len(list((root / "results").rglob("*.parquet"))) == len(keys)   # no key committed twice
-    assert '"pending"' not in cli("plan", "--root", str(root), "--json").stdout
+    assert len(keys) == 28 and set(result_files(root)) == keys
+    assert len(list((root / "results").rglob("*.parquet"))) == 28           # no key committed twice
+    assert json.loads(cli("plan", "--root", str(root), "--json").stdout)["states"] == {"done": 28}
     assert not list(running.glob("*.json"))
     runs = mlflow_runs(root)
     assert set(runs) == keys and all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in runs.values())
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    default = client.get_experiment_by_name("Default")
+    assert default is None or not client.search_runs([default.experiment_id])   # no run landed there
 
 
 def test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its_worker_stopped(tmp_path):

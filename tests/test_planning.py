@@ -209,7 +209,8 @@ def test_batched_rollout_equals_naive_per_candidate_loop(rung, mode, t):
     assert torch.equal(returns, trajectory_return(ENV, states, actions))
     # reused buffers (KV cache, normed inputs) leave nothing behind: fewer candidates, then the same again
     # (fewer rows may pick another GEMM blocking, e.g. on AMD EPYC: a leftover would differ by O(1), not 1e-5)
-    assert torch.allclose(dyn.rollout(decision, r[:, :2])[2], returns[:, :2], atol=1e-4, rtol=1e-5)
+    # (other candidates than the first: a stale buffer along the batch axis would hold the first ones)
+    assert torch.allclose(dyn.rollout(decision, r[:, [4, 1]])[2], returns[:, [4, 1]], atol=1e-4, rtol=1e-5)
     assert torch.equal(dyn.rollout(decision, r)[2], returns)
 
 

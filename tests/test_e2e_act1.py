@@ -48,14 +48,11 @@ def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
     killed_at, deadline = None, time.time() + 300
     while time.time() < deadline and killed_at is None and proc.poll() is None:
         for prog in (one / "artifacts" / "train_policy").glob("*/ckpt/progress.json"):
-            try:
+            try:                                              # files replaced or cleared just now: next round
                 steps = json.loads(prog.read_text())["timesteps"]
-            except (ValueError, OSError):
-                continue
-            try:
                 running = [json.loads(p.read_text()) for p in (one / "ledger" / "running").glob("*.json")]
             except (ValueError, OSError):
-                continue                                      # a record cleared or half-written just now
+                continue
             rec = next((r for r in running if r.get("stage") == "train_policy"), None)
             if 150 <= steps < 300 and rec:                    # past the first resume point, before the last
                 os.kill(int(rec["pid"]), signal.SIGKILL)      # the Ray worker running SAC

@@ -6,11 +6,9 @@ import pytest
 import torch
 
 # Modules that share a session-scoped root run on one pytest-xdist worker (the root is built once):
-# `smoke_act1` and `act3_grid`.
+# `smoke_act1` and `smoke_act3`.
 SHARED_ROOT_GROUPS = {"test_e2e_act1": "smoke_act1", "test_e2e_act2": "smoke_act1", "test_e2e_finetune": "smoke_act1",
-                      "test_integrity": "act3_grid", "test_invalidate": "act3_grid"}
-#: The 28-job Act 3 grid of `act3_grid`: 4 toy_data, 12 train, 12 probe (one seed, 12 toy episodes).
-ACT3_GRID = ["--profile", "smoke", "--study", "act3", "--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
+                      "test_e2e_act3": "smoke_act3", "test_integrity": "smoke_act3"}
 
 
 def pytest_collection_modifyitems(config, items):
@@ -42,10 +40,11 @@ def smoke_act1(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def act3_grid(tmp_path_factory):
-    """`ACT3_GRID` run once through the real CLI, for the tests that damage, invalidate and recompute
-    a finished root (each on a `copy_root`): (root, the run's stderr)."""
-    return _cli_run(tmp_path_factory.mktemp("act3-grid") / "root", ACT3_GRID)
+def smoke_act3(tmp_path_factory):
+    """The whole smoke Act 3 grid (84 jobs: 12 toy_data, 36 train, 36 probe) run once through the real
+    CLI, shared by its end-to-end test and the test that damages, invalidates and recomputes a
+    finished root (on a `copy_root`): (root, the run's stderr)."""
+    return _cli_run(tmp_path_factory.mktemp("smoke-act3") / "root", ["--profile", "smoke", "--study", "act3"])
 
 
 def _cli_run(root, args):

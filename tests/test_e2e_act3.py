@@ -44,10 +44,9 @@ def runs_by_key(root: Path) -> dict[str, list[str]]:
     return out
 
 
-def test_smoke_act3_end_to_end_rerun_writes_nothing(tmp_path):
-    root = tmp_path / "smoke"
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root))
-    assert "84 ran" in p.stderr
+def test_smoke_act3_end_to_end_rerun_writes_nothing(tmp_path, smoke_act3):
+    root = copy_root(smoke_act3[0], tmp_path / "smoke")    # conftest: the whole smoke act3 grid, run once
+    assert "84 ran" in smoke_act3[1]
     files = result_files(root)
     assert len(files) == 84
     runs = runs_by_key(root)

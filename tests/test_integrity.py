@@ -13,7 +13,7 @@ from conftest import copy_root
 
 from store.integrity import artifact_folder, check_job, checksum_folder, quarantine
 from store.layout import Layout
-from store.results import DamagedResultWarning, read_results, write_result
+from store.results import DamagedResultWarning, committed_keys, read_results, write_result
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 VALUES = ["key", "study", "stage", "world", "schedule", "rung", "seed", "protocol", "horizon", "metric", "value"]
@@ -84,11 +84,17 @@ def _rows(root: Path, keys=None) -> pd.DataFrame:
     return df.sort_values(["key", "metric", "protocol", "horizon"], na_position="first").reset_index(drop=True)
 
 
-def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path, act3_grid):
-    root = copy_root(act3_grid[0], tmp_path / "root")   # conftest.ACT3_GRID, finished through the CLI
+def test_damaged_and_invalidated_jobs_are_set_aside_and_recomputed_in_one_run(tmp_path, smoke_act3):
+    """Damage found by `verify` and a cell removed by `asyncwm invalidate` are recomputed by one `run`,
+    with the same numbers; MLflow has one FINISHED run per key again."""
+    root = copy_root(smoke_act3[0], tmp_path / "root")   # conftest: the smoke act3 grid, finished through the CLI
     before = _rows(root)
     jobs = json.loads(cli("plan", "--root", str(root), "--json").stdout)["jobs"]
-    probes = [j for j in jobs if j["stage"] == "probe"]
+    # the cell `invalidate` removes below: one toy_data, its 3 trainings and 3 probes
+    cell = {"world": "reveal", "schedule": "periodic", "seed": 0}
+    removed = {j["key"] for j in jobs if all(j["cell"][k] == v for k, v in cell.items())}
+    assert len(removed) == 7 and len(jobs) == 84
+    probes = [j for j in jobs if j["stage"] == "probe" and j["key"] not in removed]
     p1, p2, p3 = probes[0], probes[1], probes[2]
     t2, t3 = p2["deps"]["model"][1], p3["deps"]["model"][1]
     res = lambda stage, key: root / "results" / "study=act3" / f"stage={stage}" / f"{key}.parquet"  # noqa: E731
@@ -103,23 +109,37 @@ def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path, ac
     p = cli("verify", "--root", str(root), "--dry-run", check=False)
     assert p.returncode == 1 and "4 damaged" in p.stdout
     assert all(k[:12] in p.stdout for k in damaged) and res("probe", p1["key"]).exists()
-    # one stage only: the two damaged checkpoints of the 12 trainings, not the probes
+    # one stage only: the two damaged checkpoints of the 36 trainings, not the probes
     p = cli("verify", "--root", str(root), "--study", "act3", "--stage", "train", "--dry-run", check=False)
-    assert p.returncode == 1 and "verified 12 committed jobs of study act3 stage train" in p.stdout
+    assert p.returncode == 1 and "verified 36 committed jobs of study act3 stage train" in p.stdout
     assert "2 damaged" in p.stdout and t2[:12] in p.stdout and t3[:12] in p.stdout and p1["key"][:12] not in p.stdout
     p = cli("verify", "--root", str(root), "--study", "all", "--stage", "toy_data")
-    assert p.stdout.strip().endswith("all intact") and "verified 4 committed jobs of stage toy_data" in p.stdout
+    assert p.stdout.strip().endswith("all intact") and "verified 12 committed jobs of stage toy_data" in p.stdout
+
+    assert not damaged & removed
+    p = cli("invalidate", "--root", str(root), "--study", "act3", "--stage", "toy_data", "--filter", "world=reveal",
+            "--filter", "schedule=periodic", "--filter", "seed=0", "--yes")
+    assert "removing 7 committed results" in p.stdout
+    assert committed_keys(Layout(root)) == {j["key"] for j in jobs} - removed   # the dependents went, nothing else
+    # MLflow mirrors the store: the removed jobs' runs no longer say FINISHED
+    assert "MLflow: 7 FINISHED runs of these jobs marked KILLED (tag asyncwm.retired=invalidated)" in p.stdout
+    runs = mlflow_runs(root)
+    assert {k for k, st in runs.items() if ("FINISHED", None) in st} == {j["key"] for j in jobs} - removed
+    assert all(runs[k] == [("KILLED", "invalidated")] for k in removed)
 
     p = cli("run", "--root", str(root))
     for key in damaged:
         assert f"damaged {key[:12]}" in p.stderr
-    assert "4 ran" in p.stderr
+    assert "11 ran" in p.stderr                                            # 4 damaged + 7 invalidated
     assert "Traceback" not in p.stderr
     (quarantined,) = (root / "quarantine").iterdir()
     assert (quarantined / "artifacts" / "train" / t2 / "best.safetensors").read_bytes() == b"garbage"
     assert (quarantined / "results" / "study=act3" / "stage=probe" / f"{p1['key']}.parquet").is_file()
     after = _rows(root)
     pd.testing.assert_frame_equal(after, before)                          # the same numbers, recomputed
+    runs = mlflow_runs(root)                                              # one FINISHED run per key again
+    assert set(runs) == {j["key"] for j in jobs}
+    assert all([st for st, _ in v].count("FINISHED") == 1 for v in runs.values())
     assert cli("verify", "--root", str(root)).stdout.strip().endswith("all intact")
 
     # status makes the cheap check: a truncated result is set aside and counted as pending
@@ -128,4 +148,15 @@ def test_damaged_result_and_checkpoint_are_set_aside_and_recomputed(tmp_path, ac
     assert f"damaged {p1['key'][:12]}" in p.stderr and "Traceback" not in p.stderr
     assert len(list((root / "quarantine").iterdir())) == 2
     plan = json.loads(cli("plan", "--root", str(root), "--json").stdout)
-    assert plan["states"] == {"done": 27, "pending": 1}
+    assert plan["states"] == {"done": 83, "pending": 1}
+
+
+def mlflow_runs(root) -> dict[str, list[tuple[str, str | None]]]:
+    """key -> [(status, asyncwm.retired tag)] of every run of the root's act3 experiment."""
+    from mlflow import MlflowClient
+    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
+    exp = client.get_experiment_by_name("asyncwm-act3")
+    out: dict = {}
+    for r in client.search_runs([exp.experiment_id], max_results=1000):
+        out.setdefault(r.data.tags["asyncwm.key"], []).append((r.info.status, r.data.tags.get("asyncwm.retired")))
+    return out

@@ -1,11 +1,13 @@
-"""`asyncwm invalidate` and the stale-code flag of `status`."""
+"""`asyncwm invalidate` and the stale-code flag of `status`.
+
+That invalidated jobs are recomputed with the same numbers (through Ray, on a finished root) is
+shown by `test_integrity.py::test_damaged_and_invalidated_jobs_are_set_aside_and_recomputed_in_one_run`,
+which recomputes damaged and invalidated jobs in one run.
+"""
 
 import os
 import subprocess
 import sys
-
-import pandas as pd
-from conftest import copy_root
 
 from orchestrator.config import load_profile
 from orchestrator.driver import code_version
@@ -13,7 +15,7 @@ from orchestrator.grid import plan
 from orchestrator.invalidate import job_code_changes, stale_code_lines
 from store.integrity import artifact_folder, checksum_folder
 from store.layout import Layout
-from store.results import committed_keys, read_results, write_result
+from store.results import committed_keys, write_result
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 SETS = ["--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
@@ -133,41 +135,6 @@ def test_other_code_is_judged_by_the_files_that_compute_results(tmp_path):
     lines = "\n".join(stale_code_lines(layout, plan(load_profile("smoke", [s for s in SETS if s != "--set"]), "act3"),
                                         repo))
     assert f"{second}: no file of {files} differs from it, so its results stand" in lines
-
-
-def test_invalidated_jobs_are_recomputed_with_the_same_numbers(tmp_path, act3_grid):
-    root = str(copy_root(act3_grid[0], tmp_path / "root"))   # conftest.ACT3_GRID (= FLAGS), finished
-    cols = ["key", "stage", "world", "schedule", "rung", "metric", "protocol", "horizon", "value"]
-    before = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
-    cell = (before.world == "reveal") & (before.schedule == "periodic")
-    removed = set(before.key[cell])
-    assert len(removed) == 7 and len(set(before.key)) == 28      # one toy_data, its 3 trainings and 3 probes
-    p = cli("invalidate", "--root", root, "--study", "act3", "--stage", "toy_data", "--filter", "world=reveal",
-            "--filter", "schedule=periodic", "--yes")
-    assert "removing 7 committed results" in p.stdout
-    assert committed_keys(Layout(root)) == set(before.key) - removed   # the dependents went, nothing else
-    # MLflow mirrors the store: the removed jobs' runs no longer say FINISHED
-    assert "MLflow: 7 FINISHED runs of these jobs marked KILLED (tag asyncwm.retired=invalidated)" in p.stdout
-    runs = mlflow_runs(root)
-    assert {k for k, st in runs.items() if ("FINISHED", None) in st} == set(before.key) - removed
-    assert all(runs[k] == [("KILLED", "invalidated")] for k in removed)
-    p = cli("run", "--root", root)
-    assert "7 ran" in p.stderr
-    after = read_results(Layout(root))[cols].sort_values(cols[:-1]).reset_index(drop=True)
-    pd.testing.assert_frame_equal(after, before)
-    runs = mlflow_runs(root)                                          # one FINISHED run per key again
-    assert all([st for st, _ in v].count("FINISHED") == 1 for v in runs.values()) and set(runs) == set(before.key)
-
-
-def mlflow_runs(root: str) -> dict[str, list[tuple[str, str | None]]]:
-    """key -> [(status, asyncwm.retired tag)] of every run of the root's act3 experiment."""
-    from mlflow import MlflowClient
-    client = MlflowClient(tracking_uri=f"sqlite:///{root}/mlflow.db")
-    exp = client.get_experiment_by_name("asyncwm-act3")
-    out: dict = {}
-    for r in client.search_runs([exp.experiment_id], max_results=1000):
-        out.setdefault(r.data.tags["asyncwm.key"], []).append((r.info.status, r.data.tags.get("asyncwm.retired")))
-    return out
 
 
 def test_code_version_without_git_comes_from_the_image_build(monkeypatch):

@@ -424,7 +424,9 @@ def test_manifest_defaults_logs_and_union(tmp_path):
         assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
 
 
-def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
+def test_sigint_cancels_cleanly_a_second_exits_at_once_then_resume_completes(tmp_path):
+    """Ctrl-C stops the run cleanly (exit 130, nothing left running, the resume command printed); on
+    the resumed run a second Ctrl-C while it stops exits at once; the next resume completes the grid."""
     root = tmp_path / "cancel"
     keys = planned_keys(root, *GRID28)
     assert len(keys) == 28
@@ -447,31 +449,34 @@ def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     assert manifest.read_runs(Layout(root))[-1]["outcome"] == "cancelled"
     resume = shlex.split(out.split("resume with: ", 1)[1].splitlines()[0])
     assert resume[:2] == ["asyncwm", "run"]
+
+    # the resumed run: a second Ctrl-C while it is stopping exits at once
+    log2 = tmp_path / "resumed.log"
+    proc = start(*resume[1:], log=log2)
+    try:
+        assert wait_for(lambda: len(result_files(root)) > len(committed), proc), log2.read_text()
+        os.kill(proc.pid, signal.SIGINT)
+        assert wait_for(lambda: "stopping" in log2.read_text(), proc)
+        os.kill(proc.pid, signal.SIGINT)
+        rc = proc.wait(timeout=120)
+    finally:
+        kill_session(proc)
+    out2 = log2.read_text()
+    assert rc == 130 and "exiting now" in out2 and "Traceback" not in out2, out2
+    assert "resuming the last run recorded" in out2
+    workers_gone(root)   # a worker can outlive the driver that exited at once by a moment
+    committed = result_files(root)
+
     p = cli(*resume[1:])
     assert "resuming the last run recorded" in p.stderr
     after = result_files(root)
     assert set(after) == keys                                             # the grid completes
     assert all(after[k] == t for k, t in committed.items())               # no key committed twice
+    assert len(list((root / "results").rglob("*.parquet"))) == 28
     runs = mlflow_runs(root)
     assert set(runs) == keys
     for statuses in runs.values():
         assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
-
-
-def test_second_sigint_exits_at_once(tmp_path):
-    root = tmp_path / "twice"
-    log = tmp_path / "driver.log"
-    proc = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log)
-    try:
-        assert wait_for(lambda: len(result_files(root)) >= 1, proc), log.read_text()
-        os.kill(proc.pid, signal.SIGINT)
-        assert wait_for(lambda: "stopping" in log.read_text(), proc)
-        os.kill(proc.pid, signal.SIGINT)
-        rc = proc.wait(timeout=120)
-    finally:
-        kill_session(proc)
-    out = log.read_text()
-    assert rc == 130 and "exiting now" in out and "Traceback" not in out, out
 
 
 def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):

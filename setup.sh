@@ -13,7 +13,13 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
+# --no-compile, then compileall on every core: pip byte-compiles torch's files on one (24-26 s here,
+# against 6-7 s to install and 10 s to compile). The byte-code matters: without it, where
+# PYTHONDONTWRITEBYTECODE is set, every process compiles each module it imports. As pip does, a
+# file that does not compile (torch ships one in Python 3.12 syntax) is skipped. What uv or pip
+# install next they compile themselves.
+"$VENV/bin/python" -m pip install -q --no-compile "$TORCH_SPEC"
+"$VENV/bin/python" -m compileall -qq -j 0 "$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" || true
 # The project with uv where it can be had: uv unpacks the ~160 packages in parallel (63 s for the
 # whole set-up from a clean clone on 2 cores, against 104 s with pip; the same versions). uv reads
 # neither pip's config nor its torch cap, so the torch just installed is pinned by a constraint

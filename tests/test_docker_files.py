@@ -235,7 +235,7 @@ esac
 """)
     fake.chmod(0o755)
     base = {k: v for k, v in os.environ.items()
-            if k not in ("EXTRAS", "INSTALLER", "PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "UV_INDEX_URL",
+            if k not in ("EXTRAS", "INSTALLER", "TORCH_SPEC", "PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "UV_INDEX_URL",
                          "UV_EXTRA_INDEX_URL", "UV_INDEX_STRATEGY")} | {"VENV": str(venv)}
     uv = f"-m uv pip install --python {fake} -q --compile-bytecode --constraint PIN -e "
     pip = "-m pip install -q -e "
@@ -253,6 +253,9 @@ esac
         assert got == want, label
         if label in ("no uv", "uv fails"):
             assert "installing the project with pip" in p.stderr or "installing it with pip" in p.stderr, label
+        lines = log.read_text().splitlines()   # torch left uncompiled by pip, then compiled on all cores
+        assert lines.index("-m pip install -q --no-compile torch==2.13.0") + 2 == lines.index("-m compileall -qq -j 0 ")
+        assert lines.index("-m compileall -qq -j 0 ") < min(i for i, line in enumerate(lines) if " -e " in line)
     log.unlink()
     env = base | {"PIP_INDEX_URL": "https://mirror.example/simple", "PIP_EXTRA_INDEX_URL": "https://torch.example/cpu"}
     subprocess.run(["bash", str(REPO / "setup.sh")], env=env, check=True, timeout=60)

@@ -52,11 +52,12 @@ def result_files(root: Path) -> dict[str, int]:
     return {p.stem: p.stat().st_mtime_ns for p in (root / "results").rglob("*.parquet")}
 
 
-def workers_gone(root: Path, limit_s: float = 60.0) -> None:
+def workers_gone(root: Path, limit_s: float = 60.0) -> bool:
     """Wait until no running record of `root` names a live process (judged as `asyncwm status` does)."""
     deadline = time.time() + limit_s
     while time.time() < deadline and any(r["alive"] for r in ledger.running(Layout(root))):
         time.sleep(0.2)
+    return not any(r["alive"] for r in ledger.running(Layout(root)))
 
 
 def wait_for(cond, proc: subprocess.Popen | None = None, limit_s: float = 400.0) -> bool:
@@ -464,14 +465,19 @@ def test_sigint_cancels_cleanly_a_second_exits_at_once_then_resume_completes(tmp
     out2 = log2.read_text()
     assert rc == 130 and "exiting now" in out2 and "Traceback" not in out2, out2
     assert "resuming the last run recorded" in out2
-    workers_gone(root)   # a worker can outlive the driver that exited at once by a moment
-    committed = result_files(root)
+    try:   # what of its cluster is left (a worker ends its job's last write a moment later) goes too
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    assert workers_gone(root)
+    committed2 = result_files(root)
+    assert all(committed2[k] == t for k, t in committed.items())          # the resume rewrote nothing committed
 
     p = cli(*resume[1:])
     assert "resuming the last run recorded" in p.stderr
     after = result_files(root)
     assert set(after) == keys                                             # the grid completes
-    assert all(after[k] == t for k, t in committed.items())               # no key committed twice
+    assert all(after[k] == t for k, t in committed2.items())              # no key committed twice
     assert len(list((root / "results").rglob("*.parquet"))) == 28
     runs = mlflow_runs(root)
     assert set(runs) == keys

@@ -7,7 +7,24 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import stats as _st
+from scipy import special as _sp
+
+
+# Student-t quantile, survival function and CDF: the scipy.special functions that scipy.stats.t's
+# ppf / sf / cdf evaluate (scipy/stats/_continuous_distns.py, t_gen), so the same floats
+# (tests/test_analysis_stats.py compares them). Importing scipy.stats costs every `asyncwm report`
+# process about 0.65 s, most of it scipy's processing of its distributions' docstrings. The
+# quantile is only asked for at q = (1 + confidence) / 2 in [0.5, 1].
+def _t_ppf(q: float, df: int) -> float:
+    return float(_sp.stdtrit(df, q))
+
+
+def _t_sf(x: float, df: int) -> float:
+    return float(_sp.stdtr(df, -x))
+
+
+def _t_cdf(x: float, df: int) -> float:
+    return float(_sp.stdtr(df, x))
 
 
 @dataclass(frozen=True)
@@ -60,7 +77,7 @@ def paired_t_interval(a: ArrayLike, b: ArrayLike, confidence: float = 0.95) -> P
         nan = math.nan
         return PairedInterval(mean=mean, half_width=nan, low=nan, high=nan, n=1, sd=nan)
     sd = float(d.std(ddof=1))
-    tq = float(_st.t.ppf((1.0 + confidence) / 2.0, n - 1))
+    tq = _t_ppf((1.0 + confidence) / 2.0, n - 1)
     half = tq * sd / math.sqrt(n)
     return PairedInterval(mean=mean, half_width=half, low=mean - half, high=mean + half, n=n, sd=sd)
 
@@ -72,7 +89,7 @@ def interval_from_half_width(mean: float, half_width: float, n: int, confidence:
     if n < 2 or not math.isfinite(half_width):
         nan = math.nan
         return PairedInterval(mean=float(mean), half_width=nan, low=nan, high=nan, n=n, sd=nan)
-    sd = float(half_width) * math.sqrt(n) / float(_st.t.ppf((1.0 + confidence) / 2.0, n - 1))
+    sd = float(half_width) * math.sqrt(n) / _t_ppf((1.0 + confidence) / 2.0, n - 1)
     return PairedInterval(mean=float(mean), half_width=float(half_width), low=mean - half_width,
                           high=mean + half_width, n=n, sd=sd)
 
@@ -81,7 +98,7 @@ def at_confidence(iv: PairedInterval, confidence: float) -> PairedInterval:
     """``iv`` with its half-width at another two-sided ``confidence`` (same mean, sd and n)."""
     if iv.n < 2 or not math.isfinite(iv.sd):
         return iv
-    half = float(_st.t.ppf((1.0 + confidence) / 2.0, iv.n - 1)) * iv.sd / math.sqrt(iv.n)
+    half = _t_ppf((1.0 + confidence) / 2.0, iv.n - 1) * iv.sd / math.sqrt(iv.n)
     return PairedInterval(mean=iv.mean, half_width=half, low=iv.mean - half, high=iv.mean + half, n=iv.n, sd=iv.sd)
 
 
@@ -94,7 +111,7 @@ def p_greater(iv: PairedInterval, threshold: float = 0.0) -> float:
     if iv.sd == 0.0:
         return 0.0 if iv.mean > threshold else 1.0
     t = (iv.mean - threshold) / (iv.sd / math.sqrt(iv.n))
-    return float(_st.t.sf(t, iv.n - 1))
+    return _t_sf(t, iv.n - 1)
 
 
 def p_less(iv: PairedInterval, threshold: float = 0.0) -> float:
@@ -104,7 +121,7 @@ def p_less(iv: PairedInterval, threshold: float = 0.0) -> float:
     if iv.sd == 0.0:
         return 0.0 if iv.mean < threshold else 1.0
     t = (iv.mean - threshold) / (iv.sd / math.sqrt(iv.n))
-    return float(_st.t.cdf(t, iv.n - 1))
+    return _t_cdf(t, iv.n - 1)
 
 
 def tost(iv: PairedInterval, low: float, high: float) -> float:

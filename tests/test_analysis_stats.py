@@ -76,3 +76,28 @@ def test_errors(a: list, b: list) -> None:
 def test_bad_confidence() -> None:
     with pytest.raises(ValueError):
         paired_t_interval([1.0, 2.0], [0.0, 0.0], confidence=1.0)
+
+
+def test_t_functions_are_scipy_stats_t_to_the_last_bit() -> None:
+    """analysis.stats evaluates Student's t through scipy.special (no scipy.stats import in a report):
+    the same floats as scipy.stats.t's ppf / sf / cdf over every df and argument it can meet, edges included."""
+    from analysis.stats import _t_cdf, _t_ppf, _t_sf
+    dfs = [1, 2, 3, 5, 8, 26, 80, 161, 10**6]
+    qs = [0.5, 0.8, 0.9, 0.95, 0.975, 0.995, 1 - 1e-12, 1.0]       # (1 + confidence) / 2 for confidence in [0, 1]
+    xs = [-np.inf, -40.0, -3.2, -1e-3, 0.0, 0.7, 2.1, 9.0, np.inf]
+    for df in dfs:
+        assert [_t_ppf(q, df) for q in qs] == [float(stats.t.ppf(q, df)) for q in qs], df
+        assert [_t_sf(x, df) for x in xs] == [float(stats.t.sf(x, df)) for x in xs], df
+        assert [_t_cdf(x, df) for x in xs] == [float(stats.t.cdf(x, df)) for x in xs], df
+    # by hand: with 2 degrees of freedom t_p = (2p - 1) * sqrt(2 / (4p(1 - p)))
+    assert _t_ppf(0.975, 2) == pytest.approx(0.95 * math.sqrt(2 / (4 * 0.975 * 0.025)), rel=1e-13)
+
+
+def test_report_imports_no_scipy_stats(tmp_path) -> None:
+    """The analysis package (what `asyncwm report` imports) leaves scipy.stats out: about 0.65 s a process."""
+    import subprocess
+    import sys
+    code = "import sys, analysis, analysis.act1, analysis.act2, analysis.act3, analysis.finetune; " \
+           "print('scipy.stats' in sys.modules)"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "False", p.stdout + p.stderr

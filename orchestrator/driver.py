@@ -98,6 +98,20 @@ def code_version() -> str:
     return "asyncwm-" + version("asyncwm")
 
 
+def local_cpus(cfg: Profile) -> int:
+    """The CPUs of a local cluster this driver starts (`ray.num_cpus`, else this machine's)."""
+    return cfg.ray.num_cpus or os.cpu_count() or 1
+
+
+def refuse(layout: Layout, job: Job, reason: str, summary: RunSummary, progress: Progress) -> None:
+    """`job` can never start on this cluster: a failure recorded as `unschedulable` (no failed
+    computation: every run checks it again against its own settings and cluster)."""
+    ledger.record_failure(layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name,
+                                            "unschedulable": True}, reason, reason)
+    summary.failed[job.key] = reason
+    progress.finished(job, {"status": "failed", "reason": reason, "wall_s": 0.0})
+
+
 def start_ray(cfg: Profile, address: str | None) -> bool:
     """Connect to a cluster or start a local one bound to 127.0.0.1. Returns True if we started it.
 
@@ -114,7 +128,7 @@ def start_ray(cfg: Profile, address: str | None) -> bool:
     if address:
         ray.init(address=address, logging_level="WARNING", log_to_driver=False)   # job output: job.log
         return True
-    n = cfg.ray.num_cpus or os.cpu_count() or 1
+    n = local_cpus(cfg)
     # address="local": always a fresh local cluster, never one some other process started here
     ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
     return True
@@ -172,10 +186,20 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     runnable = [j for j in todo if j.key not in failed_before]
     blocked = {j.key for j in dependents(runnable, set(failed_before))}
     runnable = [j for j in runnable if j.key not in blocked]
-    if not runnable:   # only failed jobs and their dependents are left: no cluster to start
+    measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
+    progress = Progress(jobs, done, out=out, measured=measured, t0=t_start)   # its slots: once the cluster is up
+    if address is None and runnable and not ("ray" in sys.modules and sys.modules["ray"].is_initialized()):
+        # a local cluster's CPUs are known before it starts: a job asking for more is refused now, and
+        # a run with nothing else to do starts no cluster (its GPUs are Ray's to detect: judged later)
+        for j in runnable:
+            if (reason := Slots.never_fits_local(j, local_cpus(cfg))) is not None:
+                refuse(layout, j, reason, summary, progress)
+        blocked |= {j.key for j in dependents(runnable, set(summary.failed))}
+        runnable = [j for j in runnable if j.key not in summary.failed and j.key not in blocked]
+    if not runnable:   # only failed or refused jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)
         summary.wall_s = time.perf_counter() - t_start
-        Progress(jobs, done, out=out, t0=t_start).close(summary)
+        progress.close(summary)
         return summary
     tracking_uri = tracking_uri or layout.mlflow_uri
     provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
@@ -206,7 +230,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                     ray.shutdown()
                 summary.cancelled = stop.name
                 summary.wall_s = time.perf_counter() - t_start
-                Progress(jobs, done, out=out, t0=t_start).close(summary)
+                progress.close(summary)
                 return summary
         exp_ids = ray.get(tracking)
     except BaseException as exc:
@@ -221,8 +245,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
     # max_calls, so GPU tasks go through their own remote function
     remote_gpu = ray.remote(max_calls=1)(execute)
-    measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
-    progress = Progress(jobs, done, out=out, slots=max(1.0, cpus // per_job), measured=measured, t0=t_start)
+    progress.slots = max(1.0, cpus // per_job)
     pending: dict[ray.ObjectRef, Job] = {}
     # quick leaves, then most work downstream first (critical path), and only what fits now, so Ray's
     # queue keeps that order
@@ -248,10 +271,7 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
                 elif address is None and (reason := slots.never_fits(j)) is not None:
                     # this local cluster never grows, and Ray would hold the task forever (a cluster
                     # joined with --address may still gain the node it needs: there the task waits)
-                    ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name,
-                                                          "unschedulable": True}, reason, reason)
-                    summary.failed[j.key] = reason
-                    progress.finished(j, {"status": "failed", "reason": reason, "wall_s": 0.0})
+                    refuse(layout, j, reason, summary, progress)
                     del waiting[key]
                 elif all(d in done for d in j.dep_keys()) and slots.fits(j, bool(pending)):
                     slots.take(j)

@@ -160,6 +160,17 @@ class Slots:
         return (f"needs {cpu:g} CPU and {gpu:g} GPU (resources.{job.stage}) but the Ray cluster has "
                 f"{self.cpus:g} CPU and {self.gpus:g} GPU in all, so it could never start; {fix}")
 
+    @staticmethod
+    def never_fits_local(job: Job, cpus: float) -> str | None:
+        """Why `job` can never start on a local cluster of `cpus` CPUs (known before it starts; its
+        GPUs are Ray's to detect, so only the CPUs are judged here), or None."""
+        cpu = float(job.resources.get("num_cpus") or 0)
+        if cpu <= cpus + 1e-9:
+            return None
+        return (f"needs {cpu:g} CPU (resources.{job.stage}) but the local Ray cluster has {cpus:g} CPU in all "
+                f"(ray.num_cpus, else this machine's), so it could never start; lower resources.{job.stage}.num_cpus "
+                f"or run on a larger cluster (--address)")
+
     def resize(self, cpus: float, gpus: float) -> bool:
         """The cluster's size now (nodes joined or left); what runs keeps its share. True if it changed."""
         changed = (cpus, gpus) != (self.cpus, self.gpus)

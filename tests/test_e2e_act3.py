@@ -80,16 +80,19 @@ def nan_run(tmp_path_factory):
 
 
 def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
-    """A toy_data that can never fit the local cluster fails at once; its training is blocked, and so is
-    the probe behind the training (counted, not left out of the summary). Two schedules: the two
-    refusals share one reason, which the run's lines and `status` say once."""
+    """A toy_data that can never fit the local cluster fails at once, before any cluster starts (a local
+    cluster's CPUs are known beforehand); its training is blocked, and so is the probe behind the
+    training (counted, not left out of the summary). Two schedules: the two refusals share one
+    reason, which the run's lines and `status` say once."""
     root = tmp_path / "root"
     sets = [*NAN_SETS[:-2], "--set", "act3.schedules=[periodic,jitter50]"]
     p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets,
             "--set", "resources.toy_data.num_cpus=99", check=False)
     assert p.returncode == 1 and "0 ran, 0 skipped, 2 failed, 4 blocked" in p.stderr, p.stderr
     assert "4 jobs blocked by failed dependencies" in p.stderr and "in flight -" not in p.stderr
-    reason = "needs 99 CPU and 0 GPU (resources.toy_data) but the Ray cluster has"
+    assert not (root / "mlflow.db").exists()              # no cluster: MLflow is opened by a run's first task
+    reason = (f"needs 99 CPU (resources.toy_data) but the local Ray cluster has {os.cpu_count()} CPU in all "
+              "(ray.num_cpus, else this machine's), so it could never start")
     # once in the jobs' lines, once in the closing list of failures
     assert p.stderr.count(reason) == 2 and "FAILED: the reason of [1] above" in p.stderr, p.stderr
     assert f"  2 jobs: {reason}" in p.stderr

@@ -86,6 +86,12 @@ def test_a_job_larger_than_the_whole_cluster_is_named_not_held():
     gpu = s.never_fits(job("g", "s", "probe", gpus=0.25))
     assert "needs 1 CPU and 0.25 GPU (resources.probe)" in gpu and "--set resources.probe.num_gpus=0" in gpu
     assert Slots(cpus=2.0, gpus=1.0).never_fits(job("g", "s", "probe", gpus=0.25)) is None
+    # a local cluster's CPUs are known before it starts (its GPUs are not: they are not judged then)
+    assert Slots.never_fits_local(job("a", "s", "x", cpus=2.0), 2) is None
+    assert Slots.never_fits_local(job("g", "s", "probe", gpus=4.0), 2) is None
+    assert Slots.never_fits_local(job("big", "s", "train", cpus=2.5), 2) == (
+        "needs 2.5 CPU (resources.train) but the local Ray cluster has 2 CPU in all (ray.num_cpus, else this "
+        "machine's), so it could never start; lower resources.train.num_cpus or run on a larger cluster (--address)")
 
 
 def test_priorities_cover_the_whole_local_grid():

@@ -191,8 +191,9 @@ def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tra
     if address is None and runnable and not ("ray" in sys.modules and sys.modules["ray"].is_initialized()):
         # a local cluster's CPUs are known before it starts: a job asking for more is refused now, and
         # a run with nothing else to do starts no cluster (its GPUs are Ray's to detect: judged later)
+        cpus_here = local_cpus(cfg)
         for j in runnable:
-            if (reason := Slots.never_fits_local(j, local_cpus(cfg))) is not None:
+            if (reason := Slots.never_fits_local(j, cpus_here)) is not None:
                 refuse(layout, j, reason, summary, progress)
         blocked |= {j.key for j in dependents(runnable, set(summary.failed))}
         runnable = [j for j in runnable if j.key not in summary.failed and j.key not in blocked]

@@ -18,6 +18,10 @@ act1:
   collect: {episodes: 400, max_steps: 1000, deterministic: false, seed: 0, terminate_when_unhealthy: true}
   model: {d_model: 128, n_layer: 4, n_head: 4}
   train: {epochs: 15}
+  # ours, not the paper's: Act 1's positive control. HalfCheetah collected with its SAC policy, each command
+  # reaching the actuators only when obs 8 (root x velocity, slow tier) refreshes under the cell's schedule
+  # and held in between; trained and evaluated as any Act 1 cell (world = latched). null: no control
+  latched: {env: HalfCheetah-v4, schedules: [jitter50], gate_channel: 8}
 act2:                  # closed-loop CEM control on Act 1's policies and checkpoints
   envs: [Ant-v4, HalfCheetah-v4, Walker2d-v4]
   schedules: [periodic, jitter50]

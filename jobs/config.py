@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from jobs.names import (
+    ACT3_WORLDS,
     ARMS,
     CONTEXT_MODES,
     ENVS,
@@ -48,6 +49,7 @@ EpisodeSteps = Annotated[int, Field(gt=0, le=MAX_EPISODE_STEPS)]
 Rung = Literal[RUNGS]  # type: ignore[valid-type]
 Env = Literal[ENVS]  # type: ignore[valid-type]
 World = Literal[WORLDS]  # type: ignore[valid-type]
+Act3World = Literal[ACT3_WORLDS]  # type: ignore[valid-type]
 Schedule = Literal[SCHEDULES]  # type: ignore[valid-type]
 ProbeSchedule = Literal[PROBE_SCHEDULES]  # type: ignore[valid-type]
 Arm = Literal[ARMS]  # type: ignore[valid-type]
@@ -118,6 +120,26 @@ class CollectSpec(Section):
     terminate_when_unhealthy: bool
 
 
+class LatchedSpec(Section):
+    """Act 1's positive control: `env` collected with its own SAC policy, each action reaching the
+    actuators only when observation channel `gate_channel` refreshes (held in between)."""
+
+    env: Env
+    schedules: choices(Schedule)
+    gate_channel: Annotated[int, Field(ge=0, le=1_000)]
+
+    @model_validator(mode="after")
+    def _gate(self):
+        from jobs.envs.spaces import OBS_DIM, channel_tier  # no MuJoCo import: sizes and tiers only
+
+        if self.gate_channel >= OBS_DIM[self.env]:
+            raise ValueError(f"act1.latched.gate_channel must be < {OBS_DIM[self.env]} (the obs size of {self.env})")
+        if channel_tier(self.env, self.gate_channel) == "fast":
+            raise ValueError(f"act1.latched.gate_channel {self.gate_channel} of {self.env} is a fast channel "
+                             "(it refreshes every step, so nothing would be latched); choose a medium or slow one")
+        return self
+
+
 class Act1Spec(Section):
     envs: choices(Env)
     schedules: choices(Schedule)
@@ -125,6 +147,7 @@ class Act1Spec(Section):
     collect: CollectSpec
     model: ModelOverride
     train: EpochsOverride
+    latched: LatchedSpec | None       # null: no positive control (its verdicts then stay undecided)
 
 
 class CEMSpec(Section):
@@ -189,7 +212,7 @@ class ProbeSpec(Section):
 
 
 class Act3Spec(Section):
-    worlds: choices(World)
+    worlds: choices(Act3World)
     schedules: choices(ProbeSchedule)
     toy: ToySpec
     probe: ProbeSpec
@@ -285,8 +308,13 @@ class PolicyJob(JobSpec):
     policy: PolicySpec
 
 
+class LatchJob(Section):
+    gate_channel: Annotated[int, Field(ge=0, le=1_000)]
+
+
 class CollectJob(JobSpec):
     collect: CollectSpec
+    latch: LatchJob | None = None     # the latched control's collections only (cell world = latched)
 
 
 class ToyDataJob(JobSpec):

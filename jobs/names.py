@@ -8,7 +8,9 @@ from __future__ import annotations
 
 RUNGS: tuple[str, ...] = ("A-ZOH", "F-blind", "F")               # the model ladder, weakest first
 ENVS: tuple[str, ...] = ("Ant-v4", "HalfCheetah-v4", "Walker2d-v4")
-WORLDS: tuple[str, ...] = ("reveal", "causal")                    # Act 3 latched-actuator worlds
+ACT3_WORLDS: tuple[str, ...] = ("reveal", "causal")               # Act 3 latched-actuator worlds
+LATCHED = "latched"                                               # Act 1's positive control (a latched MuJoCo env)
+WORLDS: tuple[str, ...] = (*ACT3_WORLDS, LATCHED)                 # every value of the cell field `world`
 SCHEDULES: tuple[str, ...] = ("periodic", "jitter10", "jitter50")
 PROBE_SCHEDULES: tuple[str, ...] = ("periodic", "jitter50")      # the schedules the Act 3 probe supports
 PROTOCOLS: tuple[str, ...] = ("cutoff", "sensor_faithful")        # rollout protocols

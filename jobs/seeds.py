@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jobs.names import SCHEDULES, WORLDS
+from jobs.names import ACT3_WORLDS, SCHEDULES
 
 # Schedule realizations: [seed, tag, schedule index]; Act 3 adds the world index to its tag.
 ACT1_SCHEDULE = 0            # Act 1 dataset views (seed = the training seed)
@@ -55,7 +55,7 @@ def act1_schedule(seed: int, schedule: str) -> list[int]:
 
 def act3_schedule(seed: int, world: str, schedule: str) -> list[int]:
     """Schedule entropy of an Act 3 toy dataset: each (world, schedule, seed) its own."""
-    return [int(seed), ACT3_SCHEDULE + WORLDS.index(world), SCHEDULES.index(schedule)]
+    return [int(seed), ACT3_SCHEDULE + ACT3_WORLDS.index(world), SCHEDULES.index(schedule)]
 
 
 def control_schedule(eval_seed: int, schedule: str) -> list[int]:

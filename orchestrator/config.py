@@ -151,10 +151,11 @@ def apply_set(cfg: dict, item: str) -> None:
             allowed = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
             raise ConfigError(f"unknown --set field {path!r}: {part!r} is not in {where}; allowed: {allowed}")
         if i == len(parts) - 1:
-            old = node[part]
-            if isinstance(old, dict):
-                raise ConfigError(f"--set {path!r} names a section; allowed fields: {', '.join(sorted(old))}")
-            node[part] = _parse_value(raw, path)
+            old, new = node[part], _parse_value(raw, path)
+            if isinstance(old, dict) and new is not None:   # null turns an optional section off (act1.latched)
+                raise ConfigError(f"--set {path!r} names a section; allowed fields: {', '.join(sorted(old))} "
+                                  "(or null where the section is optional)")
+            node[part] = new
         else:
             node = node[part]
 

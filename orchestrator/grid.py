@@ -8,6 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from jobs.config import Profile
+from jobs.names import LATCHED
 from jobs.names import STUDIES as STUDY_NAMES
 from orchestrator.config import ConfigError
 from workers.job import Dep, Job, job_key
@@ -50,31 +51,65 @@ def act1_train_spec(cfg: Profile) -> dict:
             "train": {**cfg.train.model_dump(), **cfg.act1.train.model_dump()}, "precision": cfg.precision}
 
 
+def _train_evaluate(cfg: Profile, cell: dict, col: Job) -> list[Job]:
+    """One Act 1 training on collection `col` and its rollout evaluation."""
+    tr = make_job(cfg, "act1", "train", cell, act1_train_spec(cfg), {"data": col})
+    ev = make_job(cfg, "act1", "evaluate", cell, {"eval": cfg.eval.model_dump(), "precision": cfg.precision},
+                  {"model": tr, "data": col})
+    return [tr, ev]
+
+
+def policy_job(cfg: Profile, env: str) -> Job:
+    return make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": cfg.act1.policy.model_dump()})
+
+
 def plan_act1(cfg: Profile) -> list[Job]:
-    """Per env: train_policy -> collect; per (rung, schedule, seed): train -> evaluate (81 + 81)."""
+    """Per env: train_policy -> collect; per (rung, schedule, seed): train -> evaluate (81 + 81). Then the
+    latched control (`act1.latched`): per (schedule, seed) a collection of its env with the env's policy
+    through the latch of that schedule realisation, and per rung train -> evaluate, as for any Act 1 cell
+    (cell field world = latched; 3 + 9 + 9 jobs at one schedule)."""
     a1 = cfg.act1
     jobs: list[Job] = []
-    train_spec = act1_train_spec(cfg)
     for env in a1.envs:
-        pol = make_job(cfg, "act1", "train_policy", {"env": env}, {"policy": cfg.act1.policy.model_dump()})
+        pol = policy_job(cfg, env)
         col = make_job(cfg, "act1", "collect", {"env": env}, {"collect": cfg.act1.collect.model_dump()},
                        {"policy": pol})
         jobs += [pol, col]
         for schedule in a1.schedules:
             for seed in cfg.seeds:
                 for rung in cfg.rungs:
-                    cell = {"env": env, "schedule": schedule, "rung": rung, "seed": seed}
-                    tr = make_job(cfg, "act1", "train", cell, train_spec, {"data": col})
-                    ev = make_job(cfg, "act1", "evaluate", cell, {"eval": cfg.eval.model_dump(),
-                                  "precision": cfg.precision}, {"model": tr, "data": col})
-                    jobs += [tr, ev]
+                    jobs += _train_evaluate(cfg, {"env": env, "schedule": schedule, "rung": rung, "seed": seed}, col)
+    if a1.latched is not None:
+        jobs += _plan_latched(cfg)
     return jobs
+
+
+def _plan_latched(cfg: Profile) -> list[Job]:
+    lat = cfg.act1.latched
+    pol = policy_job(cfg, lat.env)   # the env's own policy: the same job (key) as its Act 1 cells'
+    jobs: list[Job] = [pol]
+    for schedule in lat.schedules:
+        for seed in cfg.seeds:
+            data_cell = {"env": lat.env, "world": LATCHED, "schedule": schedule, "seed": seed}
+            col = make_job(cfg, "act1", "collect", data_cell,
+                           {"collect": cfg.act1.collect.model_dump(), "latch": {"gate_channel": lat.gate_channel}},
+                           {"policy": pol})
+            jobs.append(col)
+            for rung in cfg.rungs:
+                jobs += _train_evaluate(cfg, {**data_cell, "rung": rung}, col)
+    return jobs
+
+
+def without_control(cfg: Profile, **act1) -> Profile:
+    """`cfg` with Act 1 restricted by `act1` (e.g. envs, schedules) and no latched control: the base grid
+    fine-tuning and control build on."""
+    return cfg.model_copy(update={"act1": cfg.act1.model_copy(update={**act1, "latched": None})})
 
 
 def plan_finetune(cfg: Profile) -> list[Job]:
     """Per Act 1 (rung, env, schedule in finetune.schedules, seed) x arm: finetune -> evaluate,
     each finetune on its own base `train` job (the Act 1 job itself: same key, trained once)."""
-    base = plan_act1(cfg.model_copy(update={"act1": cfg.act1.model_copy(update={"schedules": cfg.finetune.schedules})}))
+    base = plan_act1(without_control(cfg, schedules=cfg.finetune.schedules))
     ft_spec = {"finetune": cfg.finetune.model_dump(exclude={"schedules", "arms"}),
                "train": act1_train_spec(cfg)["train"], "precision": cfg.precision}
     jobs: list[Job] = list(base)
@@ -100,7 +135,7 @@ def plan_act2(cfg: Profile) -> list[Job]:
     checkpoints (Act 1's `train` jobs, trained once) and the env's policy; per env x reference
     seed: one reference_control job on the simulator. Paper: 72 control + 9 reference."""
     a2 = cfg.act2
-    base = plan_act1(cfg.model_copy(update={"act1": cfg.act1.model_copy(update={"envs": a2.envs, "schedules": a2.schedules})}))
+    base = plan_act1(without_control(cfg, envs=a2.envs, schedules=a2.schedules))
     base = [j for j in base if j.stage != "evaluate"]   # control needs the policy and checkpoints only
     jobs: list[Job] = list(base)
     policy = {j.cell["env"]: j for j in base if j.stage == "train_policy"}

@@ -98,3 +98,34 @@ def test_trained_policy_to_async_view(tmp_path):
     held, stale, ttr = view.features()
     assert held.shape == stale.shape == ttr.shape == (3, 41, 17)
     assert (stale[:, :, 8:11] > 0).any() and (stale[:, :, 11:] == 0).all()
+
+
+def test_latched_collection_takes_commands_only_at_gate_refreshes(policies):
+    """The latch of Act 1's positive control: replaying the recorded commands through the latch built from
+    `async_view`'s own refresh mask (the one the model sees) gives the recorded states exactly, and replaying
+    them unlatched does not; the commands are the policy's, recorded whether or not they were taken."""
+    from jobs.collect import Latch
+
+    latch = Latch("jitter50", 1, 8)                        # obs 8: HalfCheetah's root x velocity (slow tier)
+    ds = collect("HalfCheetah-v4", policies["HalfCheetah-v4"], 2, 60, seed=0, latch=latch)
+    free = collect("HalfCheetah-v4", policies["HalfCheetah-v4"], 2, 60, seed=0)
+    np.testing.assert_array_equal(ds.states[:, 0], free.states[:, 0])          # same resets
+    assert not np.array_equal(ds.states, free.states)                          # the latch changed the dynamics
+    gate = async_view(ds, "jitter50", 1).refresh[:, :, 8]                      # what the model will be shown
+    taken = gate[:, 1:61]                                                      # the command of t is taken iff gate[t + 1]
+    assert 0 < taken.mean() < 0.25                                             # a slow channel: about every 10th step
+    assert ds.meta["latch"] == {"schedule": "jitter50", "schedule_seed": 1, "gate_channel": 8,
+                                "taken_share": pytest.approx(taken.mean())}
+    for e in range(2):
+        env = make_env("HalfCheetah-v4", 99)
+        obs, _ = env.reset(seed=episode_seeds(0, e)[0])
+        applied, unlatched_differs = np.zeros(6, np.float32), False
+        for t in range(60):
+            if taken[e, t]:
+                applied = ds.actions[e, t]
+            unlatched_differs |= not np.array_equal(applied, ds.actions[e, t])
+            obs, *_ = env.step(applied)
+            np.testing.assert_array_equal(ds.states[e, t + 1], obs.astype(np.float32))
+        assert unlatched_differs
+    with pytest.raises(ValueError, match="fast channel"):
+        collect("HalfCheetah-v4", policies["HalfCheetah-v4"], 2, 60, seed=0, latch=Latch("jitter50", 1, 12))

@@ -30,6 +30,31 @@ def test_paper_act3_plan_is_full_crossing():
         assert train_keys[p.deps["model"].key].cell == p.cell
 
 
+def test_latched_control_is_in_act1_only():
+    """Act 1's positive control: 3 collections (one per seed, the latch of that seed's jitter50 realisation)
+    from HalfCheetah's own policy job, and per rung train -> evaluate on them; neither fine-tuning nor
+    control builds on it; `act1.latched=null` removes exactly these 21 jobs."""
+    cfg = load_profile("paper")
+    act1 = plan(cfg, "act1")
+    latched = [j for j in act1 if j.cell.get("world") == "latched"]
+    by = {}
+    for j in latched:
+        by.setdefault(j.stage, []).append(j)
+    assert {k: len(v) for k, v in by.items()} == {"collect": 3, "train": 9, "evaluate": 9}
+    policy = next(j for j in act1 if j.stage == "train_policy" and j.cell["env"] == "HalfCheetah-v4")
+    assert {j.deps["policy"].key for j in by["collect"]} == {policy.key}
+    assert {(j.cell["seed"], j.cell["schedule"]) for j in by["collect"]} == {(0, "jitter50"), (1, "jitter50"),
+                                                                           (2, "jitter50")}
+    assert all(j.spec["latch"] == {"gate_channel": 8} for j in by["collect"])
+    assert all(j.deps["data"].key in {c.key for c in by["collect"]} and j.cell["schedule"] == "jitter50"
+               for j in by["train"] + by["evaluate"])
+    assert len({(j.cell["rung"], j.cell["seed"]) for j in by["train"]}) == 9
+    assert len(plan(cfg, "all")) == 549 + 21
+    assert not [j for s in ("act2", "finetune") for j in plan(cfg, s) if j.cell.get("world")]
+    off = plan(load_profile("paper", ["act1.latched=null"]), "all")
+    assert len(off) == 549 and {j.key for j in off} <= {j.key for j in plan(cfg, "all")}
+
+
 def test_keys_are_content_addresses():
     a = plan(load_profile("smoke"), "act3")
     b = plan(load_profile("smoke"), "act3")
@@ -55,6 +80,9 @@ def test_keys_are_content_addresses():
     (["act2.cem.elites=300"], "must be <= act2.cem.candidates"),
     (["act2.schedules=[jitter30]"], "allowed: periodic, jitter10, jitter50"),
     (["act2.envs=[Hopper-v4]"], "act2.envs: unknown value 'Hopper-v4'"),
+    (["act3.worlds=[latched]"], "allowed: reveal, causal"),
+    (["act1.latched.gate_channel=12"], "is a fast channel"),
+    (["act1.latched.gate_channel=17"], "must be < 17"),
 ])
 def test_bad_overrides_name_field_and_allowed_values(sets, needle):
     with pytest.raises(ConfigError, match=needle.replace("[", r"\[").replace(".", r"\.")):

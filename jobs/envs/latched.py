@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jobs.names import WORLDS, check
+from jobs.names import ACT3_WORLDS, check
 from jobs.seeds import TOY_DYNAMICS, act3_schedule, rng
 from jobs.sensing.dataset import Dataset
 from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
@@ -33,7 +33,7 @@ class LatchedConfig:
 
 
 def check_world(world: str) -> str:
-    return check("world", world, WORLDS)
+    return check("world", world, ACT3_WORLDS)
 
 
 def tiers(cfg: LatchedConfig) -> tuple[str, ...]:

@@ -23,20 +23,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from jobs.envs.spaces import ACT_DIM, OBS_DIM, TIER_RANGES  # noqa: F401  (re-exported)
 from jobs.names import ENVS, SCHEDULES, check
 from jobs.seeds import act1_schedule
 from jobs.sensing.dataset import Dataset
 from jobs.sensing.schedules import TIER_PERIODS, refresh_mask
-
-OBS_DIM: dict[str, int] = {"Ant-v4": 27, "HalfCheetah-v4": 17, "Walker2d-v4": 17}
-ACT_DIM: dict[str, int] = {"Ant-v4": 8, "HalfCheetah-v4": 6, "Walker2d-v4": 6}
-
-# [start, stop) observation ranges of the non-fast tiers; every other channel is fast.
-TIER_RANGES: dict[str, dict[str, tuple[int, int]]] = {
-    "Ant-v4": {"medium": (0, 5), "slow": (13, 19)},          # z + quaternion; qvel[0:6]
-    "HalfCheetah-v4": {"medium": (0, 2), "slow": (8, 11)},   # rootz, rooty; qvel[0:3]
-    "Walker2d-v4": {"medium": (0, 2), "slow": (8, 11)},      # rootz, rooty; clip(qvel[0:3])
-}
 
 
 def check_env(name: str) -> str:

@@ -20,12 +20,15 @@ def stage_train_policy(job: Job, layout: Layout, ctx: StageContext) -> StageOutp
 
 
 def stage_collect(job: Job, layout: Layout, ctx: StageContext) -> StageOutput:
-    from jobs.collect import collect, dataset_stats
+    from jobs.collect import Latch, collect, dataset_stats
 
     spec = job.typed_spec()
-    c = spec.collect
-    ds = collect(spec.cell.env, dep_dir(job, layout, "policy"), c.episodes, c.max_steps, c.seed,
-                 deterministic=c.deterministic, terminate_when_unhealthy=c.terminate_when_unhealthy)
+    c, cell = spec.collect, spec.cell
+    latch = None if spec.latch is None else Latch(cell.schedule, cell.seed, spec.latch.gate_channel)
+    ds = collect(cell.env, dep_dir(job, layout, "policy"), c.episodes, c.max_steps, c.seed,
+                 deterministic=c.deterministic, terminate_when_unhealthy=c.terminate_when_unhealthy, latch=latch)
     ds.save(layout.artifacts_dir(job.stage, job.key))
     stats = dataset_stats(ds)
+    if latch is not None:
+        stats["latch_taken_share"] = ds.meta["latch"]["taken_share"]
     return StageOutput([{"metric": k, "value": float(v)} for k, v in stats.items()], stats)

@@ -12,7 +12,8 @@
 All arms start from the same base (its rung, norm and data split), a fresh AdamW, and share the
 epochs, the optimizer steps per epoch (`steps_per_epoch`, default one teacher-forced epoch of
 windows), the learning-rate sequence and the selection metric: validation slow-tier `zoh_skill`
-at k = H under sensor_faithful, scored for the base (epoch 0) and after every epoch; the best
+at k = H under the protocol the arm trains for (`selection_protocol`: cutoff for `aligned_cutoff`,
+sensor_faithful for the two paper arms), scored for the base (epoch 0) and after every epoch; the best
 candidate is kept, the base included (ties keep the earlier). Batches come from `BatchStream`,
 indexed by the global step. The run goes through `jobs.fit.fit`: `best.safetensors`/`best.json`
 load with `jobs.models.checkpoint.load_checkpoint` like an Act 1 model, with `val_skill`,
@@ -42,7 +43,8 @@ from jobs.sensing.dataset import Dataset, Norm, split_episodes
 from jobs.train import build_sequences, epoch_windows, evaluate_loss, gather, one_step_loss, windows_per_episode
 
 __all__ = ["ARMS", "LR_SCHEDULES", "ROLLOUT_ARMS", "SELECTION_TIER", "BatchStream", "FinetuneConfig", "FinetuneOutcome",
-           "finetune", "loss_protocol", "rollout_loss", "selection_metric_name", "selection_scores"]
+           "finetune", "loss_protocol", "rollout_loss", "selection_metric_name", "selection_protocol",
+           "selection_scores"]
 
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 SELECTION_TIER = "slow"
@@ -100,8 +102,14 @@ def loss_protocol(cfg: FinetuneConfig) -> str | None:
     return {"aligned": cfg.rollout_protocol, "aligned_cutoff": "cutoff"}.get(cfg.arm)
 
 
-def selection_metric_name(horizon: int) -> str:
-    return f"zoh_skill.{SELECTION_PROTOCOL}.{SELECTION_TIER}.k{horizon}"
+def selection_protocol(cfg: FinetuneConfig) -> str:
+    """The protocol an arm's checkpoint is selected on: the one its loss rolls out under (cutoff for
+    `aligned_cutoff`, which is trained for it), else the paper's sensor_faithful."""
+    return "cutoff" if cfg.arm == "aligned_cutoff" else SELECTION_PROTOCOL
+
+
+def selection_metric_name(horizon: int, protocol: str = SELECTION_PROTOCOL) -> str:
+    return f"zoh_skill.{protocol}.{SELECTION_TIER}.k{horizon}"
 
 
 def rollout_loss(preds: torch.Tensor, ep: Episodes, t0: np.ndarray, episode: np.ndarray | None = None) -> torch.Tensor:
@@ -155,11 +163,12 @@ class BatchStream:
 
 def selection_scores(model: nn.Module, rung: str, norm: Norm, ds: Dataset, episodes: np.ndarray,
                      cfg: FinetuneConfig) -> dict:
-    """Slow-tier zoh_skill and transition_mse at k = horizon under sensor_faithful (jobs.evaluate.evaluate)."""
+    """Slow-tier zoh_skill and transition_mse at k = horizon under the arm's `selection_protocol`
+    (jobs.evaluate.evaluate)."""
     was_training = model.training
     model.eval()
     rows = evaluate(predictor(model, cfg.precision), rung, norm, ds, episodes, cfg.val_stride, cfg.horizon,
-                    cfg.context, protocols=(SELECTION_PROTOCOL,))
+                    cfg.context, protocols=(selection_protocol(cfg),))
     model.train(was_training)
     pick = {r["metric"]: r["value"] for r in rows if r["tier"] == SELECTION_TIER and r["horizon"] == cfg.horizon}
     return {"val_skill": pick["zoh_skill"], "val_transition_mse": pick["transition_mse"]}
@@ -203,7 +212,7 @@ def finetune(base_dir: Path, dataset: Dataset, cfg: FinetuneConfig, seed: int, w
     stream = BatchStream(cfg.arm, dataset.lengths, split["train"], cfg, seed)
 
     optimizer = make_optimizer(model, cfg)
-    metric = selection_metric_name(H)
+    metric = selection_metric_name(H, selection_protocol(cfg))
     record = {**{k: v for k, v in asdict(cfg).items() if k != "device"}, "betas": list(cfg.betas),
               "seed": int(seed), "base_sha256": hashlib.sha256(base_file.read_bytes()).hexdigest(),
               "base_epoch": base_meta.get("epoch"), "steps_per_epoch": steps_per_epoch, "total_steps": total_steps,

@@ -18,6 +18,7 @@ from jobs.finetune import (
     loss_protocol,
     rollout_loss,
     selection_metric_name,
+    selection_protocol,
     selection_scores,
 )
 from jobs.models.checkpoint import load_checkpoint
@@ -245,6 +246,9 @@ def test_aligned_cutoff_arm_is_the_cutoff_rollout_loss(base, tmp_path: Path) -> 
     ds, d = base
     cfg = FinetuneConfig(arm="aligned_cutoff", **{**FT, "epochs": 1, "steps_per_epoch": 2})
     assert loss_protocol(cfg) == "cutoff" and loss_protocol(FinetuneConfig(**FT)) == "sensor_faithful"
+    # selected on the protocol it trains for; the paper's arms on sensor_faithful
+    assert selection_protocol(cfg) == "cutoff"
+    assert {selection_protocol(FinetuneConfig(arm=a, **FT)) for a in ("aligned", "teacher_forced")} == {"sensor_faithful"}
     assert loss_protocol(FinetuneConfig(arm="teacher_forced", **FT)) is None
     train_eps = split_episodes(ds.n_episodes)["train"]
     rows = BatchStream("aligned_cutoff", ds.lengths, train_eps, cfg, 3).rows(0)
@@ -259,6 +263,12 @@ def test_aligned_cutoff_arm_is_the_cutoff_rollout_loss(base, tmp_path: Path) -> 
     first = [v for n, v, s in logs if n == "train_loss" and s == 1]
     assert first == pytest.approx([float(((preds - truth) ** 2).mean())], rel=1e-5, abs=1e-6)
     assert res.steps == 2 and json.loads((tmp_path / "best.json").read_text())["finetune"]["arm"] == "aligned_cutoff"
+    # selected on cutoff: its base score is the base's cutoff skill, not the sensor-faithful one
+    assert json.loads((tmp_path / "best.json").read_text())["selection_metric"] == selection_metric_name(H, "cutoff")
+    val = split_episodes(ds.n_episodes)["val"]
+    cut = selection_scores(model, "F", Norm.from_json(meta["norm"]), ds, val, cfg)["val_skill"]
+    faithful = selection_scores(model, "F", Norm.from_json(meta["norm"]), ds, val, FinetuneConfig(**FT))["val_skill"]
+    assert res.base_val_skill == cut and cut != faithful
 
 
 def test_cutoff_loss_backpropagates_through_the_written_predictions(base) -> None:

@@ -16,15 +16,36 @@ JITTER = {"periodic": 0.0, "jitter10": 0.2, "jitter50": 1.0}  # dose: jitter as 
 SLOPE = "slope (per jitter50)"   # the dose-response table's row of per-(env, seed) slopes
 HORIZONS = (5, 15, 50)
 HORIZON_SCHEDULES = END_SCHEDULES
+LATCHED = "latched"   # the cell field `world` of Act 1's positive control (`analysis.act1_control`)
+
+
+def ordinary(df: pd.DataFrame | None) -> pd.DataFrame | None:
+    """``df`` (result rows or planned cells) without the latched control's (``world == "latched"``): every Act 1
+    table but the control's own reads only the ordinary cells, whose ``world`` is null (or has no column)."""
+    if df is None or "world" not in df.columns:
+        return df
+    return df[df["world"].astype(object) != LATCHED]
+
+
+def latched(df: pd.DataFrame | None) -> pd.DataFrame | None:
+    """The latched control's rows (or planned cells) of ``df``: ``world == "latched"`` (empty without the column)."""
+    if df is None:
+        return df
+    if "world" not in df.columns:
+        return df.iloc[:0]
+    return df[df["world"].astype(object) == LATCHED]
 
 
 def _select(df: pd.DataFrame, metric: str = HEADLINE["metric"], tier: str = HEADLINE["tier"],
             horizons=(HEADLINE["horizon"],)) -> pd.DataFrame:
+    """Evaluate rows of one metric, tier and horizons, the latched control's excluded (`ordinary`)."""
+    df = ordinary(df)
     d = df[(df["stage"] == "evaluate") & (df["metric"] == metric) & (df["tier"] == tier)]
     return d[d["horizon"].astype(int).isin(list(horizons))]
 
 
 def _expected(cells: pd.DataFrame | None, extra: dict) -> pd.DataFrame | None:
+    cells = ordinary(cells)
     if cells is None or cells.empty:
         return None
     exp = cells.copy()
@@ -53,6 +74,7 @@ def horizon_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> tuple[
     d = d[d["schedule"].isin(HORIZON_SCHEDULES)].copy()
     d["pair"] = d["env"].astype(str) + "/" + d["seed"].astype(str)
     exp = None
+    cells = ordinary(cells)
     if cells is not None and not cells.empty:
         c = cells[cells["schedule"].isin(HORIZON_SCHEDULES)].copy()
         c["pair"] = c["env"].astype(str) + "/" + c["seed"].astype(str)
@@ -79,6 +101,7 @@ def dose_response_table(df: pd.DataFrame, cells: pd.DataFrame | None = None) -> 
     d = _select(df).copy()
     d["pair"] = d["env"].astype(str) + "/" + d["seed"].astype(str)
     exp = None
+    cells = ordinary(cells)
     if cells is not None and not cells.empty:
         c = cells.copy()
         c["pair"] = c["env"].astype(str) + "/" + c["seed"].astype(str)

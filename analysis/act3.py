@@ -13,7 +13,8 @@ from analysis.tables import CONTRAST, norm_value, row_keys, rung_contrast_table,
 from jobs.names import PROTOCOLS, RUNGS
 
 GROUP = ["protocol", "world", "schedule"]
-COLUMNS = [*GROUP, *RUNGS, "target", "delta", "half_width", "n"]
+ERRORS = [f"{r} err" for r in RUNGS]   # each rung's mean minus the target: signed, so an overshoot shows as > 0
+COLUMNS = [*GROUP, *RUNGS, "target", *ERRORS, "delta", "half_width", "n"]
 
 
 def _expected(expected_cells: pd.DataFrame | None) -> pd.DataFrame | None:
@@ -57,7 +58,9 @@ def _targets(tgt: pd.DataFrame) -> dict[tuple, dict[Hashable, float]]:
 def act3_probe_table(df_probe: pd.DataFrame, expected_cells: pd.DataFrame | None = None
                      ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Probe table: per (protocol, world, schedule) rung means of ``peak_separation`` over seeds,
-    ``target`` = mean over seeds of ``target_separation``, ``delta`` = F − F-blind paired by
+    ``target`` = mean over seeds of ``target_separation``, ``<rung> err`` = that rung's mean - target (the error
+    against the true separation, signed: > 0 an overshoot; under reveal, where the target is 0, the spurious
+    separation itself), ``delta`` = F − F-blind paired by
     seed with its 95% ``half_width`` and ``n`` complete seed pairs.
 
     Args:
@@ -86,6 +89,8 @@ def act3_probe_table(df_probe: pd.DataFrame, expected_cells: pd.DataFrame | None
     table.insert(len(GROUP) + len(RUNGS), "target",
                  [float(np.mean(list(targets[g].values()))) if targets.get(g) else math.nan
                   for g in gkeys])
+    for rung, err in zip(RUNGS, ERRORS, strict=True):
+        table[err] = table[rung] - table["target"]
 
     want: set[tuple] = set()  # (group, seed) that should have a target
     for frame in [peak] + ([exp] if exp is not None else []):

@@ -15,6 +15,7 @@ import math
 
 import pandas as pd
 
+from analysis.act1 import ordinary
 from analysis.stats import paired_t_interval
 from analysis.tables import CONTRAST, END_SCHEDULES, POOLED
 from jobs.names import ENVS, PROTOCOLS
@@ -44,6 +45,8 @@ def _absent(d: pd.DataFrame, cells: pd.DataFrame, on: list[str], where: dict, ar
 
 
 def _select(df: pd.DataFrame, metric: str, protocol: str) -> pd.DataFrame:
+    """Slow-tier k=50 evaluate rows of one metric and protocol, Act 1's latched control excluded."""
+    df = ordinary(df)
     d = df[(df["stage"] == "evaluate") & (df["metric"] == metric) & (df["tier"] == "slow")
            & (df["protocol"] == protocol)]
     return d[d["horizon"].astype(int) == 50]
@@ -91,6 +94,7 @@ def finetune_table(ft: pd.DataFrame, base: pd.DataFrame, expected: pd.DataFrame 
     stage's result rows (metric `best_epoch`), for the selection counts (NaN when not given).
     Rows for `aligned` always; for `aligned_cutoff` when it has rows or is expected.
     """
+    expected = ordinary(expected)
     have_arms = set(ft["arm"].dropna()) if "arm" in ft.columns else set()
     if expected is not None and not expected.empty:
         have_arms |= set(expected["arm"].dropna())

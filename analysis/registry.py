@@ -17,8 +17,9 @@ from typing import Any, NamedTuple
 
 import pandas as pd
 
-from analysis import figures
-from analysis.act1 import dose_response_table, horizon_table, prediction_table
+from analysis import figures, reading
+from analysis.act1 import dose_response_table, horizon_table, ordinary, prediction_table
+from analysis.act1_control import instrument_table, latched_table
 from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
@@ -111,10 +112,10 @@ class StudyReport:
 
 ACT1, ACT2_CONTROL, ACT2_REFERENCE = ("act1", "evaluate"), ("act2", "control"), ("act2", "reference_control")
 ACT3, FINETUNE, FINETUNE_RUNS = ("act3", "probe"), ("finetune", "evaluate"), ("finetune", "finetune")
-ACT1_TRAIN, ACT1_POLICY = ("act1", "train"), ("act1", "train_policy")   # step metrics only
+ACT1_TRAIN, ACT1_POLICY = ("act1", "train"), ("act1", "train_policy")   # step metrics; the policy: its return too
 
 REPORTS: tuple[StudyReport, ...] = (
-    StudyReport("act1", (ACT1,), (
+    StudyReport("act1", (ACT1, ACT1_POLICY), (
         Table("act1_prediction", "Act 1 — open-loop prediction on MuJoCo",
               "Act 1 prediction: slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired "
               "by seed with its 95% t half-width; pooled rows pool every (env, schedule, seed) pair of a protocol.",
@@ -122,7 +123,8 @@ REPORTS: tuple[StudyReport, ...] = (
               (Figure("act1_dose_response", lambda r, table, path: figures.dose_response_figure(table, path),
                       "Δ(ttr) = F − F-blind in slow-tier ZOH skill at k=50 per env and protocol, periodic → jitter10 → "
                       "jitter50; bars: 95 % paired-t intervals over seeds."),
-               Figure("act1_skill_horizon", lambda r, table, path: figures.skill_horizon_figure(r[ACT1].rows, path),
+               Figure("act1_skill_horizon",
+                      lambda r, table, path: figures.skill_horizon_figure(ordinary(r[ACT1].rows), path),
                       "Slow-tier ZOH skill against rollout horizon k per rung and protocol, the mean over envs, "
                       "schedules and seeds (no bars)."),
                Figure("act1_sac_returns",
@@ -143,6 +145,19 @@ REPORTS: tuple[StudyReport, ...] = (
               "Act 1 delta(ttr) in slow-tier ZOH skill by rollout horizon, pooling the (env, seed) pairs of each "
               "protocol and schedule.",
               lambda r: horizon_table(*r[ACT1])),
+        Table("act1_latched", "Act 1 — instrument check: the latched HalfCheetah control",
+              "Act 1's positive control (ours, not the paper's): HalfCheetah whose actuators take the policy's command "
+              "only when a slow sensor channel refreshes (held in between), trained and evaluated as an Act 1 cell. "
+              "Slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired by seed with its 95% "
+              "t half-width; the pooled row per protocol is the one its verdict reads. These rows are in no other "
+              "Act 1 table.",
+              lambda r: latched_table(*r[ACT1])),
+        Table("act1_instrument", "Act 1 — the instrument: SAC returns and rung skills per env",
+              "Per env and protocol: the SAC policy's final evaluation return (the behaviour Act 1's data was "
+              "collected with; the latched control uses its env's policy), and the slow-tier ZOH skill at k=50 per "
+              "rung, mean over every (schedule, seed) of the env, with delta = F - F-blind paired by (schedule, seed) "
+              "and its 95% t half-width.",
+              lambda r: instrument_table(r[ACT1].rows, r[ACT1_POLICY].rows, r[ACT1].cells)),
     ), curves=(Curve(*ACT1_POLICY, ("eval_return",)), Curve(*ACT1_TRAIN, ("val_loss",)))),
     StudyReport("act2", (ACT2_CONTROL, ACT2_REFERENCE), (
         Table("act2_control", "Act 2 — closed-loop CEM control",
@@ -289,32 +304,7 @@ def verdict_tally(table: pd.DataFrame) -> str:
 
 VERDICT_ORDER = ("holds", "fails", "undecided", "not run")
 P1 = "Act 3 P1: ttr helps under causal jitter"
-
-
-def verdict_reading(table: pd.DataFrame) -> str:
-    """What the positive control means for the other studies' nulls, in one line (the method: without it "no
-    effect found" cannot be told apart from an insensitive model or metric); "" without Act 1 / Act 2 rows."""
-    others = table[table["prediction"].astype(str).str.startswith(("Act 1", "Act 2"))] if not table.empty else table
-    if others.empty or (others["verdict"] == "not run").all():
-        return ""
-    p1 = table[table["prediction"] == P1]
-    if p1.empty or p1.iloc[0]["verdict"] == "not run":
-        return ("**Reading** — Act 3, the positive control, has no result here, so a \"no ttr effect\" in Act 1 "
-                "or Act 2 cannot be told apart from an insensitive model or metric.")
-    row = p1.iloc[0]
-    shown = f"Δ(ttr) {row['estimate']:.3g}, interval {row['low']:.3g}..{row['high']:.3g}, n {int(row['n'])}"
-    if row["verdict"] == "holds":
-        return (f"**Reading** — the positive control detected the predicted effect (Act 3 P1 holds: {shown}): the "
-                "same models and probe see a ttr advantage where the schedule enters the dynamics, so where Act 1 "
-                "or Act 2 find no ttr effect, that is the null of an instrument that could have seen one.")
-    nulls = "a \"no ttr effect\" in Act 1 or Act 2 cannot be told apart from an insensitive model or metric"
-    if row["verdict"] == "fails":
-        return f"**Reading** — the positive control did not detect the predicted effect (Act 3 P1 fails: {shown}), so {nulls}."
-    if str(row["reason"]).startswith("not judged: the sensitivity check"):
-        return (f"**Reading** — the positive control could not be judged (Act 3 P1: {row['reason'].split(';')[0]}), "
-                f"so {nulls}.")
-    return (f"**Reading** — the positive control has not decided yet (Act 3 P1 undecided: {shown}; "
-            f"{str(row['reason']).split(';')[0]}), so for now {nulls}.")
+verdict_reading = reading.verdict_reading   # the reading line: `analysis.reading`
 
 
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec,

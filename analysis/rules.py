@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
+from analysis import power
 from analysis.stats import PairedInterval, at_confidence, interval_from_half_width, p_less, tost
 from analysis.tables import CONTRAST, POOLED, rung_contrast_table
 from jobs.config import VerdictSpec
@@ -23,7 +24,9 @@ from jobs.names import RUNGS
 HOLDS, FAILS, UNDECIDED, NOT_RUN = "holds", "fails", "undecided", "not run"
 TABLE_CONFIDENCE = 0.95                                      # the half-widths the report's tables print
 COLUMNS = ["prediction", "setting", "verdict", "estimate", "low", "high", "n", "bound", "statistic", "bound_rule",
-           "test", "p_bound", "reason"]   # the verdict right after what it is about: readable without scrolling
+           "test", "p_bound", "mde", "n_needed", "reason"]   # the verdict right after what it is about: readable
+# without scrolling; mde / n_needed: `analysis.power` (the smallest effect the row's test detects with 80 % power at
+# its n and sd; for an undecided row, the pairs at which it would decide)
 NO_INTERVAL = "fewer than 2 pairs: no interval"
 NOT_DONE = "no complete pairs (cell not planned, or not run yet)"
 INCOMPLETE = "planned cells of its scope have no result"   # a verdict waiting for them (`_Act.complete`)
@@ -45,6 +48,8 @@ class Verdict:
     p_bound: float = math.nan
     verdict: str = NOT_RUN
     reason: str = ""
+    mde: float = math.nan
+    n_needed: float = math.nan
 
 
 Decision = tuple[str, float, str]      # (verdict, p_bound, reason)
@@ -146,6 +151,55 @@ def not_positive(iv: PairedInterval, bound: float, alpha: float) -> Decision:
     return UNDECIDED, p, f"interval reaches past +bound ({upper})"
 
 
+def non_superior(iv: PairedInterval, bound: float, alpha: float) -> Decision:
+    """Prediction ``mean < +bound`` (ttr does not help by as much as the bound): the one-sided ``1 - alpha`` upper
+    limit below +bound holds it; the two-sided interval entirely above +bound fails it (ttr helps by more)."""
+    if (early := _undecidable(iv, bound)) is not None:
+        return early
+    p = p_less(iv, bound)
+    upper = f"its one-sided {level_text(alpha)} upper limit {at_confidence(iv, 1.0 - 2.0 * alpha).high:.4g}"
+    if p < alpha:
+        return HOLDS, p, f"below +bound (non-superiority: {upper})" + (
+            "; the interval is above 0: a small advantage inside the bound" if iv.low > 0 else "")
+    if iv.low > bound:
+        return FAILS, p, "interval entirely above +bound: ttr helps by more than the bound"
+    return UNDECIDED, p, f"interval reaches past +bound ({upper})"
+
+
+#: the power calculation of each decision rule (`analysis.power`): (test kind, its options from the bound)
+POWER_OF: dict[Callable, Callable[[float], dict]] = {
+    positive: lambda b: {"kind": "interval", "margin": b},
+    nonzero: lambda b: {"kind": "two_sided", "margin": b},
+    equivalent: lambda b: {"kind": "tost", "margin": b},
+    vanishes: lambda b: {"kind": "tost", "margin": b},
+    not_positive: lambda b: {"kind": "one_sided", "threshold": b, "side": "below", "fail_at": 0.0},
+    non_superior: lambda b: {"kind": "one_sided", "threshold": b, "side": "below"},
+}
+
+
+def with_power(v: Verdict, sd: float, opts: Mapping, alpha: float, centre: float = 0.0) -> Verdict:
+    """``v`` with its ``mde`` (`analysis.power.mde` of its test at n = ``v.n`` and ``sd``) and, when undecided,
+    ``n_needed`` (`analysis.power.needed` at the observed mean and sd; kept when a gate later makes a decided row
+    undecided, see `decided_power`). ``opts``: the test's kind and
+    `analysis.power.needed` options (threshold relative to ``centre``: a tost around a target passes the target)."""
+    kind = opts["kind"]
+    mde = power.mde(kind, v.n, sd, alpha)
+    n_needed = math.nan
+    if v.n >= 2:
+        extra = {k: val for k, val in opts.items() if k != "kind"}
+        if "threshold" not in extra:
+            extra["threshold"] = centre
+        n_needed = power.needed(kind, v.estimate, sd, alpha, **extra)
+    return Verdict(**{**asdict(v), "mde": mde, "n_needed": n_needed})
+
+
+def decided_power(frame: pd.DataFrame) -> pd.DataFrame:
+    """The verdicts table with ``n_needed`` only on undecided rows (a decided or not-run row needs no more pairs)."""
+    out = frame.copy()
+    out.loc[out["verdict"] != UNDECIDED, "n_needed"] = math.nan
+    return out
+
+
 def not_run(base: Verdict, reason: str) -> Verdict:
     return Verdict(**{**asdict(base), "verdict": NOT_RUN, "reason": reason})
 
@@ -208,8 +262,9 @@ class Act:
         if self.table is None:
             return not_run(base, self.absent)
         verdict, p, reason = decide(iv, base.bound, self.spec.alpha)
-        return self.complete(Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high,
-                                        "n": iv.n, "p_bound": p, "verdict": verdict, "reason": reason}), scope)
+        v = self.complete(Verdict(**{**asdict(base), "estimate": iv.mean, "low": iv.low, "high": iv.high,
+                                     "n": iv.n, "p_bound": p, "verdict": verdict, "reason": reason}), scope)
+        return with_power(v, iv.sd, POWER_OF[decide](base.bound), self.spec.alpha)
 
 
 def level_text(alpha: float) -> str:

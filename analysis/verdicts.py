@@ -11,9 +11,8 @@ nonzero         interval excludes 0 (either side)            TOST: equivalent to
 equivalent      TOST: equivalent to 0 within +-bound         interval entirely above +bound or below -bound
 vanishes        TOST equivalent and interval not above 0     interval above 0, or entirely below -bound
 not_positive    one-sided t: below +bound, interval not > 0  interval above 0
+non_superior    one-sided t: upper limit below +bound         interval entirely above +bound
 below           every rung: one-sided t: mean below bound    some rung's interval above the bound
-none_above      every cell and pooled row has an interval,   some cell's or pooled row's interval above 0
-                none above 0
 ==============  ===========================================  ================================================
 
 TOST: two one-sided paired t-tests at alpha (the ``1 - 2 alpha`` interval inside +-bound), ``p_bound`` its p; for
@@ -23,25 +22,27 @@ from the plan, or has no complete pair yet, is ``not run``. ``holds`` for an equ
 excludes 0 says so in ``reason``: a small effect inside the bound, not a null; an undecided one names the sign
 its interval shows. A TOST decision names the ``1 - 2 alpha`` interval it decided on (narrower than low..high).
 
-Three rules on top of the table (the third in `analysis.verdicts_act3`): Act 3's rows are judged only where its
-sensitivity check holds (every rung reproduces the worlds' separation under sensor-faithful rollouts, where the
-measurement shows the latch), else ``undecided``; a ``holds`` or ``fails`` whose scope (its protocol / world / schedule / env /
-arm) has planned cells without a result becomes ``undecided`` (a verdict on part of the grid is not one on the
-grid; the reason keeps what the complete pairs alone say and names the missing-cells file); and the fine-tuning
-"no ttr effect after" row is judged only where that setting's gate holds (the method: with the gate at zero
-"no conclusion about ttr can be drawn"), else ``undecided``, the estimate still shown.
+Rules on top of the table. Each study's "no effect" rows are judged only where its own instrument check holds,
+else ``undecided`` with the check's state, the estimate and the data's own verdict kept in the reason (SPEC §9):
+Act 3's rows on its sensitivity check (`analysis.verdicts_act3`: every rung within the target +- a share of it,
+two-sided, off P4's cell); Act 1's pooled and dose-response rows on the latched HalfCheetah control of the same
+protocol (`analysis.verdicts_act1`); Act 2's rows on the planner check of their envs (`analysis.verdicts_act2`);
+the fine-tuning "no ttr effect after" row on its gate (the method: with the gate at zero "no conclusion about ttr
+can be drawn") and on Act 1's check of that protocol. A ``holds`` or ``fails`` whose scope (its protocol / world /
+schedule / env / arm) has planned cells without a result becomes ``undecided`` (a verdict on part of the grid is
+not one on the grid; the reason keeps what the complete pairs alone say and names the missing-cells file).
+
+Every row states ``mde`` (the smallest effect its test detects with 80 % power at its n and observed sd) and, when
+undecided, ``n_needed`` (the pairs at which it would decide): `analysis.power`.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import asdict
 
-import numpy as np
 import pandas as pd
 
-from analysis.act1 import HEADLINE, dose_slopes
 from analysis.rules import (  # noqa: F401  (re-exported: the verdicts' vocabulary and rules)
     COLUMNS,
     EMPTY,
@@ -57,109 +58,40 @@ from analysis.rules import (  # noqa: F401  (re-exported: the verdicts' vocabula
     Decide,
     Decision,
     Verdict,
+    decided_power,
     equivalent,
     level_text,
+    non_superior,
     nonzero,
     not_positive,
     not_run,
     per_seed,
     positive,
     vanishes,
+    with_power,
 )
-from analysis.stats import PairedInterval, at_confidence, paired_t_interval
 from analysis.tables import POOLED
+from analysis.verdicts_act1 import CONTROL, act1_verdicts, control_verdicts, gated  # noqa: F401  (re-exported)
+from analysis.verdicts_act2 import CELL, EVERY, PLANNER, POOLED_ROW, act2_verdicts  # noqa: F401  (re-exported)
 from analysis.verdicts_act3 import SENSITIVITY, act3_verdicts  # noqa: F401  (re-exported)
 from jobs.config import VerdictSpec
 from jobs.names import PROTOCOLS
 
 
-def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: VerdictSpec,
-                  missing: pd.DataFrame | None = None) -> list[Verdict]:
-    """Per protocol: the pooled delta(ttr) equivalent to 0 and the dose-response slope over schedules not positive."""
-    act = Act("act1", table, spec, missing, "act1_prediction")
-    bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
-    if rows is not None and not rows.empty:
-        rows = rows[(rows["stage"] == "evaluate") & (rows["metric"] == HEADLINE["metric"])
-                    & (rows["tier"] == HEADLINE["tier"])]
-        rows = rows[rows["horizon"].astype(int) == HEADLINE["horizon"]]
-    seeds = per_seed(rows, ["protocol", "env", "schedule"])
-    level = level_text(spec.alpha)
-    out = []
-    for protocol in PROTOCOLS:
-        out.append(act.verdict(Verdict("Act 1: no ttr effect (pooled)", f"{protocol} / pooled",
-                                       "delta(ttr) slow-tier ZOH skill k=50", f"TOST +-bound, alpha={spec.alpha:g}",
-                                       bound, rule),
-                               act.interval(act.row(protocol=protocol, env=POOLED, schedule=POOLED)), equivalent,
-                               {"protocol": protocol}))
-        out.append(act.verdict(Verdict("Act 1: no dose-response", f"{protocol} / per (env, seed)",
-                                       "slope of delta(ttr) over periodic -> jitter10 -> jitter50 (per jitter50)",
-                                       f"not above 0 ({level}), one-sided t < +bound", bound, rule),
-                               _slopes(seeds[seeds["protocol"] == protocol], spec.alpha), not_positive,
-                               {"protocol": protocol}))
-    return out
-
-
-def _slopes(seeds: pd.DataFrame, alpha: float) -> PairedInterval:
-    """Interval of the least-squares slopes of delta on `analysis.act1.JITTER`, one per (env, seed) with >= 2 schedules."""
-    slopes = dose_slopes(seeds)
-    if not len(slopes):
-        return EMPTY
-    return at_confidence(paired_t_interval(slopes, np.zeros(len(slopes))), 1.0 - alpha)
-
-
-def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
-    """No cell or pooled row with delta(ttr) above 0, and the pooled delta(ttr) per schedule equivalent to 0."""
-    act = Act("act2", table, spec, missing, "act2_control")
-    frac = spec.act2_bound_frac
-    level = level_text(spec.alpha)
-    base = Verdict("Act 2: no cell where ttr helps", "every (env, schedule) and pooled schedule",
-                   "delta(ttr) mean return (largest)", f"no cell's or pooled row's paired t {level} interval > 0",
-                   math.nan, "")
-    out = [act.complete(_none_above(act, base), {})]
-    schedules = [] if table is None else [s for s in dict.fromkeys(table["schedule"])]
-    for schedule in schedules or ["periodic", "jitter50"]:
-        cells = table[(table["schedule"] == schedule) & (table["env"] != POOLED)] if table is not None else None
-        ok = cells[cells["reference"].notna() & (cells["n"] > 0)] if cells is not None else None
-        ref = (float(np.average(ok["reference"], weights=ok["n"])) if ok is not None and len(ok) else math.nan)
-        out.append(act.verdict(Verdict("Act 2: no ttr effect (pooled)", f"pooled / {schedule}",
-                                       "delta(ttr) mean return", f"TOST +-bound, alpha={spec.alpha:g}",
-                                       frac * abs(ref), f"act2_bound_frac={frac:g} x reference return {ref:.4g}"),
-                               act.interval(act.row(env=POOLED, schedule=schedule)), equivalent,
-                               {"schedule": schedule}))
-    return out
-
-
-def _none_above(act: Act, base: Verdict) -> Verdict:
-    if act.table is None:
-        return not_run(base, act.absent)
-    cells = act.table[act.table["n"] > 0]   # the pooled rows too: a pooled interval above 0 is ttr helping
-    if cells.empty:
-        return not_run(base, NOT_DONE)
-    ivs = {f"{r['env']} / {r['schedule']}": act.interval(r) for _, r in cells.iterrows()}
-    n_cells = sum(1 for name in ivs if not name.startswith(f"{POOLED} /"))
-    above = [k for k, iv in ivs.items() if iv.n >= 2 and iv.low > 0]
-    # the row shown: the one that refutes it (the largest of those above 0), else the largest mean
-    name, top = max(((k, ivs[k]) for k in above) if above else ivs.items(), key=lambda kv: kv[1].mean)
-    fields = {"setting": f"{base.setting} ({'above 0' if above else 'largest'}: {name})", "estimate": top.mean,
-              "low": top.low, "high": top.high, "n": top.n}
-    lacking = [k for k, iv in ivs.items() if iv.n < 2]
-    if above:
-        verdict, reason = FAILS, f"interval above 0 in {', '.join(above)}"
-    elif lacking:
-        verdict, reason = UNDECIDED, f"{len(lacking)} of {len(ivs)} rows have fewer than 2 pairs"
-    else:
-        verdict, reason = HOLDS, f"no interval above 0 in {n_cells} cells and {len(ivs) - n_cells} pooled rows"
-    return Verdict(**{**asdict(base), **fields, "verdict": verdict, "reason": reason})
-
-
-def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
+def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None,
+                      checks: Mapping[str, Verdict] | None = None) -> list[Verdict]:
     """Per protocol and arm (slow-tier ZOH skill, pooled envs): the gate away from 0 (the method: it "asks
     whether the intervention did anything at all", so a gate below 0 passes it too) and delta(ttr) after
     fine-tuning (``dttr_after``, pooled over schedules, where the table has it; else per schedule) equivalent
     to 0, judged only where the gate holds (the method: with the gate at zero "no conclusion about ttr can
-    be drawn"; the estimate is still shown)."""
+    be drawn"; the estimate is still shown) and where Act 1's instrument check of that protocol holds (``checks``,
+    `analysis.verdicts_act1.control_verdicts`: the arms start from Act 1's checkpoints and are scored by its
+    metric, so a null there needs the same instrument to have seen an effect; None: not gated). The gate's
+    equivalence bound is ``finetune_gate_bound`` (below the paper's gate effect), the after rows' ``act1_bound``."""
     act = Act("finetune", table, spec, missing)
     bound, rule = spec.act1_bound, f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)"
+    gate_bound, gate_rule = spec.finetune_gate_bound, f"finetune_gate_bound={spec.finetune_gate_bound:g} " \
+                                                      "(slow-tier ZOH skill; paper's gate effect ~0.004)"
     level = level_text(spec.alpha)
     cols = [] if table is None else [c for c in table.columns
                                      if f"{c}_half_width" in table.columns and f"{c}_n" in table.columns]
@@ -177,7 +109,8 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd
             gate_scope = {**scope, **({"arm": (arm, "teacher_forced")} if arm else {})}
             gate_rows = {col: act.verdict(Verdict(f"fine-tuning: the arms differ ({col})", setting,
                                                   f"{col}: {arm or 'aligned'} - teacher_forced, ZOH skill",
-                                                  f"paired t {level} excludes 0; TOST +-bound", bound, rule),
+                                                  f"paired t {level} excludes 0 (two-sided); TOST +-bound",
+                                                  gate_bound, gate_rule),
                                           act.interval(row, col), nonzero, gate_scope) for col in gates}
             out += gate_rows.values()
             for col in after:
@@ -196,7 +129,7 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd
                                              f" ({g.prediction.split('(')[-1].rstrip(')')}), so no conclusion about "
                                              f"ttr can be drawn from these arms (the data alone: {v.verdict}, "
                                              f"{v.reason})"})
-                out.append(v)
+                out.append(gated(v, None if checks is None else checks.get(protocol)))
     return out
 
 
@@ -206,10 +139,14 @@ def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.Dat
     not planned); ``rows``: the result rows of ``act1`` and ``act3`` for the per-seed statistics; ``missing``: each
     table's missing cells by the same name (a verdict whose scope lacks some is undecided)."""
     missing = missing or {}
+    checks = control_verdicts(tables.get("act1_latched"), spec, missing.get("act1_latched"))
+    act1_planned = tables.get("act1_prediction") is not None
     verdicts = [*act3_verdicts(tables.get("act3_probe"), rows.get("act3"), spec, missing.get("act3_probe")),
-                *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec, missing.get("act1_prediction")),
+                *(checks.values() if act1_planned else []),
+                *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec, missing.get("act1_prediction"),
+                               checks),
                 *act2_verdicts(tables.get("act2_control"), spec, missing.get("act2_control")),
-                *finetune_verdicts(tables.get("finetune"), spec, missing.get("finetune"))]
-    frame = pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS)
+                *finetune_verdicts(tables.get("finetune"), spec, missing.get("finetune"), checks)]
+    frame = decided_power(pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS))
     frame["n"] = frame["n"].astype("int64")
     return frame

@@ -1,8 +1,13 @@
 """Act 3's verdicts: the sensitivity check, P1-P4 and the dose-response from the ``act3_probe`` table.
 
-The sensitivity check comes first: under sensor-faithful rollouts of the causal world, where the arriving
-measurement shows the latch, every rung must reproduce the worlds' separation (above the target less the
-bound). The method calls Act 3 the positive control because "no effect found" cannot otherwise be told
+The sensitivity check comes first: under sensor-faithful rollouts of the causal world with the periodic schedule
+(`CHECK_CELL`), where the arriving measurement shows the latch and its timing is inferable from phase besides,
+every rung must reproduce the worlds' separation: each rung's error (peak separation - true target, per seed) by
+TOST within +-``act3_check_frac`` x target, so a model that overshoots the target fails as well as one that
+undershoots. It runs off P4's cell (sensor_faithful / causal / jitter50): there it would share P4's trained models
+and data, and passing it would nearly imply P4 (every rung near the target leaves F - F-blind near 0); the
+periodic cell has its own trainings. The bound 0.30 is one the published result clears with margin (the paper's F
+sensor-faithful is about 84 % of its target, 16 % off). The method calls Act 3 the positive control because "no effect found" cannot otherwise be told
 from an insensitive model or metric; a model that cannot separate the worlds even there makes every other
 Act 3 row trivially "no separation" or "no effect", so those rows are judged only where the check holds
 (else undecided, the data's own verdict kept in the reason).
@@ -25,6 +30,7 @@ from analysis.rules import (
     NO_INTERVAL,
     NOT_DONE,
     NOT_RUN,
+    POWER_OF,
     UNDECIDED,
     Act,
     Verdict,
@@ -34,6 +40,7 @@ from analysis.rules import (
     per_seed,
     positive,
     vanishes,
+    with_power,
 )
 from analysis.stats import PairedInterval, at_confidence, p_greater, p_less, paired_t_interval
 from jobs.config import VerdictSpec
@@ -52,14 +59,15 @@ def act3_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
         target = float(causal["target"]) if causal is not None else math.nan
         return frac * abs(target), f"act3_bound_frac={frac:g} x causal target {target:.4g}"
 
+    raw = rows
     if rows is not None and not rows.empty:
         stage_ok = rows["stage"].isna() | (rows["stage"] == "probe") if "stage" in rows.columns else True
-        rows = rows[stage_ok & (rows["metric"] == "peak_separation")]
+        raw = rows[stage_ok]
+        rows = raw[raw["metric"] == "peak_separation"]
     seeds = per_seed(rows, ACT3_GROUP)
     level = level_text(spec.alpha)
-    scope = dict(protocol="sensor_faithful", world="causal", schedule="jitter50")
-    check = _tracks(act, seeds[(seeds["protocol"] == "sensor_faithful") & (seeds["world"] == "causal")
-                               & (seeds["schedule"] == "jitter50")], spec, scope)
+    scope = dict(CHECK_CELL)
+    check = _tracks(act, raw, spec, scope)
     out = []
     b, rule = bound("cutoff", "jitter50")
     out.append(act.verdict(Verdict("Act 3 P1: ttr helps under causal jitter", "cutoff / causal / jitter50",
@@ -149,29 +157,77 @@ def _rungs_beyond(act: Act, base: Verdict, seeds: pd.DataFrame, alpha: float, be
             verdict, reason = HOLDS, f"every rung {side} the bound (one-sided t; {limit})"
         else:
             verdict, reason = UNDECIDED, f"some rung's interval reaches past the bound ({limit})"
-    return Verdict(**{**asdict(base), **shown(rung, ivs[rung]), "p_bound": p[rung], "verdict": verdict,
-                      "reason": reason})
+    v = Verdict(**{**asdict(base), **shown(rung, ivs[rung]), "p_bound": p[rung], "verdict": verdict,
+                   "reason": reason})
+    return with_power(v, ivs[rung].sd, {"kind": "one_sided", "threshold": base.bound,
+                                        "side": "below" if below else "above"}, alpha)
 
 
-def _tracks(act: Act, seeds: pd.DataFrame, spec: VerdictSpec, scope: Mapping[str, str]) -> Verdict:
-    """The sensitivity check: under sensor-faithful rollouts of the causal world (the arriving measurement shows the
-    latch) every rung's peak separation is above ``target - act3_bound_frac x target``: the models reproduce the
-    worlds' separation where nothing has to be inferred, so the probe can show one at all."""
-    causal = act.row(protocol="sensor_faithful", world="causal", schedule="jitter50")
-    target = float(causal["target"]) if causal is not None else math.nan
-    frac = spec.act3_bound_frac
-    base = Verdict(SENSITIVITY, "sensor_faithful / causal / jitter50", "peak separation (the deciding rung)",
-                   "one-sided t: every rung > target - bound", (1.0 - frac) * abs(target),
-                   f"causal target {target:.4g} - act3_bound_frac={frac:g} x target")
-    v = _rungs_beyond(act, base, seeds, spec.alpha, below=False)
-    if v.verdict == FAILS:
-        v = Verdict(**{**asdict(v), "reason": f"{v.reason}: the models do not reproduce the worlds' separation even "
-                                              "where the measurement shows the latch, so the probe cannot tell an "
-                                              "effect from an insensitive model"})
-    return act.complete(v, scope)
+CHECK_CELL = {"protocol": "sensor_faithful", "world": "causal", "schedule": "periodic"}
 
 
-SENSITIVITY = "Act 3 check: the models track the latch where the measurement shows it"
+def rung_errors(rows: pd.DataFrame | None, cell: Mapping[str, str] = CHECK_CELL) -> dict[str, np.ndarray]:
+    """{rung: peak separation - target_separation per seed} of ``cell``'s probe rows (shape (seeds,), in seed order;
+    a seed without both values is left out)."""
+    if rows is None or rows.empty:
+        return {}
+    d = rows
+    for col, value in cell.items():
+        d = d[d[col] == value]
+    peak = d[d["metric"] == "peak_separation"].dropna(subset=["value"])
+    target = d[d["metric"] == "target_separation"].dropna(subset=["value"]).groupby("seed")["value"].mean()
+    out = {}
+    for rung in RUNGS:
+        mine = peak[peak["rung"] == rung].groupby("seed")["value"].mean()
+        both = mine.index.intersection(target.index).sort_values()
+        if len(both):
+            out[rung] = (mine[both] - target[both]).to_numpy(float)
+    return out
+
+
+def _tracks(act: Act, rows: pd.DataFrame | None, spec: VerdictSpec, scope: Mapping[str, str]) -> Verdict:
+    """The sensitivity check (module docstring): per rung, TOST of its error against the true separation within
+    +-``act3_check_frac`` x target; holds when every rung's holds, fails when some rung's interval lies entirely
+    beyond the bound (an undershoot or an overshoot). The row shows the deciding rung (a failing one, else the
+    largest TOST p)."""
+    cell = act.row(**CHECK_CELL)
+    target = float(cell["target"]) if cell is not None else math.nan
+    frac, alpha = spec.act3_check_frac, spec.alpha
+    setting = " / ".join(CHECK_CELL.values())
+    base = Verdict(SENSITIVITY, setting, "peak separation - true target (the deciding rung)",
+                   f"TOST per rung: error within +-bound (two-sided), alpha={alpha:g}", frac * abs(target),
+                   f"act3_check_frac={frac:g} x causal target {target:.4g}")
+    if act.table is None:
+        return not_run(base, act.absent)
+    errors = rung_errors(rows)
+    if not errors:
+        return not_run(base, NOT_DONE)
+    ivs = {r: at_confidence(paired_t_interval(e, np.zeros(len(e))), 1.0 - alpha) for r, e in errors.items()}
+    if not math.isfinite(base.bound):
+        rung = next(iter(ivs))
+        decided = {rung: (UNDECIDED, math.nan, "no causal target")}
+    else:
+        decided = {r: equivalent(iv, base.bound, alpha) for r, iv in ivs.items()}
+    failing = [r for r, (v, _, _) in decided.items() if v == FAILS]
+    if failing:
+        rung = failing[0]
+        side = "overshoots" if ivs[rung].low > base.bound else "undershoots"
+        verdict = FAILS
+        reason = (f"{', '.join(failing)}: error interval entirely beyond the bound ({rung} {side} the target): the "
+                  "models do not reproduce the worlds' separation even where the measurement shows the latch, so "
+                  "the probe cannot tell an effect from an insensitive (or miscalibrated) model")
+    else:
+        rung = max(decided, key=lambda r: decided[r][1] if math.isfinite(decided[r][1]) else math.inf)
+        verdict = HOLDS if all(v == HOLDS for v, _, _ in decided.values()) else UNDECIDED
+        reason = (f"every rung within target +-bound ({rung}: {decided[rung][2]})" if verdict == HOLDS else
+                  f"{rung}: {decided[rung][2]}")
+    iv = ivs[rung]
+    v = Verdict(**{**asdict(base), "setting": f"{setting} (rung {rung})", "estimate": iv.mean, "low": iv.low,
+                   "high": iv.high, "n": iv.n, "p_bound": decided[rung][1], "verdict": verdict, "reason": reason})
+    return act.complete(with_power(v, iv.sd, POWER_OF[equivalent](base.bound), alpha), scope)
+
+
+SENSITIVITY = "Act 3 check: the models reproduce the worlds' separation where the measurement shows the latch"
 
 
 def _gated_by(check: Verdict, v: Verdict, pending: bool) -> Verdict:

@@ -46,7 +46,17 @@ verdicts:              # bounds of the report's verdicts (equivalence: TOST at a
   alpha: 0.05
   act3_bound_frac: 0.10  # Act 3: 10 % of the causal target (true peak separation)
   act1_bound: 0.01       # Act 1 and fine-tuning: +-0.01 slow-tier ZOH skill at k=50
-  act2_bound_frac: 0.10  # Act 2: 10 % of the simulator reference planner's mean return
+  act2_bound_frac: 0.10  # Act 2: non-superiority / equivalence bound, 10 % of the env's simulator reference return
+                         #   (per cell on returns; pooled rows on returns normalised by each env's reference)
+  act2_planner_frac: 0.50  # Act 2 instrument check: an env is judged only where the learned planner's mean return
+                           #   (F-blind and F) reaches 50 % of the reference planner's; below it the planner does not
+                           #   control, and "ttr does not help" would be the null of a planner that cannot use a model
+  act3_check_frac: 0.30  # Act 3 sensitivity check (sensor_faithful / causal / periodic): every rung within
+                         #   target +-30 % (TOST, two-sided). The paper's F sensor-faithful is ~84 % of its target
+                         #   (16 % off): it clears with 14 points of margin; an overshoot past 130 % fails
+  finetune_gate_bound: 0.002  # fine-tuning gate (arm - teacher_forced, slow-tier ZOH skill k=50): "equivalent to 0"
+                              #   only within +-0.002, half the paper's gate effect (~+0.004), so a gate of the
+                              #   paper's size is never called zero; the gate holds on a two-sided "differs from 0"
 resources:             # per-task Ray resources; each task sets torch threads to its num_cpus
   # GPU shares: NOT measured yet (no GPU was available when they were set); run
   # `python benchmarks/device_check.py` on the target node and size them from its figures. Reasoning for

@@ -47,18 +47,21 @@ def _frame() -> pd.DataFrame:
 def test_columns_sorting_and_values() -> None:
     table, missing = act3_probe_table(_frame(), None)
     assert list(table.columns) == COLUMNS == [
-        "protocol", "world", "schedule", "A-ZOH", "F-blind", "F", "target", "delta",
-        "half_width", "n"]
+        "protocol", "world", "schedule", "A-ZOH", "F-blind", "F", "target", "A-ZOH err", "F-blind err", "F err",
+        "delta", "half_width", "n"]
     assert list(zip(table["protocol"], table["world"], table["schedule"], strict=True)) == [
         (p, w, s) for p in ("cutoff", "sensor_faithful") for w in ("reveal", "causal")
         for s in ("periodic", "jitter50")]
     first = table.iloc[0]  # cutoff/reveal/periodic: peaks = (i+1) + seed
     assert (first["A-ZOH"], first["F-blind"], first["F"]) == pytest.approx((2.0, 3.0, 4.0))
     assert first["target"] == 0.0
+    # the error against the true separation: the rung's mean minus the target (reveal: the spurious separation)
+    assert (first["A-ZOH err"], first["F-blind err"], first["F err"]) == pytest.approx((2.0, 3.0, 4.0))
     assert first["delta"] == pytest.approx(1.0) and first["half_width"] == pytest.approx(0.0)
     assert first["n"] == 3
     causal = table.iloc[2]  # cutoff/causal/periodic: target = mean(1, 2, 3)
     assert causal["target"] == pytest.approx(2.0)
+    assert causal["F err"] == pytest.approx(causal["F"] - 2.0)     # signed: > 0 is an overshoot
     sf = table.iloc[4]
     assert sf["delta"] == pytest.approx(2.0)
     assert len(missing) == 0

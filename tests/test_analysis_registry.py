@@ -15,7 +15,8 @@ COLS = ["key", "study", "stage", "env", "world", "schedule", "rung", "seed", "ev
 
 def test_registry_names_and_reads() -> None:
     names = [t.name for study in REPORTS for t in study.tables]
-    assert names == ["act1_prediction", "act1_dose_response", "act1_horizon", "act2_control", "act3_probe", "finetune"]
+    assert names == ["act1_prediction", "act1_dose_response", "act1_horizon", "act1_latched", "act1_instrument",
+                     "act2_control", "act3_probe", "finetune"]
     for study in REPORTS:
         assert study.study in STUDIES and study.reads[0][0] == study.study
         assert all(s in STUDIES and stage in STAGES for s, stage in study.reads)
@@ -26,7 +27,8 @@ def test_reported_by_first_read() -> None:
     assert [s.study for s in reported({("act1", "train"), ("act2", "control")})] == ["act2"]
     studies = reported({("finetune", "evaluate"), ("act1", "evaluate"), ("act3", "probe")})
     assert [s.study for s in studies] == ["act1", "act3", "finetune"]
-    assert reads_of(studies) == [("act1", "evaluate"), ("act3", "probe"), ("finetune", "evaluate"),
+    assert reads_of(studies) == [("act1", "evaluate"), ("act1", "train_policy"), ("act3", "probe"),
+                                 ("finetune", "evaluate"),
                                  ("finetune", "finetune")]   # the fine-tuning runs: base-kept counts
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 from statsmodels.stats.weightstats import ttost_paired
 
 from analysis import verdicts as V
@@ -20,7 +21,8 @@ from analysis.stats import at_confidence, interval_from_half_width, paired_t_int
 from jobs.config import VerdictSpec
 from jobs.names import RUNGS
 
-SPEC = VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10)
+SPEC = VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10, act2_planner_frac=0.5,
+                   act3_check_frac=0.30, finetune_gate_bound=0.002)
 BOUND = 0.2
 
 
@@ -161,7 +163,10 @@ def test_act1_pooled_equivalence_and_slope() -> None:
     assert out[("Act 1: no ttr effect (pooled)", "sensor_faithful")].verdict == "fails"   # mean 0.08 >> 0.01
 
 
-def control_rows(deltas: dict[str, list[float]]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def control_rows(deltas: dict[str, list[float]], refs: dict[str, float] | None = None
+                 ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Act 2 control rows: per env and evaluation seed A-ZOH 9, F-blind 10 + seed, F = F-blind + delta (both
+    schedules); the reference planner's return ``refs[env]`` (default 20)."""
     rows = []
     for env, ds in deltas.items():
         for seed, d in enumerate(ds):
@@ -170,20 +175,31 @@ def control_rows(deltas: dict[str, list[float]]) -> tuple[pd.DataFrame, pd.DataF
                     rows.append({"stage": "control", "env": env, "schedule": schedule, "rung": rung,
                                  "eval_seed": seed, "metric": "return", "value": value})
     ref = pd.DataFrame([{"stage": "reference_control", "env": env, "eval_seed": 0, "metric": "return",
-                         "value": 20.0} for env in deltas])
+                         "value": (refs or {}).get(env, 20.0)} for env in deltas])
     return pd.DataFrame(rows), ref
 
 
 def test_act2_cells_and_pooled() -> None:
+    """Planner check (F-blind's mean 11 / reference 20 = 0.55 >= 0.5) holds; each cell's non-superiority within
+    bound 2.0 (10 % of 20) holds for deltas near 0; a cell with deltas ~5 (interval entirely above 2) fails it."""
     table, _ = control_table(*control_rows({"Ant-v4": [0.01, -0.01, 0.0], "Walker2d-v4": [0.0, 0.02, -0.02]}))
-    out = V.act2_verdicts(table, SPEC)
-    assert [v.verdict for v in out] == ["holds", "holds", "holds"]
-    assert out[1].bound == pytest.approx(2.0)                      # 10 % of the reference return 20
+    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    assert out[(V.PLANNER, "Ant-v4 / every schedule")].verdict == "holds"
+    assert out[(V.PLANNER, "Ant-v4 / every schedule")].estimate == pytest.approx(11.0 / 20.0)   # F-blind mean 11
+    cell = out[(V.CELL, "Ant-v4 / jitter50")]
+    assert cell.verdict == "holds" and cell.bound == pytest.approx(2.0)
+    assert out[(V.EVERY, "every (env, schedule)")].verdict == "holds"
+    assert out[(V.POOLED_ROW, "pooled / periodic")].verdict == "holds"
+    assert out[(V.POOLED_ROW, "pooled / periodic")].bound == pytest.approx(0.10)   # normalised units
     table, _ = control_table(*control_rows({"Ant-v4": [5.0, 5.5, 5.2], "Walker2d-v4": [0.0, 0.02, -0.02]}))
-    out = V.act2_verdicts(table, SPEC)
-    assert out[0].verdict == "fails" and "Ant-v4" in out[0].reason
+    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    assert out[(V.CELL, "Ant-v4 / periodic")].verdict == "fails"
+    assert out[(V.CELL, "Walker2d-v4 / periodic")].verdict == "holds"
+    every = out[(V.EVERY, "every (env, schedule)")]
+    assert every.verdict == "fails" and "Ant-v4 / periodic" in every.reason
     table, _ = control_table(*control_rows({"Ant-v4": [0.1], "Walker2d-v4": [0.0]}))
-    assert V.act2_verdicts(table, SPEC)[0].verdict == "undecided"   # one evaluation seed: no interval
+    one = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    assert one[(V.CELL, "Ant-v4 / periodic")].verdict == "undecided"   # one evaluation seed: no interval
 
 
 def test_finetune_gate_and_after_per_arm() -> None:
@@ -253,16 +269,20 @@ def test_tost_decisions_print_the_interval_tost_decides_on() -> None:
     assert tight.low > pi.low and tight.high < pi.high
 
 
-def test_act2_a_pooled_interval_above_0_refutes_no_cell_where_ttr_helps() -> None:
-    """No single cell's interval is above 0, but the pooled one is: ttr helps on average, so the screen fails."""
-    table, _ = control_table(*control_rows({"Ant-v4": [1.0, 1.6, 0.4], "Walker2d-v4": [1.2, 0.5, 1.5]}))
-    cells = table[table["env"] != "pooled"]
-    assert ((cells["delta"] - cells["half_width"]) <= 0).all()     # each cell's interval reaches 0
-    out = V.act2_verdicts(table, SPEC)
-    assert out[0].verdict == "fails" and "pooled / periodic" in out[0].reason
-    pooled = table[(table["env"] == "pooled") & (table["schedule"] == "periodic")].iloc[0]
-    assert out[0].setting.endswith("(above 0: pooled / periodic)")      # the row shown is the one that refutes it
-    assert out[0].estimate == pytest.approx(pooled["delta"]) and out[0].low > 0
+def test_act2_pooled_rows_pool_returns_normalised_by_each_envs_reference() -> None:
+    """References 20 (Ant) and 2000 (Walker2d): the pooled row is the paired t interval of every (env, evaluation
+    seed) difference divided by its env's reference, computed from the cells' summaries exactly (scipy on the
+    per-pair values), so Walker2d's large raw deltas do not swamp Ant's."""
+    ant, walker = [1.0, 1.6, 0.4], [120.0, 50.0, 150.0]
+    table, _ = control_table(*control_rows({"Ant-v4": ant, "Walker2d-v4": walker},
+                                           {"Ant-v4": 20.0, "Walker2d-v4": 2000.0}))
+    pooled = next(v for v in V.act2_verdicts(table, SPEC)
+                  if v.prediction == V.POOLED_ROW and v.setting.startswith("pooled / periodic"))
+    x = np.array([*(np.array(ant) / 20.0), *(np.array(walker) / 2000.0)])
+    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert pooled.n == 6 and pooled.estimate == pytest.approx(x.mean())
+    assert (pooled.low, pooled.high) == pytest.approx((lo, hi))
+    assert pooled.p_bound == pytest.approx(ttost_paired(x, np.zeros(6), -0.1, 0.1)[0])
 
 
 def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:

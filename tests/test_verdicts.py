@@ -188,14 +188,14 @@ def test_act2_cells_and_pooled() -> None:
     assert out[(V.PLANNER, "Ant-v4 / every schedule")].estimate == pytest.approx(11.0 / 20.0)   # F-blind mean 11
     cell = out[(V.CELL, "Ant-v4 / jitter50")]
     assert cell.verdict == "holds" and cell.bound == pytest.approx(2.0)
-    assert out[(V.EVERY, "every (env, schedule)")].verdict == "holds"
+    assert out[(V.EVERY, "every")].verdict == "holds"
     assert out[(V.POOLED_ROW, "pooled / periodic")].verdict == "holds"
     assert out[(V.POOLED_ROW, "pooled / periodic")].bound == pytest.approx(0.10)   # normalised units
     table, _ = control_table(*control_rows({"Ant-v4": [5.0, 5.5, 5.2], "Walker2d-v4": [0.0, 0.02, -0.02]}))
     out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
     assert out[(V.CELL, "Ant-v4 / periodic")].verdict == "fails"
     assert out[(V.CELL, "Walker2d-v4 / periodic")].verdict == "holds"
-    every = out[(V.EVERY, "every (env, schedule)")]
+    every = out[(V.EVERY, "every")]
     assert every.verdict == "fails" and "Ant-v4 / periodic" in every.reason
     table, _ = control_table(*control_rows({"Ant-v4": [0.1], "Walker2d-v4": [0.0]}))
     one = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
@@ -286,17 +286,16 @@ def test_act2_pooled_rows_pool_returns_normalised_by_each_envs_reference() -> No
 
 
 def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:
-    """Act 1: HalfCheetah planned but not run, so both protocols' pooled rows (2 of 3 envs) hold on their complete
-    pairs but are undecided, naming the count and the missing-cells file. Act 3: seed 3 of cutoff / causal /
-    jitter50 planned but not run: P1 is undecided, while P3 (cutoff / causal / periodic, complete) is judged."""
+    """Act 1 (its data alone, ungated): HalfCheetah planned but not run, so both protocols' pooled rows (2 of 3 envs)
+    hold on their complete pairs but are undecided, naming the count and the missing-cells file. Act 3: seed 3 of
+    cutoff / causal / jitter50 planned but not run: P1 is undecided, while P3 (cutoff / causal / periodic,
+    complete) is judged; seed 3 of causal / periodic (the check's cell) planned: the check and so every row waits."""
     rows = act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0})
     cells = rows[["env", "schedule", "rung", "seed"]].drop_duplicates()
     planned = pd.concat([cells, cells[cells["env"] == "Ant-v4"].assign(env="HalfCheetah-v4")], ignore_index=True)
     table, missing = prediction_table(rows, planned)
     assert len(missing) == 2 * 27                              # per protocol: 3 schedules x 3 rungs x 3 seeds
-    out = {(v.prediction, v.setting.split(" / ")[0]): v
-           for v in V.verdicts_table({"act1_prediction": table}, {"act1": rows}, SPEC,
-                                     {"act1_prediction": missing}).itertuples()}
+    out = {(v.prediction, v.setting.split(" / ")[0]): v for v in V.act1_verdicts(table, rows, SPEC, missing)}
     for protocol in ("cutoff", "sensor_faithful"):
         pooled = out[("Act 1: no ttr effect (pooled)", protocol)]
         assert pooled.verdict == "undecided" and pooled.reason.startswith(
@@ -305,21 +304,21 @@ def test_a_verdict_whose_scope_lacks_cells_is_undecided_and_says_so() -> None:
         assert out[("Act 1: no dose-response", protocol)].verdict == "undecided"
     deltas = {("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55], ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01]}
     probe = pd.concat([probe_rows(deltas), sensor_faithful_rows({r: [1.95, 2.0, 2.05] for r in RUNGS})])
-    for late in ("jitter50", "periodic"):     # seed 3 of one causal schedule planned, not run
+    for late in ("periodic", "jitter50"):     # seed 3 of one causal schedule planned, not run
         planned3 = pd.DataFrame([{"world": w, "schedule": sch, "seed": seed} for (_, w, sch), ds in deltas.items()
                                  for seed in range(len(ds) + (sch == late))])
         table3, missing3 = act3_probe_table(probe, planned3)
         out3 = {v.prediction: v for v in V.act3_verdicts(table3, probe, SPEC, missing3)}
         check, p1 = out3[V.SENSITIVITY], out3["Act 3 P1: ttr helps under causal jitter"]
         p3 = out3["Act 3 P3: no ttr effect when timing is inferable from phase"]
-        if late == "jitter50":   # the check's own cell waits: every other row waits with it
+        if late == "periodic":   # the check's own cell (sensor_faithful / causal / periodic) waits: every row waits
             assert check.verdict == "undecided" and "on the complete pairs alone it holds" in check.reason
-            assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
-            assert p3.verdict == "undecided" and p3.reason.startswith("not judged: the sensitivity check is undecided")
-            assert "the data alone: holds" in p3.reason
-        else:                    # the check holds: P1 (complete) is judged, P3 waits for its own cell
-            assert check.verdict == "holds" and p1.verdict == "holds"
             assert p3.verdict == "undecided" and "on the complete pairs alone it holds" in p3.reason
+            assert p1.verdict == "undecided" and p1.reason.startswith("not judged: the sensitivity check is undecided")
+            assert "the data alone: holds" in p1.reason
+        else:                    # the check holds: P3 (complete) is judged, P1 waits for its own cell
+            assert check.verdict == "holds" and p3.verdict == "holds"
+            assert p1.verdict == "undecided" and "on the complete pairs alone it holds" in p1.reason
 
 
 def _ft_row(arm: str, **cols: tuple[float, float]) -> dict:
@@ -357,13 +356,15 @@ def test_per_schedule_gates_gate_their_own_schedule_only() -> None:
     assert periodic.verdict == "undecided" and periodic.reason.startswith("not judged: the gate fails (gate_periodic)")
 
 
-def sensor_faithful_rows(values: dict[str, list[float]], target: float = 2.0) -> pd.DataFrame:
-    """Probe rows of sensor_faithful / causal / jitter50: each rung's peak separation per seed."""
+def sensor_faithful_rows(values: dict[str, list[float]], target: float = 2.0, schedule: str = "periodic"
+                         ) -> pd.DataFrame:
+    """Probe rows of sensor_faithful / causal / ``schedule`` (periodic: the sensitivity check's cell): each rung's
+    peak separation per seed."""
     rows = []
     for rung, seeds in values.items():
         for seed, value in enumerate(seeds):
-            base = {"stage": "probe", "protocol": "sensor_faithful", "world": "causal", "schedule": "jitter50",
-                    "seed": seed, "key": f"sf-{rung}-{seed}", "rung": rung}
+            base = {"stage": "probe", "protocol": "sensor_faithful", "world": "causal", "schedule": schedule,
+                    "seed": seed, "key": f"sf-{schedule}-{rung}-{seed}", "rung": rung}
             rows += [{**base, "metric": "peak_separation", "value": value},
                      {**base, "metric": "target_separation", "value": target}]
     return pd.DataFrame(rows)
@@ -371,30 +372,38 @@ def sensor_faithful_rows(values: dict[str, list[float]], target: float = 2.0) ->
 
 @pytest.mark.parametrize("values, verdict, rung", [
     ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.9, 2.0, 2.1], "F": [1.98, 2.0, 2.02]}, "holds", "F-blind"),
-    ({"A-ZOH": [0.3, 0.35, 0.4], "F-blind": [1.9, 2.0, 2.1], "F": [1.98, 2.0, 2.02]}, "fails", "A-ZOH"),
+    # the paper's F sensor-faithful at 84 % of the target (16 % off) clears the 30 % bound
+    ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.9, 2.0, 2.1], "F": [1.60, 1.68, 1.76]}, "holds", "F"),
+    ({"A-ZOH": [0.3, 0.35, 0.4], "F-blind": [1.9, 2.0, 2.1], "F": [1.98, 2.0, 2.02]}, "fails", "A-ZOH"),   # under
+    ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.9, 2.0, 2.1], "F": [3.0, 3.05, 3.1]}, "fails", "F"),       # over
     ({"A-ZOH": [1.95, 2.0, 2.05], "F-blind": [1.0, 2.0, 3.0], "F": [1.98, 2.0, 2.02]}, "undecided", "F-blind"),
 ])
 def test_act3_sensitivity_check_gates_the_other_rows(values, verdict, rung) -> None:
-    """Target 2, bound 0.1 x 2: every rung must be shown above 1.8 (one-sided t at 0.05); the row shows the rung
-    that decides (the one below, else the largest p) with that rung's p; a check that is not "holds" leaves
-    every other Act 3 row undecided, its own verdict kept in the reason."""
+    """Target 2, act3_check_frac 0.3: every rung's error (peak - target) by TOST within +-0.6 (two-sided: an
+    overshoot fails as an undershoot does); the row shows the deciding rung (a failing one, else the largest TOST p)
+    with that rung's p (statsmodels' ttost_paired); a check that is not "holds" leaves every other Act 3 row
+    undecided, its own verdict kept in the reason. The check's cell is sensor_faithful / causal / periodic, not P4's
+    (jitter50)."""
     rows = pd.concat([probe_rows({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]}), sensor_faithful_rows(values)])
     table, _ = act3_probe_table(rows)
     out = V.act3_verdicts(table, rows, SPEC)
     check, p1 = out[0], next(v for v in out if v.prediction.startswith("Act 3 P1"))
     assert check.prediction == V.SENSITIVITY and check.verdict == verdict, check.reason
-    assert check.bound == pytest.approx(1.8) and check.setting.endswith(f"(rung {rung})")
+    assert check.bound == pytest.approx(0.6) and check.setting == f"sensor_faithful / causal / periodic (rung {rung})"
     x = np.asarray(values[rung])
-    assert check.estimate == pytest.approx(x.mean()) and check.n == 3
-    t = (x.mean() - 1.8) / (x.std(ddof=1) / np.sqrt(3))
-    if verdict != "fails":
-        assert check.p_bound == pytest.approx(float(__import__("scipy").stats.t.sf(t, 2)))
+    assert check.estimate == pytest.approx(x.mean() - 2.0) and check.n == 3
+    assert check.p_bound == pytest.approx(ttost_paired(x, np.full(3, 2.0), -0.6, 0.6)[0])
+    if verdict == "fails":
+        assert ("overshoots" if x.mean() > 2.0 else "undershoots") in check.reason
     if verdict == "holds":
         assert p1.verdict == "holds" and p1.reason == "interval above 0"
     else:
         assert p1.verdict == "undecided" and p1.reason.startswith(f"not judged: the sensitivity check {'fails' if verdict == 'fails' else 'is undecided'}")
         assert "the data alone: holds, interval above 0" in p1.reason
         assert all(v.verdict in ("undecided", "not run") for v in out[1:])
+    # the probe table shows each rung's error against the true separation (overshoot visible as > 0)
+    row = table[(table["protocol"] == "sensor_faithful") & (table["schedule"] == "periodic")].iloc[0]
+    assert row[f"{rung} err"] == pytest.approx(x.mean() - 2.0)
 
 
 def test_a_one_sided_decision_names_the_limit_it_decided_on() -> None:
@@ -407,36 +416,61 @@ def test_a_one_sided_decision_names_the_limit_it_decided_on() -> None:
     assert verdict == "holds" and f"one-sided 95 % upper limit {upper:.4g}" in reason
 
 
-def test_the_reading_line_follows_the_positive_control_and_the_view_merges_the_interval() -> None:
-    from analysis.registry import verdict_reading, verdict_view
-    from analysis.report import profile_note
+def latched_rows(deltas: dict[str, list[float]]) -> pd.DataFrame:
+    """The latched control's Act 1 evaluate rows (world latched, HalfCheetah, jitter50): per protocol and seed A-ZOH
+    0.5, F-blind 0.6, F = 0.6 + delta."""
+    rows = []
+    for protocol, ds in deltas.items():
+        for seed, d in enumerate(ds):
+            for rung, value in (("A-ZOH", 0.5), ("F-blind", 0.6), ("F", 0.6 + d)):
+                rows.append({"stage": "evaluate", "protocol": protocol, "env": "HalfCheetah-v4", "world": "latched",
+                             "schedule": "jitter50", "seed": seed, "rung": rung, "metric": "zoh_skill",
+                             "tier": "slow", "horizon": 50, "value": value})
+    return pd.DataFrame(rows)
 
-    act1 = V.act1_verdicts(prediction_table(act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0}))[0],
-                           act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0}), SPEC)
-    for deltas, says in (([0.5, 0.6, 0.55], "detected the predicted effect (Act 3 P1 holds: Δ(ttr) 0.55"),
-                         ([0.001, -0.002, 0.0], "did not detect the predicted effect (Act 3 P1 fails")):
-        rows = probe_rows({("cutoff", "causal", "jitter50"): deltas})
-        table = pd.DataFrame([V.asdict(v) for v in [*V.act3_verdicts(act3_probe_table(rows)[0], rows, SPEC), *act1]],
-                             columns=V.COLUMNS)
-        assert says in verdict_reading(table)
-    gated = table.copy()
-    gated.loc[gated["prediction"].str.startswith("Act 3 P1"), ["verdict", "reason"]] = [
-        "undecided", "not judged: the sensitivity check fails; the data alone: fails, interval below 0"]
-    assert "could not be judged (Act 3 P1: not judged: the sensitivity check fails)" in verdict_reading(gated)
-    wide = table.copy()
-    wide.loc[wide["prediction"].str.startswith("Act 3 P1"), ["verdict", "reason"]] = [
-        "undecided", "interval contains 0 and reaches past +-bound"]
-    assert "has not decided yet (Act 3 P1 undecided:" in verdict_reading(wide)
-    no_act3 = pd.DataFrame([V.asdict(v) for v in act1], columns=V.COLUMNS)
-    assert "has no result here" in verdict_reading(no_act3)
-    assert verdict_reading(no_act3[no_act3["prediction"].str.startswith("Act 3")]) == ""
+
+def test_the_reading_line_claims_a_validated_null_only_where_the_study_check_holds() -> None:
+    from analysis.act1_control import latched_table
+    from analysis.registry import verdict_reading, verdict_view
+
+    ordinary = act1_rows({"cutoff": 0.0, "sensor_faithful": 0.0})
+    probe = probe_rows({("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})
+
+    def reading(control: dict[str, list[float]] | None) -> tuple[str, pd.DataFrame]:
+        rows = pd.concat([ordinary, latched_rows(control)]) if control else ordinary
+        tables = {"act1_prediction": prediction_table(rows)[0], "act3_probe": act3_probe_table(probe)[0]}
+        if control:
+            tables["act1_latched"] = latched_table(rows)[0]
+        table = V.verdicts_table(tables, {"act1": rows, "act3": probe}, SPEC)
+        return verdict_reading(table), table
+
+    seen = {"cutoff": [0.1, 0.12, 0.11], "sensor_faithful": [0.1, 0.12, 0.11]}
+    text, table = reading(seen)          # the control sees ttr under both protocols: Act 1's nulls validated
+    assert "validated nulls" in text and "Act 1: no ttr effect (pooled) (cutoff / pooled)" in text
+    assert "Act 1's instrument check holds for cutoff / HalfCheetah-v4 latched / pooled" in text
+    assert "Act 3's toy positive control detected the predicted effect (P1 holds: Δ(ttr) 0.55" in text
+    assert "validates no other study's null" in text
+    blind = {"cutoff": [0.001, -0.002, 0.0005], "sensor_faithful": [0.1, 0.12, 0.11]}
+    text, _ = reading(blind)             # no effect under cutoff: cutoff's nulls not validated, sensor_faithful's are
+    assert "(cutoff / pooled)" not in text.split("Act 1's instrument")[0]
+    assert "(sensor_faithful / pooled)" in text and "does not hold for cutoff / HalfCheetah-v4 latched / pooled: fails" in text
+    text, _ = reading(None)              # no control in the plan: no Act 1 null is validated
+    assert text.startswith("**Reading** — no \"no ttr effect\" is a validated null here")
+    assert "the latched control is not in this plan" in text
+    assert verdict_reading(table[table["prediction"].str.startswith("Act 3 P1")]) == ""
     view = verdict_view(table)
     assert "statistic" not in view.columns and "bound_rule" not in view.columns and "low" not in view.columns
+    assert {"mde", "n_needed"} <= set(view.columns)        # the report shows both
     p1 = table[table["prediction"].str.startswith("Act 3 P1")].iloc[0]
     shown = view[view["prediction"].str.startswith("Act 3 P1")].iloc[0]
     from analysis.render import format_value
     assert shown["interval"] == f"{format_value(p1['low'])}..{format_value(p1['high'])}" and ".." in shown["interval"]
     assert list(view.columns[view.columns.get_loc("estimate"):][:2]) == ["estimate", "interval"]
+
+
+def test_the_profile_note_names_differing_budgets() -> None:
+    from analysis.report import profile_note
+
     paper = {"name": "paper", "train": {"epochs": 100}, "seeds": [0, 1, 2]}
     assert profile_note(paper, paper) == ""
     note = profile_note({"name": "smoke", "train": {"epochs": 2}, "seeds": [0, 1, 2]}, paper)
@@ -444,14 +478,15 @@ def test_the_reading_line_follows_the_positive_control_and_the_view_merges_the_i
 
 
 def test_a_pending_sensitivity_check_holds_the_other_act3_rows() -> None:
-    """Reveal / periodic probes in, the causal / jitter50 ones (which carry the check's sensor-faithful cell)
-    planned but not run yet: P2a would hold on its own, but waits for the check; without that cell in the plan
-    at all, the rows are judged."""
+    """Reveal / periodic and causal / jitter50 probes in, the causal / periodic ones (which carry the check's
+    sensor-faithful cell) planned but not run yet: P2a would hold on its own, but waits for the check; without that
+    cell in the plan at all, the rows are judged."""
     rows = probe_rows({("cutoff", "reveal", "periodic"): [0.0, 0.001, -0.001],
-                       ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01]})
+                       ("cutoff", "causal", "periodic"): [0.0, 0.01, -0.01],
+                       ("cutoff", "causal", "jitter50"): [0.5, 0.6, 0.55]})
     table, _ = act3_probe_table(rows)
-    pending = pd.DataFrame([{"world": "causal", "schedule": "jitter50", "rung": r, "seed": s}
-                            for r in RUNGS for s in range(3)])
+    pending = pd.DataFrame([{"protocol": "sensor_faithful", "world": "causal", "schedule": "periodic", "rung": r,
+                             "seed": s} for r in RUNGS for s in range(3)])
     out = V.act3_verdicts(table, rows, SPEC, pending)
     assert out[0].verdict == "not run"
     p2a = next(v for v in out if v.prediction.startswith("Act 3 P2a") and "periodic" in v.setting)

@@ -56,7 +56,8 @@ def power_two_sided(d: float, n: int, alpha: float) -> float:
     if n < 2 or not math.isfinite(d):
         return math.nan
     c, nc = _crit(n - 1, alpha / 2.0), d * math.sqrt(n)
-    return float(1.0 - _sp.nctdtr(n - 1, nc, c) + _sp.nctdtr(n - 1, nc, -c))
+    lower = float(_sp.nctdtr(n - 1, nc, -c))   # the wrong-side tail; NaN where it underflows (df 1, large nc)
+    return float(1.0 - _sp.nctdtr(n - 1, nc, c)) + (lower if math.isfinite(lower) else 0.0)
 
 
 def power_tost(d: float, margin: float, n: int, alpha: float) -> float:

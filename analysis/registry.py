@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 import pandas as pd
 
 from analysis import figures, reading
-from analysis.act1 import dose_response_table, horizon_table, ordinary, prediction_table
+from analysis.act1 import dose_response_table, horizon_table, latched, ordinary, prediction_table
 from analysis.act1_control import instrument_table, latched_table
 from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
@@ -98,6 +98,7 @@ class Table:
     caption: str
     build: Callable[[Inputs], tuple[pd.DataFrame, pd.DataFrame]]   # -> (table, missing cells)
     figures: tuple[Figure, ...] = ()
+    when: Callable[[Inputs], bool] | None = None               # None: always; else built only where it says so
 
 
 @dataclass(frozen=True)
@@ -151,13 +152,15 @@ REPORTS: tuple[StudyReport, ...] = (
               "Slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired by seed with its 95% "
               "t half-width; the pooled row per protocol is the one its verdict reads. These rows are in no other "
               "Act 1 table.",
-              lambda r: latched_table(*r[ACT1])),
+              lambda r: latched_table(*r[ACT1]),
+              when=lambda r: not latched(r[ACT1].rows).empty or not latched(r[ACT1].cells).empty),
         Table("act1_instrument", "Act 1 — the instrument: SAC returns and rung skills per env",
               "Per env and protocol: the SAC policy's final evaluation return (the behaviour Act 1's data was "
               "collected with; the latched control uses its env's policy), and the slow-tier ZOH skill at k=50 per "
               "rung, mean over every (schedule, seed) of the env, with delta = F - F-blind paired by (schedule, seed) "
               "and its 95% t half-width.",
-              lambda r: instrument_table(r[ACT1].rows, r[ACT1_POLICY].rows, r[ACT1].cells)),
+              lambda r: instrument_table(r[ACT1].rows, r[ACT1_POLICY].rows if ACT1_POLICY in r else None,
+                                         r[ACT1].cells)),
     ), curves=(Curve(*ACT1_POLICY, ("eval_return",)), Curve(*ACT1_TRAIN, ("val_loss",)))),
     StudyReport("act2", (ACT2_CONTROL, ACT2_REFERENCE), (
         Table("act2_control", "Act 2 — closed-loop CEM control",
@@ -257,6 +260,8 @@ def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: d
     sections = []
     has_rows = not inputs[study.reads[0]].rows.empty
     for spec in study.tables:
+        if spec.when is not None and not spec.when(inputs):
+            continue
         table, missing = spec.build(inputs)
         written.update(write_table(table, report_dir / "tables", spec.name, spec.caption).values())
         out[spec.name] = (table, missing)

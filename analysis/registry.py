@@ -315,7 +315,8 @@ verdict_reading = reading.verdict_reading   # the reading line: `analysis.readin
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec,
                       written: set[Path], note: str = "") -> Section:
     """The verdicts table from the built tables (``out``) and the Act 1 / Act 3 rows (per-seed statistics)."""
-    rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act3", ACT3)) if read in inputs}
+    rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act2", ACT2_CONTROL), ("act3", ACT3))
+            if read in inputs}
     table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds,
                            {name: m for name, (_, m) in out.items()})
     written.update(write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION + VIEW_NOTE,

@@ -136,7 +136,8 @@ def finetune_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd
 def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.DataFrame],
                    spec: VerdictSpec, missing: Mapping[str, pd.DataFrame] | None = None) -> pd.DataFrame:
     """Every verdict, in prediction order. ``tables``: the report's built tables by name (an absent one: its study is
-    not planned); ``rows``: the result rows of ``act1`` and ``act3`` for the per-seed statistics; ``missing``: each
+    not planned); ``rows``: the result rows of ``act1``, ``act2`` (control stage) and ``act3`` for the per-seed
+    statistics; ``missing``: each
     table's missing cells by the same name (a verdict whose scope lacks some is undecided)."""
     missing = missing or {}
     checks = control_verdicts(tables.get("act1_latched"), spec, missing.get("act1_latched"))
@@ -145,7 +146,7 @@ def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.Dat
                 *(checks.values() if act1_planned else []),
                 *act1_verdicts(tables.get("act1_prediction"), rows.get("act1"), spec, missing.get("act1_prediction"),
                                checks),
-                *act2_verdicts(tables.get("act2_control"), spec, missing.get("act2_control")),
+                *act2_verdicts(tables.get("act2_control"), spec, missing.get("act2_control"), rows.get("act2")),
                 *finetune_verdicts(tables.get("finetune"), spec, missing.get("finetune"), checks)]
     frame = decided_power(pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS))
     frame["n"] = frame["n"].astype("int64")

@@ -2,8 +2,11 @@
 cells together, and per schedule the pooled equivalence on normalised returns.
 
 - **Planner check** (per env): the learned planner's mean return, each of F-blind and F in each of the env's
-  schedules, reaches ``act2_planner_frac`` of the simulator reference planner's (the row shows the smallest
-  share). A planner that does not control cannot show a model's effect on control, so every other row of that
+  schedules, is shown above ``act2_planner_frac`` of the simulator reference planner's mean return: a one-sided
+  t over the evaluation seeds' returns / reference (the reference taken as fixed; the row shows the deciding
+  share). A point share is not enough: the CEM candidates are residuals around the SAC policy, so even a model
+  that sees nothing scores near the policy's own return, and at smoke budgets (episodes of 6 steps, 1-2
+  evaluation seeds) the point shares reach 0.8-0.96. A planner that does not control cannot show a model's effect on control, so every other row of that
   env (and every pooled row that includes it) is ``undecided: planner too weak``, the data's own verdict kept.
 - **Non-superiority** (per env, schedule): delta(ttr) = F - F-blind mean return, the one-sided ``1 - alpha`` upper
   limit below +bound, bound = ``act2_bound_frac`` x that env's reference return (`analysis.rules.non_superior`);
@@ -21,8 +24,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict
 
+import numpy as np
 import pandas as pd
 
+from analysis.act2 import seed_means
 from analysis.rules import (
     FAILS,
     HOLDS,
@@ -34,8 +39,9 @@ from analysis.rules import (
     equivalent,
     non_superior,
     not_run,
+    with_power,
 )
-from analysis.stats import PairedInterval, at_confidence
+from analysis.stats import PairedInterval, at_confidence, p_greater, paired_t_interval
 from analysis.tables import POOLED
 from jobs.config import VerdictSpec
 
@@ -46,29 +52,59 @@ POOLED_ROW = "Act 2: no ttr effect (pooled, normalised)"
 WEAK = "planner too weak"
 
 
-def _planner(act: Act, env: str, cells: pd.DataFrame, frac: float) -> Verdict:
-    base = Verdict(PLANNER, f"{env} / every schedule", "smallest mean return / reference return (F-blind, F)",
-                   "every share >= act2_planner_frac", frac, f"act2_planner_frac={frac:g}")
+def _planner(act: Act, env: str, cells: pd.DataFrame, seeds: pd.DataFrame | None, frac: float,
+             alpha: float) -> Verdict:
+    """The planner check of ``env``: per (schedule, rung F-blind / F) the evaluation seeds' mean returns divided by
+    the env's reference return (``seeds``: `analysis.act2.seed_means` rows), each shown above ``frac`` by a
+    one-sided t at ``alpha`` (its lower limit >= frac); fails when some share's one-sided upper limit lies below
+    ``frac`` (shown too weak). The row shows the deciding share (the lowest lower limit)."""
+    base = Verdict(PLANNER, f"{env} / every schedule", "mean return / reference return (the deciding rung)",
+                   f"one-sided t: every F-blind and F share > act2_planner_frac, alpha={alpha:g}", frac,
+                   f"act2_planner_frac={frac:g} x reference return")
     if act.table is None:
         return not_run(base, act.absent)
     ref = float(cells["reference"].iloc[0]) if len(cells) else math.nan
-    shares = [(f"{r['schedule']} {rung}", float(r[rung]) / ref) for _, r in cells.iterrows()
-              for rung in ("F-blind", "F") if math.isfinite(float(r[rung]))] if ref > 0 else []
     if not math.isfinite(ref):
         return Verdict(**{**asdict(base), "verdict": NOT_RUN if not len(cells) else UNDECIDED,
                           "reason": "no reference return for this env"})
     if ref <= 0:
         return Verdict(**{**asdict(base), "verdict": UNDECIDED,
                           "reason": f"reference return {ref:.4g} is not positive: no share can be stated"})
-    if not shares:
+    mine = seeds[(seeds["env"] == env) & seeds["rung"].isin(["F-blind", "F"])] if seeds is not None else seeds
+    if mine is None or mine.empty:
         return not_run(base, NOT_DONE)
-    where, low = min(shares, key=lambda kv: kv[1])
-    verdict = HOLDS if low >= frac else FAILS
-    reason = (f"every learned planner reaches >= {frac:g} of the reference {ref:.4g} (smallest: {where}, {low:.3g})"
-              if verdict == HOLDS else f"{WEAK}: {where} reaches {low:.3g} of the reference {ref:.4g} "
-                                       f"(< act2_planner_frac {frac:g})")
-    return act.complete(Verdict(**{**asdict(base), "setting": f"{env} / every schedule ({where})", "estimate": low,
-                                   "n": len(shares), "verdict": verdict, "reason": reason}), {"env": env})
+    ivs = {}
+    for (schedule, rung), g in mine.dropna(subset=["value"]).groupby(["schedule", "rung"], sort=False):
+        v = g["value"].to_numpy(float) / ref
+        ivs[f"{schedule} {rung}"] = at_confidence(paired_t_interval(v, np.zeros(len(v))), 1.0 - alpha)
+    if not ivs:
+        return not_run(base, NOT_DONE)
+
+    def lower(iv: PairedInterval) -> float:   # the one-sided 1 - alpha lower limit; -inf without a spread
+        return at_confidence(iv, 1.0 - 2.0 * alpha).low if iv.n >= 2 and math.isfinite(iv.sd) else -math.inf
+
+    where = min(ivs, key=lambda k: (lower(ivs[k]), ivs[k].mean))
+    iv = ivs[where]
+    upper = {k: at_confidence(v, 1.0 - 2.0 * alpha).high for k, v in ivs.items() if v.n >= 2 and math.isfinite(v.sd)}
+    weak = [k for k, u in upper.items() if u < frac]
+    if weak:
+        where, iv = weak[0], ivs[weak[0]]
+        verdict, reason = FAILS, (f"{WEAK}: {where} reaches {iv.mean:.3g} of the reference {ref:.4g}, its one-sided "
+                                  f"upper limit {upper[where]:.3g} < act2_planner_frac {frac:g}")
+    elif iv.n < 2:
+        verdict, reason = UNDECIDED, (f"{where}: {iv.mean:.3g} of the reference {ref:.4g} from {iv.n} evaluation "
+                                      "seed: a share cannot be shown above act2_planner_frac")
+    elif lower(iv) >= frac:
+        verdict, reason = HOLDS, (f"every learned planner shown above {frac:g} of the reference {ref:.4g} "
+                                  f"(deciding: {where}, {iv.mean:.3g}, one-sided lower limit {lower(iv):.3g})")
+    else:
+        verdict, reason = UNDECIDED, (f"{where}: {iv.mean:.3g} of the reference {ref:.4g}, one-sided lower limit "
+                                      f"{lower(iv):.3g} < act2_planner_frac {frac:g}: not shown to control")
+    v = Verdict(**{**asdict(base), "setting": f"{env} / every schedule ({where})", "estimate": iv.mean,
+                   "low": iv.low, "high": iv.high, "n": iv.n, "p_bound": p_greater(iv, frac), "verdict": verdict,
+                   "reason": reason})
+    v = with_power(v, iv.sd, {"kind": "one_sided", "threshold": frac, "side": "above"}, alpha)
+    return act.complete(v, {"env": env})
 
 
 def _gate(v: Verdict, checks: list[Verdict]) -> Verdict:
@@ -77,7 +113,7 @@ def _gate(v: Verdict, checks: list[Verdict]) -> Verdict:
     if not bad or v.verdict == NOT_RUN:
         return v
     c = bad[0]
-    state = f"{WEAK} ({c.reason})" if c.verdict == FAILS else f"the planner check is {c.verdict} ({c.reason})"
+    state = c.reason if c.verdict == FAILS else f"the planner check is {c.verdict} ({c.reason})"
     return Verdict(**{**asdict(v), "verdict": UNDECIDED,
                       "reason": f"not judged: {state} (the data alone: {v.verdict}, {v.reason})"})
 
@@ -101,15 +137,20 @@ def normalised_pool(cells: list[tuple[PairedInterval, float]]) -> PairedInterval
     return at_confidence(base, 0.95)
 
 
-def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None) -> list[Verdict]:
+def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.DataFrame | None = None,
+                  rows: pd.DataFrame | None = None) -> list[Verdict]:
     """The planner checks, the per-cell non-superiority rows, "no cell where ttr helps" and the pooled normalised
-    equivalence per schedule (module docstring)."""
+    equivalence per schedule (module docstring). ``rows``: the control stage's result rows (per-episode
+    ``return``), which the planner check reads per evaluation seed; without them every env's check is not run
+    and so no row is judged."""
     act = Act("act2", table, spec, missing, "act2_control")
     frac, alpha = spec.act2_bound_frac, spec.alpha
     cells = table[(table["env"] != POOLED)] if table is not None else pd.DataFrame(columns=["env", "schedule"])
     envs = list(dict.fromkeys(cells["env"]))
     schedules = list(dict.fromkeys(cells["schedule"])) or ["periodic", "jitter50"]
-    checks = {env: _planner(act, env, cells[cells["env"] == env], spec.act2_planner_frac) for env in envs}
+    seeds = seed_means(rows, "control", ["env", "schedule", "rung"]) if rows is not None and not rows.empty else None
+    checks = {env: _planner(act, env, cells[cells["env"] == env], seeds, spec.act2_planner_frac, alpha)
+              for env in envs}
     rows: list[Verdict] = []
     for _, r in cells.iterrows():
         env, schedule, ref = r["env"], r["schedule"], float(r["reference"])

@@ -166,7 +166,7 @@ def test_act1_pooled_equivalence_and_slope() -> None:
 def control_rows(deltas: dict[str, list[float]], refs: dict[str, float] | None = None
                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Act 2 control rows: per env and evaluation seed A-ZOH 9, F-blind 10 + seed, F = F-blind + delta (both
-    schedules); the reference planner's return ``refs[env]`` (default 20)."""
+    schedules); the reference planner's return ``refs[env]`` (default 15)."""
     rows = []
     for env, ds in deltas.items():
         for seed, d in enumerate(ds):
@@ -175,31 +175,40 @@ def control_rows(deltas: dict[str, list[float]], refs: dict[str, float] | None =
                     rows.append({"stage": "control", "env": env, "schedule": schedule, "rung": rung,
                                  "eval_seed": seed, "metric": "return", "value": value})
     ref = pd.DataFrame([{"stage": "reference_control", "env": env, "eval_seed": 0, "metric": "return",
-                         "value": (refs or {}).get(env, 20.0)} for env in deltas])
+                         "value": (refs or {}).get(env, 15.0)} for env in deltas])
     return pd.DataFrame(rows), ref
 
 
 def test_act2_cells_and_pooled() -> None:
-    """Planner check (F-blind's mean 11 / reference 20 = 0.55 >= 0.5) holds; each cell's non-superiority within
-    bound 2.0 (10 % of 20) holds for deltas near 0; a cell with deltas ~5 (interval entirely above 2) fails it."""
-    table, _ = control_table(*control_rows({"Ant-v4": [0.01, -0.01, 0.0], "Walker2d-v4": [0.0, 0.02, -0.02]}))
-    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    """Planner check (returns 10..12 / reference 15: mean share 0.73, one-sided 95 % lower limit 0.62 >= 0.5)
+    holds; each cell's non-superiority within bound 1.5 (10 % of 15) holds for deltas near 0; a cell with deltas ~5
+    (interval entirely above 1.5) fails it."""
+    rows = control_rows({"Ant-v4": [0.01, -0.01, 0.0], "Walker2d-v4": [0.0, 0.02, -0.02]})
+    table, _ = control_table(*rows)
+    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC, rows=rows[0])}
     assert out[(V.PLANNER, "Ant-v4 / every schedule")].verdict == "holds"
-    assert out[(V.PLANNER, "Ant-v4 / every schedule")].estimate == pytest.approx(11.0 / 20.0)   # F-blind mean 11
+    assert out[(V.PLANNER, "Ant-v4 / every schedule")].estimate == pytest.approx(11.0 / 15.0, abs=0.01)
     cell = out[(V.CELL, "Ant-v4 / jitter50")]
-    assert cell.verdict == "holds" and cell.bound == pytest.approx(2.0)
+    assert cell.verdict == "holds" and cell.bound == pytest.approx(1.5)
     assert out[(V.EVERY, "every")].verdict == "holds"
     assert out[(V.POOLED_ROW, "pooled / periodic")].verdict == "holds"
     assert out[(V.POOLED_ROW, "pooled / periodic")].bound == pytest.approx(0.10)   # normalised units
-    table, _ = control_table(*control_rows({"Ant-v4": [5.0, 5.5, 5.2], "Walker2d-v4": [0.0, 0.02, -0.02]}))
-    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    rows = control_rows({"Ant-v4": [5.0, 5.5, 5.2], "Walker2d-v4": [0.0, 0.02, -0.02]})
+    table, _ = control_table(*rows)
+    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC, rows=rows[0])}
     assert out[(V.CELL, "Ant-v4 / periodic")].verdict == "fails"
     assert out[(V.CELL, "Walker2d-v4 / periodic")].verdict == "holds"
     every = out[(V.EVERY, "every")]
     assert every.verdict == "fails" and "Ant-v4 / periodic" in every.reason
-    table, _ = control_table(*control_rows({"Ant-v4": [0.1], "Walker2d-v4": [0.0]}))
-    one = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    rows = control_rows({"Ant-v4": [0.1], "Walker2d-v4": [0.0]})
+    table, _ = control_table(*rows)
+    one = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC, rows=rows[0])}
     assert one[(V.CELL, "Ant-v4 / periodic")].verdict == "undecided"   # one evaluation seed: no interval
+    assert one[(V.PLANNER, "Ant-v4 / every schedule")].verdict == "undecided"   # nor a share shown
+    # without the per-seed returns no planner check can run, so no row is judged
+    blind = V.act2_verdicts(table, SPEC)
+    assert {v.verdict for v in blind if v.prediction == V.PLANNER} == {"not run"}
+    assert "holds" not in {v.verdict for v in blind}
 
 
 def test_finetune_gate_and_after_per_arm() -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 from statsmodels.stats.weightstats import ttost_paired
 
 from analysis import verdicts as V
@@ -42,12 +43,14 @@ def test_non_superiority_holds_fails_and_is_undecided() -> None:
     assert non_superior(iv([2.0, -1.5, 0.5, 1.0]), 1.0, 0.05)[0] == "undecided"   # interval contains 0: not support
 
 
-def act2_rows(deltas: dict[str, list[float]], fblind: float, refs: dict[str, float]):
-    """Act 2 control rows (both schedules): F-blind ``fblind`` + seed, F = F-blind + delta; the references."""
+def act2_rows(deltas: dict[str, list[float]], fblind: float, refs: dict[str, float], step: float = 1.0):
+    """Act 2 control rows (both schedules): F-blind ``fblind`` + ``step`` x seed, F = F-blind + delta; the
+    references."""
     rows = []
     for env, ds in deltas.items():
         for seed, d in enumerate(ds):
-            for rung, value in (("A-ZOH", fblind - 1), ("F-blind", fblind + seed), ("F", fblind + seed + d)):
+            for rung, value in (("A-ZOH", fblind - 1), ("F-blind", fblind + step * seed),
+                                 ("F", fblind + step * seed + d)):
                 for schedule in ("periodic", "jitter50"):
                     rows.append({"stage": "control", "env": env, "schedule": schedule, "rung": rung,
                                  "eval_seed": seed, "metric": "return", "value": value})
@@ -57,11 +60,14 @@ def act2_rows(deltas: dict[str, list[float]], fblind: float, refs: dict[str, flo
 
 
 def test_the_planner_check_gates_every_act2_row_of_its_env() -> None:
-    """Ant's planner reaches 11 / 20 = 0.55 >= 0.5 of its reference (judged); Walker2d's 11 / 100 = 0.11 (too
-    weak): its cells and every pooled row are undecided, the share and the data's own verdict in the reason."""
+    """Ant's planner reaches 11 / 15 = 0.73 of its reference, one-sided lower limit 0.62 >= 0.5 (judged); Walker2d's
+    11 / 100 = 0.11, its upper limit below 0.5 (too weak): its cells and every pooled row are undecided, the share
+    and the data's own verdict in the reason. At reference 20 Ant's shares 0.5..0.6 (mean 0.55 >= 0.5) are not
+    shown above 0.5 at 3 evaluation seeds: undecided, and its rows with it."""
     deltas = {"Ant-v4": [0.01, -0.01, 0.0], "Walker2d-v4": [0.05, -0.05, 0.0]}
-    table, _ = control_table(*act2_rows(deltas, 10.0, {"Ant-v4": 20.0, "Walker2d-v4": 100.0}))
-    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC)}
+    rows = act2_rows(deltas, 10.0, {"Ant-v4": 15.0, "Walker2d-v4": 100.0})
+    table, _ = control_table(*rows)
+    out = {(v.prediction, v.setting.split(" (")[0]): v for v in V.act2_verdicts(table, SPEC, rows=rows[0])}
     assert out[(V.PLANNER, "Ant-v4 / every schedule")].verdict == "holds"
     weak = out[(V.PLANNER, "Walker2d-v4 / every schedule")]
     assert weak.verdict == "fails" and weak.estimate == pytest.approx(0.11) and "0.11" in weak.reason
@@ -72,9 +78,19 @@ def test_the_planner_check_gates_every_act2_row_of_its_env() -> None:
     assert "the data alone: holds" in cell.reason and cell.estimate == pytest.approx(0.0)
     assert out[(V.POOLED_ROW, "pooled / periodic")].verdict == "undecided"
     assert out[(V.EVERY, "every")].verdict == "undecided"
+    check = out[(V.PLANNER, "Ant-v4 / every schedule")]
+    shares = np.array([10.0, 11.0, 12.0]) / 15.0 + np.array([0.01, -0.01, 0.0]) / 15.0   # the deciding one: F
+    assert check.low < check.estimate and check.n == 3 and check.p_bound < 0.05
+    rows = act2_rows(deltas, 10.0, {"Ant-v4": 20.0, "Walker2d-v4": 100.0})
+    table, _ = control_table(*rows)
+    ant = next(v for v in V.act2_verdicts(table, SPEC, rows=rows[0]) if v.prediction == V.PLANNER)
+    assert ant.verdict == "undecided" and ant.estimate >= 0.5 and "not shown to control" in ant.reason
+    assert ant.p_bound == pytest.approx(stats.ttest_1samp(shares * 15.0 / 20.0, 0.5, alternative="greater").pvalue,
+                                        abs=0.02)
     # a reference return that is not positive: no share can be stated, so no judgement
-    table, _ = control_table(*act2_rows({"Ant-v4": [0.0, 0.01, -0.01]}, -50.0, {"Ant-v4": -10.0}))
-    check = next(v for v in V.act2_verdicts(table, SPEC) if v.prediction == V.PLANNER)
+    rows = act2_rows({"Ant-v4": [0.0, 0.01, -0.01]}, -50.0, {"Ant-v4": -10.0})
+    table, _ = control_table(*rows)
+    check = next(v for v in V.act2_verdicts(table, SPEC, rows=rows[0]) if v.prediction == V.PLANNER)
     assert check.verdict == "undecided" and "not positive" in check.reason
 
 
@@ -219,25 +235,29 @@ def test_finetunings_null_needs_its_gate_and_act1s_check() -> None:
 NULLS = ("Act 1: no", "Act 2: ttr does not help", "Act 2: no", "fine-tuning: no ttr")
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_at_smoke_like_data_no_null_of_act1_act2_or_finetuning_holds(seed: int) -> None:
+@pytest.mark.parametrize("seed, fblind", [(0, 3.0), (1, 3.0), (2, 6.0), (3, 6.0)])
+def test_at_smoke_like_data_no_null_of_act1_act2_or_finetuning_holds(seed: int, fblind: float) -> None:
     """Models that can see nothing: every rung alike up to noise (so the ordinary Act 1 cells' equivalence would
     hold on the data alone), a latched control without an effect, learned planners far below the reference, and
     fine-tuning arms that differ from teacher forcing (the gate holds) with "after" equivalent to 0. No "no effect"
-    row of Act 1, Act 2 or fine-tuning holds: each study's instrument check fails."""
+    row of Act 1, Act 2 or fine-tuning holds: each study's instrument check fails. Act 2's planners either far
+    below the reference (``fblind`` 3 of 1000) or, as in the real smoke run (Ant: 0.99 of the reference), near it
+    (6 and 8 of 7: the CEM searches residuals around the SAC policy) at 2 evaluation seeds with that spread,
+    which shows no share above 0.5."""
     rng = np.random.default_rng(seed)
     rows = pd.concat([act1_rows(0.001, seed=seed), latched(0.0, 0.001, seed + 10)], ignore_index=True)
-    deltas = {e: list(rng.normal(0.0, 0.5, size=3)) for e in ENVS}
-    act2, _ = control_table(*act2_rows(deltas, 3.0, dict.fromkeys(ENVS, 1000.0)))
+    n_eval = 3 if fblind < 5 else 2
+    deltas = {e: list(rng.normal(0.0, 0.05 if fblind > 5 else 0.5, size=n_eval)) for e in ENVS}
+    a2rows = act2_rows(deltas, fblind, dict.fromkeys(ENVS, 1000.0 if fblind < 5 else 7.0), 1.0 if fblind < 5 else 2.0)
+    act2, _ = control_table(*a2rows)
     ft = pd.DataFrame([ft_row(p, (0.01, 0.003), (0.0, 0.001)) for p in ("cutoff", "sensor_faithful")])
     tables = {"act1_prediction": prediction_table(rows)[0], "act1_latched": latched_table(rows)[0],
               "act2_control": act2, "finetune": ft}
-    out = V.verdicts_table(tables, {"act1": rows}, SPEC)
+    out = V.verdicts_table(tables, {"act1": rows, "act2": a2rows[0]}, SPEC)
     nulls = out[out["prediction"].str.startswith(NULLS)]
     assert len(nulls) >= 2 * 2 + 3 * 2 + 1 + 2 + 2 and "holds" not in set(nulls["verdict"])
     assert set(out.loc[out["prediction"] == V.CONTROL, "verdict"]) == {"fails"}
-    assert set(out.loc[out["prediction"] == V.PLANNER, "verdict"]) == {"fails"}
+    assert set(out.loc[out["prediction"] == V.PLANNER, "verdict"]) == ({"fails"} if fblind < 5 else {"undecided"})
     # the data alone would have called several of them "no effect"
-    alone = [*V.act1_verdicts(tables["act1_prediction"], rows, SPEC),
-             *V.finetune_verdicts(ft, SPEC)]
+    alone = [*V.act1_verdicts(tables["act1_prediction"], rows, SPEC), *V.finetune_verdicts(ft, SPEC)]
     assert any(v.verdict == "holds" and v.prediction.startswith(NULLS) for v in alone)

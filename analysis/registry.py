@@ -133,7 +133,7 @@ REPORTS: tuple[StudyReport, ...] = (
                       "SAC evaluation return against environment steps per env (the policies that collect Act 1's "
                       "data); band: ± one standard deviation over seeds."),
                Figure("act1_model_loss",
-                      lambda r, table, path: figures.model_loss_figure(r.curve(*ACT1_TRAIN), path),
+                      lambda r, table, path: figures.model_loss_figure(ordinary(r.curve(*ACT1_TRAIN)), path),
                       "World-model validation loss against epoch per env and rung; band: ± one standard deviation "
                       "over schedules and seeds."))),
         Table("act1_dose_response", "Act 1 — dose-response: Δ(ttr) from periodic to jitter50",
@@ -290,7 +290,11 @@ VERDICTS_TITLE = "Verdicts — the predicted ordering, checked"
 VERDICTS_CAPTION = ("One row per prediction of the method: the statistic (estimate, its two-sided 1 - alpha paired-t "
                     "interval low..high, n pairs), the bound (profile `verdicts`), the test, p_bound (TOST p, or "
                     "the one-sided test against the bound) and the verdict: holds, fails, undecided (the interval "
-                    "is too wide to decide) or not run. The rules are in analysis/verdicts.py.")
+                    "is too wide to decide, or the study's own instrument check does not hold) or not run; mde: the "
+                    "smallest effect the row's test detects with 80 % power at its n and observed sd; n_needed "
+                    "(undecided rows): the pairs, in the row's unit n, at which it would decide with 80 % power. The "
+                    "rules are in "
+                    "analysis/verdicts.py, the power in analysis/power.py (docs/METHOD.md §9).")
 
 
 def verdict_tally(table: pd.DataFrame) -> str:

@@ -150,4 +150,5 @@ def verdicts_table(tables: Mapping[str, pd.DataFrame], rows: Mapping[str, pd.Dat
                 *finetune_verdicts(tables.get("finetune"), spec, missing.get("finetune"), checks)]
     frame = decided_power(pd.DataFrame([asdict(v) for v in verdicts], columns=COLUMNS))
     frame["n"] = frame["n"].astype("int64")
+    frame["n_needed"] = frame["n_needed"].astype("Int64")   # a count of pairs; <NA> where no n decides or not needed
     return frame

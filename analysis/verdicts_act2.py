@@ -151,15 +151,15 @@ def act2_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.Dat
     seeds = seed_means(rows, "control", ["env", "schedule", "rung"]) if rows is not None and not rows.empty else None
     checks = {env: _planner(act, env, cells[cells["env"] == env], seeds, spec.act2_planner_frac, alpha)
               for env in envs}
-    rows: list[Verdict] = []
+    per_cell: list[Verdict] = []
     for _, r in cells.iterrows():
         env, schedule, ref = r["env"], r["schedule"], float(r["reference"])
         base = Verdict(CELL, f"{env} / {schedule}", "delta(ttr) mean return",
                        f"one-sided {100 * (1 - alpha):g} % upper limit < +bound", frac * abs(ref),
                        f"act2_bound_frac={frac:g} x reference return {ref:.4g}")
-        rows.append(_gate(act.verdict(base, act.interval(r), non_superior, {"env": env, "schedule": schedule}),
-                          [checks[env]]))
-    out = [*checks.values(), *rows, act.complete(_every(rows, act), {})]
+        per_cell.append(_gate(act.verdict(base, act.interval(r), non_superior, {"env": env, "schedule": schedule}),
+                              [checks[env]]))
+    out = [*checks.values(), *per_cell, act.complete(_every(per_cell, act), {})]
     for schedule in schedules:
         sub = cells[cells["schedule"] == schedule]
         iv = normalised_pool([(act.interval(r), float(r["reference"])) for _, r in sub.iterrows()])

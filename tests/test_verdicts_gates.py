@@ -261,3 +261,31 @@ def test_at_smoke_like_data_no_null_of_act1_act2_or_finetuning_holds(seed: int, 
     # the data alone would have called several of them "no effect"
     alone = [*V.act1_verdicts(tables["act1_prediction"], rows, SPEC), *V.finetune_verdicts(ft, SPEC)]
     assert any(v.verdict == "holds" and v.prediction.startswith(NULLS) for v in alone)
+
+
+def test_the_report_writes_the_control_table_only_where_it_is_planned_and_judges_act1_by_it(tmp_path) -> None:
+    """Through the registry: with latched rows the report writes tables/act1_latched.csv and the SAC returns in
+    act1_instrument, and Act 1's nulls hold where the control does; without them, no control table (its section
+    would be empty) and the nulls are undecided, the control "not run"."""
+    from analysis.registry import REPORTS, StageResults, write_study_reports
+
+    study = next(s for s in REPORTS if s.study == "act1")
+    policy = pd.DataFrame([{"stage": "train_policy", "env": e, "metric": "final_eval_return", "value": 1000.0 + i}
+                           for i, e in enumerate(ENVS)])
+    for with_control in (True, False):
+        rows = act1_rows(0.001)
+        if with_control:
+            rows = pd.concat([rows, latched(0.1)], ignore_index=True)
+        cells = rows[["env", "world", "schedule", "rung", "seed"]].drop_duplicates()
+        out_dir = tmp_path / str(with_control)
+        out = write_study_reports(out_dir, [study], {("act1", "evaluate"): StageResults(rows, cells),
+                                                     ("act1", "train_policy"): StageResults(policy, policy[["env"]])},
+                                  bounds=SPEC)
+        verdicts = out["verdicts"][0].set_index(["prediction", "setting"])["verdict"]
+        assert (out_dir / "tables" / "act1_latched.csv").is_file() == with_control
+        assert set(out["act1_instrument"][0]["sac_return"]) == {1000.0, 1001.0, 1002.0}
+        nulls = verdicts[verdicts.index.get_level_values(0).str.startswith("Act 1: no")]
+        assert set(nulls) == ({"holds"} if with_control else {"undecided"})
+        assert set(verdicts.loc[V.CONTROL]) == ({"holds"} if with_control else {"not run"})
+        csv = pd.read_csv(out_dir / "tables" / "verdicts.csv")
+        assert {"mde", "n_needed"} <= set(csv.columns) and csv["mde"].notna().sum() >= 4

@@ -38,8 +38,11 @@ def test_each_table_reads_only_its_declared_results(tmp_path: Path) -> None:
         inputs = {read: empty for read in study.reads}   # a builder reaching further raises KeyError
         out = write_study_reports(tmp_path / study.study, [study], inputs)
         for table in study.tables:
-            assert (tmp_path / study.study / "tables" / f"{table.name}.csv").is_file()
-            assert out[table.name][0].columns.tolist()
+            # a table with a condition (the latched control: only where it is planned) is not built without it
+            built = table.when is None or table.when(inputs)
+            assert (tmp_path / study.study / "tables" / f"{table.name}.csv").is_file() == built
+            assert out[table.name][0].columns.tolist() if built else table.name not in out
+        assert [t.name for t in study.tables if t.when is not None] in ([], ["act1_latched"])
         assert not (tmp_path / study.study / "figures").exists()   # no results, no figures
         assert out["paths"]["md"].is_file()
 

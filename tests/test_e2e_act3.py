@@ -53,8 +53,8 @@ def test_smoke_act3_end_to_end_rerun_writes_nothing(tmp_path, smoke_act3):
     assert len(runs) == 84 and all(v == ["FINISHED"] for v in runs.values())
     cli("report", "--profile", "smoke", "--root", str(root))
     table = pd.read_csv(root / "report" / "tables" / "act3_probe.csv")
-    assert list(table.columns) == ["protocol", "world", "schedule", "A-ZOH", "F-blind", "F", "target", "delta",
-                                   "half_width", "n"]
+    assert list(table.columns) == ["protocol", "world", "schedule", "A-ZOH", "F-blind", "F", "target", "A-ZOH err",
+                                   "F-blind err", "F err", "delta", "half_width", "n"]
     assert len(table) == 8 and (table["n"] == 3).all()
     assert (table.loc[table.world == "reveal", "target"] == 0).all()
     assert (table.loc[table.world == "causal", "target"] > 0).all()

@@ -289,3 +289,18 @@ def test_the_report_writes_the_control_table_only_where_it_is_planned_and_judges
         assert set(verdicts.loc[V.CONTROL]) == ({"holds"} if with_control else {"not run"})
         csv = pd.read_csv(out_dir / "tables" / "verdicts.csv")
         assert {"mde", "n_needed"} <= set(csv.columns) and csv["mde"].notna().sum() >= 4
+
+
+def test_a_planned_control_without_results_leaves_act1_waiting() -> None:
+    """The control's cells planned, none run yet: its table lists them missing, its verdict is "not run" (no
+    complete pair) and Act 1's nulls say the check has no result yet (not that it is absent from the plan)."""
+    rows = act1_rows(0.001)
+    planned = latched(0.1)[["env", "world", "schedule", "rung", "seed"]].drop_duplicates()
+    table, missing = latched_table(rows, planned)
+    assert len(missing) == 2 * 9 and (table["n"] == 0).all()
+    out = V.verdicts_table({"act1_prediction": prediction_table(rows)[0], "act1_latched": table}, {"act1": rows},
+                           SPEC, {"act1_latched": missing})
+    assert set(out.loc[out["prediction"] == V.CONTROL, "verdict"]) == {"not run"}
+    nulls = out[out["prediction"].str.startswith("Act 1: no")]
+    assert set(nulls["verdict"]) == {"undecided"}
+    assert all("(the latched control) has no result yet" in r for r in nulls["reason"])

@@ -48,9 +48,10 @@ verdicts:              # bounds of the report's verdicts (equivalence: TOST at a
   act1_bound: 0.01       # Act 1 and fine-tuning: +-0.01 slow-tier ZOH skill at k=50
   act2_bound_frac: 0.10  # Act 2: non-superiority / equivalence bound, 10 % of the env's simulator reference return
                          #   (per cell on returns; pooled rows on returns normalised by each env's reference)
-  act2_planner_frac: 0.50  # Act 2 instrument check: an env is judged only where the learned planner's mean return
-                           #   (F-blind and F) reaches 50 % of the reference planner's; below it the planner does not
-                           #   control, and "ttr does not help" would be the null of a planner that cannot use a model
+  act2_planner_frac: 0.50  # Act 2 instrument check: an env is judged only where the learned planner's return
+                           #   (F-blind and F, each schedule) is shown above 50 % of the reference planner's mean
+                           #   (one-sided t over evaluation seeds: the CEM searches residuals around SAC, so a point
+                           #   share passes even at smoke); a planner not shown to control cannot show ttr's effect
   act3_check_frac: 0.30  # Act 3 sensitivity check (sensor_faithful / causal / periodic): every rung within
                          #   target +-30 % (TOST, two-sided). The paper's F sensor-faithful is ~84 % of its target
                          #   (16 % off): it clears with 14 points of margin; an overshoot past 130 % fails

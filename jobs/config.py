@@ -202,8 +202,8 @@ class VerdictSpec(Section):
     act3_bound_frac: Annotated[float, Field(gt=0.0, le=1.0)]   # Act 3 bound: this fraction of the causal target
     act1_bound: Annotated[float, Field(gt=0.0, le=1.0)]        # Act 1 / fine-tuning bound on slow-tier ZOH skill
     act2_bound_frac: Annotated[float, Field(gt=0.0, le=1.0)]   # Act 2 bound: this fraction of the reference return
-    # Act 2's instrument check: an env is judged only where the learned planner (F-blind and F, each) reaches this
-    # fraction of the simulator reference planner's mean return (else "undecided: planner too weak")
+    # Act 2's instrument check: an env is judged only where the learned planner's return (F-blind and F, each) is
+    # shown above this fraction of the simulator reference planner's mean (one-sided t over evaluation seeds)
     act2_planner_frac: Annotated[float, Field(gt=0.0, le=1.0)]
     # Act 3's sensitivity check (sensor_faithful / causal / periodic, off P4's cell): every rung's peak separation
     # within target +- this fraction of the target, by TOST (two-sided: an overshoot fails too)

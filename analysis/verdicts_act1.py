@@ -49,10 +49,12 @@ def control_verdicts(table: pd.DataFrame | None, spec: VerdictSpec, missing: pd.
     planned = table is not None and (not table.empty or (missing is not None and len(missing)))
     act = Act("act1 latched control", table if planned else None, spec, missing, "act1_latched")
     level = level_text(spec.alpha)
+    envs = [str(e) for e in dict.fromkeys(table["env"]) if e != POOLED] if planned else []
+    env = "+".join(envs) or "HalfCheetah-v4"   # the env where nothing names one
     out = {}
     for protocol in PROTOCOLS:
-        base = Verdict(CONTROL, f"{protocol} / HalfCheetah-v4 latched / pooled",
-                       "delta(ttr) slow-tier ZOH skill k=50 (latched HalfCheetah)",
+        base = Verdict(CONTROL, f"{protocol} / {env} latched / pooled",
+                       f"delta(ttr) slow-tier ZOH skill k=50 (latched {env})",
                        f"paired t {level} interval > 0; TOST +-bound", spec.act1_bound,
                        f"act1_bound={spec.act1_bound:g} (slow-tier ZOH skill)")
         v = act.verdict(base, act.interval(control_row(table, protocol)), positive, {"protocol": protocol})

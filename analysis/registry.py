@@ -17,8 +17,9 @@ from typing import Any, NamedTuple
 
 import pandas as pd
 
-from analysis import figures
-from analysis.act1 import dose_response_table, horizon_table, prediction_table
+from analysis import figures, reading
+from analysis.act1 import dose_response_table, horizon_table, latched, ordinary, prediction_table
+from analysis.act1_control import instrument_table, latched_table
 from analysis.act2 import control_table
 from analysis.act3 import act3_probe_table
 from analysis.finetune import finetune_table
@@ -97,6 +98,7 @@ class Table:
     caption: str
     build: Callable[[Inputs], tuple[pd.DataFrame, pd.DataFrame]]   # -> (table, missing cells)
     figures: tuple[Figure, ...] = ()
+    when: Callable[[Inputs], bool] | None = None               # None: always; else built only where it says so
 
 
 @dataclass(frozen=True)
@@ -111,10 +113,10 @@ class StudyReport:
 
 ACT1, ACT2_CONTROL, ACT2_REFERENCE = ("act1", "evaluate"), ("act2", "control"), ("act2", "reference_control")
 ACT3, FINETUNE, FINETUNE_RUNS = ("act3", "probe"), ("finetune", "evaluate"), ("finetune", "finetune")
-ACT1_TRAIN, ACT1_POLICY = ("act1", "train"), ("act1", "train_policy")   # step metrics only
+ACT1_TRAIN, ACT1_POLICY = ("act1", "train"), ("act1", "train_policy")   # step metrics; the policy: its return too
 
 REPORTS: tuple[StudyReport, ...] = (
-    StudyReport("act1", (ACT1,), (
+    StudyReport("act1", (ACT1, ACT1_POLICY), (
         Table("act1_prediction", "Act 1 — open-loop prediction on MuJoCo",
               "Act 1 prediction: slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired "
               "by seed with its 95% t half-width; pooled rows pool every (env, schedule, seed) pair of a protocol.",
@@ -122,7 +124,8 @@ REPORTS: tuple[StudyReport, ...] = (
               (Figure("act1_dose_response", lambda r, table, path: figures.dose_response_figure(table, path),
                       "Δ(ttr) = F − F-blind in slow-tier ZOH skill at k=50 per env and protocol, periodic → jitter10 → "
                       "jitter50; bars: 95 % paired-t intervals over seeds."),
-               Figure("act1_skill_horizon", lambda r, table, path: figures.skill_horizon_figure(r[ACT1].rows, path),
+               Figure("act1_skill_horizon",
+                      lambda r, table, path: figures.skill_horizon_figure(ordinary(r[ACT1].rows), path),
                       "Slow-tier ZOH skill against rollout horizon k per rung and protocol, the mean over envs, "
                       "schedules and seeds (no bars)."),
                Figure("act1_sac_returns",
@@ -130,7 +133,7 @@ REPORTS: tuple[StudyReport, ...] = (
                       "SAC evaluation return against environment steps per env (the policies that collect Act 1's "
                       "data); band: ± one standard deviation over seeds."),
                Figure("act1_model_loss",
-                      lambda r, table, path: figures.model_loss_figure(r.curve(*ACT1_TRAIN), path),
+                      lambda r, table, path: figures.model_loss_figure(ordinary(r.curve(*ACT1_TRAIN)), path),
                       "World-model validation loss against epoch per env and rung; band: ± one standard deviation "
                       "over schedules and seeds."))),
         Table("act1_dose_response", "Act 1 — dose-response: Δ(ttr) from periodic to jitter50",
@@ -143,6 +146,21 @@ REPORTS: tuple[StudyReport, ...] = (
               "Act 1 delta(ttr) in slow-tier ZOH skill by rollout horizon, pooling the (env, seed) pairs of each "
               "protocol and schedule.",
               lambda r: horizon_table(*r[ACT1])),
+        Table("act1_latched", "Act 1 — instrument check: the latched HalfCheetah control",
+              "Act 1's positive control (ours, not the paper's): HalfCheetah whose actuators take the policy's command "
+              "only when a slow sensor channel refreshes (held in between), trained and evaluated as an Act 1 cell. "
+              "Slow-tier ZOH skill at k=50 (rung means over seeds) and delta = F - F-blind paired by seed with its 95% "
+              "t half-width; the pooled row per protocol is the one its verdict reads. These rows are in no other "
+              "Act 1 table.",
+              lambda r: latched_table(*r[ACT1]),
+              when=lambda r: not latched(r[ACT1].rows).empty or not latched(r[ACT1].cells).empty),
+        Table("act1_instrument", "Act 1 — the instrument: SAC returns and rung skills per env",
+              "Per env and protocol: the SAC policy's final evaluation return (the behaviour Act 1's data was "
+              "collected with; the latched control uses its env's policy), and the slow-tier ZOH skill at k=50 per "
+              "rung, mean over every (schedule, seed) of the env, with delta = F - F-blind paired by (schedule, seed) "
+              "and its 95% t half-width.",
+              lambda r: instrument_table(r[ACT1].rows, r[ACT1_POLICY].rows if ACT1_POLICY in r else None,
+                                         r[ACT1].cells)),
     ), curves=(Curve(*ACT1_POLICY, ("eval_return",)), Curve(*ACT1_TRAIN, ("val_loss",)))),
     StudyReport("act2", (ACT2_CONTROL, ACT2_REFERENCE), (
         Table("act2_control", "Act 2 — closed-loop CEM control",
@@ -242,6 +260,8 @@ def _study_sections(report_dir: Path, study: StudyReport, inputs: Inputs, out: d
     sections = []
     has_rows = not inputs[study.reads[0]].rows.empty
     for spec in study.tables:
+        if spec.when is not None and not spec.when(inputs):
+            continue
         table, missing = spec.build(inputs)
         written.update(write_table(table, report_dir / "tables", spec.name, spec.caption).values())
         out[spec.name] = (table, missing)
@@ -270,7 +290,11 @@ VERDICTS_TITLE = "Verdicts — the predicted ordering, checked"
 VERDICTS_CAPTION = ("One row per prediction of the method: the statistic (estimate, its two-sided 1 - alpha paired-t "
                     "interval low..high, n pairs), the bound (profile `verdicts`), the test, p_bound (TOST p, or "
                     "the one-sided test against the bound) and the verdict: holds, fails, undecided (the interval "
-                    "is too wide to decide) or not run. The rules are in analysis/verdicts.py.")
+                    "is too wide to decide, or the study's own instrument check does not hold) or not run; mde: the "
+                    "smallest effect the row's test detects with 80 % power at its n and observed sd; n_needed "
+                    "(undecided rows): the pairs, in the row's unit n, at which it would decide with 80 % power. The "
+                    "rules are in "
+                    "analysis/verdicts.py, the power in analysis/power.py (docs/METHOD.md §9).")
 
 
 def verdict_tally(table: pd.DataFrame) -> str:
@@ -289,38 +313,14 @@ def verdict_tally(table: pd.DataFrame) -> str:
 
 VERDICT_ORDER = ("holds", "fails", "undecided", "not run")
 P1 = "Act 3 P1: ttr helps under causal jitter"
-
-
-def verdict_reading(table: pd.DataFrame) -> str:
-    """What the positive control means for the other studies' nulls, in one line (the method: without it "no
-    effect found" cannot be told apart from an insensitive model or metric); "" without Act 1 / Act 2 rows."""
-    others = table[table["prediction"].astype(str).str.startswith(("Act 1", "Act 2"))] if not table.empty else table
-    if others.empty or (others["verdict"] == "not run").all():
-        return ""
-    p1 = table[table["prediction"] == P1]
-    if p1.empty or p1.iloc[0]["verdict"] == "not run":
-        return ("**Reading** — Act 3, the positive control, has no result here, so a \"no ttr effect\" in Act 1 "
-                "or Act 2 cannot be told apart from an insensitive model or metric.")
-    row = p1.iloc[0]
-    shown = f"Δ(ttr) {row['estimate']:.3g}, interval {row['low']:.3g}..{row['high']:.3g}, n {int(row['n'])}"
-    if row["verdict"] == "holds":
-        return (f"**Reading** — the positive control detected the predicted effect (Act 3 P1 holds: {shown}): the "
-                "same models and probe see a ttr advantage where the schedule enters the dynamics, so where Act 1 "
-                "or Act 2 find no ttr effect, that is the null of an instrument that could have seen one.")
-    nulls = "a \"no ttr effect\" in Act 1 or Act 2 cannot be told apart from an insensitive model or metric"
-    if row["verdict"] == "fails":
-        return f"**Reading** — the positive control did not detect the predicted effect (Act 3 P1 fails: {shown}), so {nulls}."
-    if str(row["reason"]).startswith("not judged: the sensitivity check"):
-        return (f"**Reading** — the positive control could not be judged (Act 3 P1: {row['reason'].split(';')[0]}), "
-                f"so {nulls}.")
-    return (f"**Reading** — the positive control has not decided yet (Act 3 P1 undecided: {shown}; "
-            f"{str(row['reason']).split(';')[0]}), so for now {nulls}.")
+verdict_reading = reading.verdict_reading   # the reading line: `analysis.reading`
 
 
 def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: VerdictSpec,
                       written: set[Path], note: str = "") -> Section:
     """The verdicts table from the built tables (``out``) and the Act 1 / Act 3 rows (per-seed statistics)."""
-    rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act3", ACT3)) if read in inputs}
+    rows = {study: inputs[read].rows for study, read in (("act1", ACT1), ("act2", ACT2_CONTROL), ("act3", ACT3))
+            if read in inputs}
     table = verdicts_table({name: t for name, (t, _) in out.items()}, rows, bounds,
                            {name: m for name, (_, m) in out.items()})
     written.update(write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION + VIEW_NOTE,

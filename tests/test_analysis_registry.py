@@ -15,7 +15,8 @@ COLS = ["key", "study", "stage", "env", "world", "schedule", "rung", "seed", "ev
 
 def test_registry_names_and_reads() -> None:
     names = [t.name for study in REPORTS for t in study.tables]
-    assert names == ["act1_prediction", "act1_dose_response", "act1_horizon", "act2_control", "act3_probe", "finetune"]
+    assert names == ["act1_prediction", "act1_dose_response", "act1_horizon", "act1_latched", "act1_instrument",
+                     "act2_control", "act3_probe", "finetune"]
     for study in REPORTS:
         assert study.study in STUDIES and study.reads[0][0] == study.study
         assert all(s in STUDIES and stage in STAGES for s, stage in study.reads)
@@ -26,7 +27,8 @@ def test_reported_by_first_read() -> None:
     assert [s.study for s in reported({("act1", "train"), ("act2", "control")})] == ["act2"]
     studies = reported({("finetune", "evaluate"), ("act1", "evaluate"), ("act3", "probe")})
     assert [s.study for s in studies] == ["act1", "act3", "finetune"]
-    assert reads_of(studies) == [("act1", "evaluate"), ("act3", "probe"), ("finetune", "evaluate"),
+    assert reads_of(studies) == [("act1", "evaluate"), ("act1", "train_policy"), ("act3", "probe"),
+                                 ("finetune", "evaluate"),
                                  ("finetune", "finetune")]   # the fine-tuning runs: base-kept counts
 
 
@@ -36,8 +38,11 @@ def test_each_table_reads_only_its_declared_results(tmp_path: Path) -> None:
         inputs = {read: empty for read in study.reads}   # a builder reaching further raises KeyError
         out = write_study_reports(tmp_path / study.study, [study], inputs)
         for table in study.tables:
-            assert (tmp_path / study.study / "tables" / f"{table.name}.csv").is_file()
-            assert out[table.name][0].columns.tolist()
+            # a table with a condition (the latched control: only where it is planned) is not built without it
+            built = table.when is None or table.when(inputs)
+            assert (tmp_path / study.study / "tables" / f"{table.name}.csv").is_file() == built
+            assert out[table.name][0].columns.tolist() if built else table.name not in out
+        assert [t.name for t in study.tables if t.when is not None] in ([], ["act1_latched"])
         assert not (tmp_path / study.study / "figures").exists()   # no results, no figures
         assert out["paths"]["md"].is_file()
 

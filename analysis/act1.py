@@ -9,14 +9,13 @@ import pandas as pd
 
 from analysis.stats import paired_t_interval
 from analysis.tables import CONTRAST, END_SCHEDULES, rung_contrast_table
-from jobs.names import PROTOCOLS, RUNGS, SCHEDULES
+from jobs.names import LATCHED, PROTOCOLS, RUNGS, SCHEDULES
 
 HEADLINE = {"metric": "zoh_skill", "tier": "slow", "horizon": 50}
 JITTER = {"periodic": 0.0, "jitter10": 0.2, "jitter50": 1.0}  # dose: jitter as a fraction of jitter50's ±50 %
 SLOPE = "slope (per jitter50)"   # the dose-response table's row of per-(env, seed) slopes
 HORIZONS = (5, 15, 50)
 HORIZON_SCHEDULES = END_SCHEDULES
-LATCHED = "latched"   # the cell field `world` of Act 1's positive control (`analysis.act1_control`)
 
 
 def ordinary(df: pd.DataFrame | None) -> pd.DataFrame | None:

@@ -4,7 +4,7 @@ beside the SAC policy's evaluation return (what the collected behaviour was).
 The latched control (ours, not the paper's; docs/METHOD.md): one MuJoCo env whose actuators take the policy's
 command only when a slow sensor channel refreshes (the command held in between), collected with that env's SAC
 policy and trained and evaluated exactly as an Act 1 cell. Its result rows are Act 1 ``evaluate`` rows with cell
-field ``world == "latched"`` (`analysis.act1.LATCHED`); every other Act 1 table excludes them.
+field ``world == "latched"`` (`jobs.names.LATCHED`); every other Act 1 table excludes them.
 """
 
 from __future__ import annotations

@@ -242,13 +242,12 @@ class StoreUnavailable(RuntimeError):
     """The root cannot be created (one line for the user)."""
 
 
-def cmd_run(args, sel: Selection) -> int:
-    from orchestrator.driver import code_version, run_grid
-    from store import ledger, manifest
-    from store.lock import DriverLock, LockHeld, command_info
+def _tracking_for_run(args, layout) -> int | None:
+    """Settle `args.tracking_uri` (a root whose last run logged to a server logs there again) and check it
+    and the Ray address answer. None when the run may go on, else its exit status (the error is said)."""
+    from store import manifest
+    from store.endpoints import http_endpoint, ray_endpoint, unreachable
     from store.redact import check_uri, display_uri, redact
-    from workers.runner import TrackingUnavailable
-    layout, jobs = sel.layout, sel.jobs
     recorded_server = None
     if not args.tracking_uri and (server := manifest.recorded_tracking_uri(layout)):
         recorded_server = server
@@ -266,7 +265,6 @@ def cmd_run(args, sel: Selection) -> int:
         print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
               "the default sqlite file lives under a local root)", file=sys.stderr)
         return 2
-    from store.endpoints import http_endpoint, ray_endpoint, unreachable
     if args.address and (why := unreachable(ray_endpoint(args.address))):
         print(f"asyncwm: error: no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
               "--head`) or leave out --address to run on a local cluster", file=sys.stderr)
@@ -277,10 +275,17 @@ def cmd_run(args, sel: Selection) -> int:
         print(f"asyncwm: error: no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
               f"(`mlflow server --host …`) or {other}", file=sys.stderr)
         return 1
-    lock, started = DriverLock(layout.root), {}
+    return None
+
+
+def _begin_run(args, sel: Selection, lock, started: dict):
+    """What runs before the first job (a run with nothing to do writes nothing): take the root, record the run."""
+    from orchestrator.driver import code_version
+    from store import ledger, manifest
+    from store.lock import command_info
+    layout = sel.layout
 
     def begin() -> None:
-        """Before the first job (a run with nothing to do writes nothing): take the root, record the run."""
         try:
             layout.ensure()
         except OSError as exc:
@@ -297,12 +302,24 @@ def cmd_run(args, sel: Selection) -> int:
             manifest.close_open_runs(layout)
         started["id"] = manifest.start_run(layout, manifest_profile(sel.profile), sel.sets, sel.study,
                                            sel.cfg.model_dump(mode="json"), code_version(), args.tracking_uri)
+    return begin
 
+
+def cmd_run(args, sel: Selection) -> int:
+    from orchestrator.driver import run_grid
+    from store import manifest
+    from store.lock import DriverLock, LockHeld
+    from workers.runner import TrackingUnavailable
+    layout = sel.layout
+    if (status := _tracking_for_run(args, layout)) is not None:
+        return status
+    lock, started = DriverLock(layout.root), {}
     outcome, summary = "crashed", None
     try:
-        summary = run_grid(sel.cfg, jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
-                           retry_failed=args.retry_failed, before_work=begin)
-        outcome = "cancelled" if summary.cancelled else "finished" if summary.ok else "failed"
+        summary = run_grid(sel.cfg, sel.jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
+                           retry_failed=args.retry_failed, before_work=_begin_run(args, sel, lock, started))
+        outcome = ("cancelled" if summary.cancelled else "stopped" if summary.stopped else
+                   "finished" if summary.ok else "failed")
     except (LockHeld, manifest.ManifestUnreadable) as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 1
@@ -320,22 +337,38 @@ def cmd_run(args, sel: Selection) -> int:
         outcome = "cancelled"
         raise
     finally:
-        if "id" in started:
-            counts = None if summary is None else {
-                "planned": summary.planned, "done": summary.skipped + len(summary.done), "ran": len(summary.done),
-                "failed": len(summary.failed), "blocked": len(summary.blocked)}
-            with contextlib.suppress(OSError):      # a full disk must not turn a clean stop into a traceback
-                manifest.end_run(layout, started["id"], outcome, counts)
-        lock.release()
+        _end_run(layout, lock, started, outcome, summary)
+    return _say_summary(args, sel, summary)
+
+
+def _end_run(layout, lock, started: dict, outcome: str, summary) -> None:
+    """The run's manifest entry closed with its outcome and counts; the root given back."""
+    from store import manifest
+    if "id" in started:
+        counts = None if summary is None else {
+            "planned": summary.planned, "done": summary.skipped + len(summary.done), "ran": len(summary.done),
+            "failed": len(summary.failed), "blocked": len(summary.blocked)}
+        with contextlib.suppress(OSError):      # a full disk must not turn a clean stop into a traceback
+            manifest.end_run(layout, started["id"], outcome, counts)
+    lock.release()
+
+
+def _say_summary(args, sel: Selection, summary) -> int:
+    """The closing lines after the progress summary; the exit status (0 all done, 1 failed/blocked/stopped,
+    130 cancelled)."""
+    from store.redact import redact
+    done = f"{summary.skipped + len(summary.done)} of {summary.planned} jobs done ({len(summary.done)} this run)"
     if summary.cancelled:
-        print(f"cancelled by {summary.cancelled}: {summary.skipped + len(summary.done)} of {summary.planned} jobs "
-              f"done ({len(summary.done)} this run); resume with: {resume_command(args, sel)}", file=sys.stderr)
+        print(f"cancelled by {summary.cancelled}: {done}; resume with: {resume_command(args, sel)}", file=sys.stderr)
         return 130
+    if summary.stopped:   # the cluster's fault: no job is recorded failed, so a plain run finishes the grid
+        print(f"asyncwm: stopped: {summary.stopped}, not a failure of any job; {done}, committed results are intact; "
+              f"resume with: {resume_command(args, sel)}", file=sys.stderr)
     if summary.failed:
         print("failed jobs (re-run them with --retry-failed; a job refused for its resources runs once the "
               "`--set` its reason names is given):", file=sys.stderr)
         from orchestrator.progress import failure_lines
-        names = {j.key: j.name for j in jobs}
+        names = {j.key: j.name for j in sel.jobs}
         for line in failure_lines([(key, names.get(key, "?"), redact(reason)) for key, reason in summary.failed.items()],
                                   "`asyncwm status --json` lists every failure"):
             print(line, file=sys.stderr)

@@ -1,12 +1,18 @@
-"""The driver: plan -> skip committed -> submit ready jobs as Ray tasks -> ray.wait loop.
+"""The driver: plan -> skip committed -> submit ready jobs to an executor -> collect their outcomes.
 
 Committed result files are the ledger of "done" (tasks die with the driver); re-running the same
-command resumes. Application failures are recorded by the worker and re-run only with
---retry-failed; their dependents are reported as blocked. The first SIGINT/SIGTERM stops
-submitting, ends the submitted tasks by shutting Ray down (they die with their owner) and marks
-their MLflow runs KILLED (the summary says `cancelled`); a second one exits the process at once
-with status 130. Workers' output goes to
-each job's log, not to this terminal.
+command resumes. The scheduling decisions are made here, against the `orchestrator.executor`
+seam (submit / wait / cancel); `RayExecutor` runs them as Ray tasks, tests use a scripted fake.
+
+A job's own failure (its exception, a NaN, bad input) is recorded by the worker and re-run only
+with --retry-failed; its dependents are reported as blocked. A failure of the cluster is no job's
+failure and records nothing: a local cluster that dies is restarted and its jobs submitted again
+(`LOCAL_RESTARTS`), a task lost with its node or worker is submitted again (`LOST_RESUBMITS`), and
+past those bounds, or when a joined cluster (--address) stops answering, the run stops with the
+reason (`RunSummary.stopped`), after which a plain `asyncwm run` resumes it. The first
+SIGINT/SIGTERM stops submitting, ends the submitted tasks (`Executor.cancel`) and marks their
+MLflow runs KILLED (the summary says `cancelled`); a second one exits the process at once with
+status 130. Workers' output goes to each job's log, not to this terminal.
 """
 
 from __future__ import annotations
@@ -18,12 +24,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from jobs.config import Profile
 from orchestrator.config import config_hash
+from orchestrator.executor import ClusterDown, RayExecutor, local_cpus, start_ray  # noqa: F401 - re-exported
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
 from orchestrator.schedule import Slots, dependents, measured_means, submission_order
@@ -34,7 +42,9 @@ from store.redact import redact
 from store.results import committed_keys
 from workers.job import Job
 
-RESIZE_S = 5.0   # a cluster joined with --address: how often the driver re-reads its size
+RESIZE_S = 5.0       # a cluster joined with --address: how often the driver re-reads its size
+LOCAL_RESTARTS = 2   # a local cluster that dies is started afresh at most this many times in one run
+LOST_RESUBMITS = 2   # a task lost with its node or worker (past Ray's retries): submitted again this often
 
 
 @dataclass
@@ -46,10 +56,11 @@ class RunSummary:
     blocked: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     cancelled: str | None = None   # the signal's name when a SIGINT/SIGTERM stopped the run
+    stopped: str | None = None     # why the cluster's fault stopped the run (no job failed of it)
 
     @property
     def ok(self) -> bool:
-        return not self.failed and not self.blocked and not self.cancelled
+        return not self.failed and not self.blocked and not self.cancelled and not self.stopped
 
 
 class StopSignal:
@@ -98,11 +109,6 @@ def code_version() -> str:
     return "asyncwm-" + version("asyncwm")
 
 
-def local_cpus(cfg: Profile) -> int:
-    """The CPUs of a local cluster this driver starts (`ray.num_cpus`, else this machine's)."""
-    return cfg.ray.num_cpus or os.cpu_count() or 1
-
-
 def refuse(layout: Layout, job: Job, reason: str, summary: RunSummary, progress: Progress) -> None:
     """`job` can never start on this cluster: a failure recorded as `unschedulable` (no failed
     computation: every run checks it again against its own settings and cluster)."""
@@ -112,31 +118,11 @@ def refuse(layout: Layout, job: Job, reason: str, summary: RunSummary, progress:
     progress.finished(job, {"status": "failed", "reason": reason, "wall_s": 0.0})
 
 
-def start_ray(cfg: Profile, address: str | None) -> bool:
-    """Connect to a cluster or start a local one bound to 127.0.0.1. Returns True if we started it.
-
-    Only a local cluster is made loopback-only (`RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`, read when Ray is first
-    imported): with it, Ray takes 127.0.0.1 as this node's IP, and a driver on a host of a real multi-host
-    cluster would then not find its own raylet, which registered with the host's address."""
-    if not address:
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # loopback-only local cluster
-    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    import ray
-
-    if ray.is_initialized():
-        return False
-    if address:
-        ray.init(address=address, logging_level="WARNING", log_to_driver=False)   # job output: job.log
-        return True
-    n = local_cpus(cfg)
-    # address="local": always a fresh local cluster, never one some other process started here
-    ray.init(address="local", num_cpus=n, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
-    return True
-
-
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
-             retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None) -> RunSummary:
+             retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None,
+             executor=None) -> RunSummary:
     """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root).
+    `executor`: what runs them (default a `RayExecutor` on `address`, else on a local cluster).
 
     Nothing under the root changes before `before_work` returns: damaged results are found first
     but moved to quarantine, and failure records cleared for `retry_failed`, only after it."""
@@ -170,7 +156,8 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
     warn_if_short(layout, jobs, todo, out)
     stop = StopSignal().install()
     try:
-        return _run(cfg, jobs, layout, address, tracking_uri, out, t_start, done, failed_before, todo, summary, stop)
+        ctx = Context(cfg, jobs, layout, tracking_uri, out, stop, t_start)
+        return _run(ctx, executor or RayExecutor(cfg, address), done, failed_before, todo, summary)
     except Exception as exc:
         stop_if_store_error(exc, layout, jobs, out)
         raise
@@ -178,157 +165,251 @@ def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None 
         stop.restore()
 
 
-def _run(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None, tracking_uri: str | None, out,
-         t_start: float, done: set[str], failed_before: dict, todo: list[Job], summary: RunSummary,
-         stop: StopSignal) -> RunSummary:
+@dataclass
+class Context:
+    """What every phase of a run reads: the plan, the root, where it logs, the terminal and the stop signal."""
+    cfg: Profile
+    jobs: list[Job]
+    layout: Layout
+    tracking_uri: str | None
+    out: object
+    stop: StopSignal
+    t_start: float
+
+
+def _runnable(ctx: Context, todo: list[Job], failed_before: dict, summary: RunSummary, progress: Progress,
+              local: bool) -> tuple[list[Job], set[str]]:
+    """The jobs this run submits, and those blocked before it starts: a job failed before (and what
+    depends on it) waits for --retry-failed; on a local cluster, whose CPUs are known before it starts,
+    a job asking for more is refused now (its GPUs are Ray's to detect: judged once it is up)."""
     for key, f in failed_before.items():
         summary.failed[key] = f.get("reason", "?")
     runnable = [j for j in todo if j.key not in failed_before]
     blocked = {j.key for j in dependents(runnable, set(failed_before))}
     runnable = [j for j in runnable if j.key not in blocked]
-    measured = measured_means(layout, jobs)   # mean walls of this plan's jobs committed by earlier runs
-    progress = Progress(jobs, done, out=out, measured=measured, t0=t_start)   # its slots: once the cluster is up
-    if address is None and runnable and not ("ray" in sys.modules and sys.modules["ray"].is_initialized()):
-        # a local cluster's CPUs are known before it starts: a job asking for more is refused now, and
-        # a run with nothing else to do starts no cluster (its GPUs are Ray's to detect: judged later)
-        cpus_here = local_cpus(cfg)
+    if local and runnable and not ("ray" in sys.modules and sys.modules["ray"].is_initialized()):
+        cpus_here = local_cpus(ctx.cfg)
         for j in runnable:
             if (reason := Slots.never_fits_local(j, cpus_here)) is not None:
-                refuse(layout, j, reason, summary, progress)
+                refuse(ctx.layout, j, reason, summary, progress)
         blocked |= {j.key for j in dependents(runnable, set(summary.failed))}
         runnable = [j for j in runnable if j.key not in summary.failed and j.key not in blocked]
+    return runnable, blocked
+
+
+def _run(ctx: Context, executor, done: set[str], failed_before: dict, todo: list[Job],
+         summary: RunSummary) -> RunSummary:
+    measured = measured_means(ctx.layout, ctx.jobs)   # mean walls of this plan's jobs committed by earlier runs
+    progress = Progress(ctx.jobs, done, out=ctx.out, measured=measured, t0=ctx.t_start)   # its slots: once up
+    runnable, blocked = _runnable(ctx, todo, failed_before, summary, progress, executor.local)
     if not runnable:   # only failed or refused jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)
-        summary.wall_s = time.perf_counter() - t_start
+        summary.wall_s = time.perf_counter() - ctx.t_start
         progress.close(summary)
         return summary
-    tracking_uri = tracking_uri or layout.mlflow_uri
-    provenance = {"profile": cfg.name, "config_hash": config_hash(cfg), "code_version": code_version(),
-                  "device": cfg.device, "driver_host": socket.gethostname()}
-    started_ray = start_ray(cfg, address)
-    stop.install()   # ray.init may install its own handlers: a Ctrl-C while MLflow opens must reach ours
-    import ray
+    return Run(ctx, executor, summary, progress, done, runnable, blocked, measured).execute()
 
-    from workers.runner import execute, open_tracking, warm_up
-    resources = ray.cluster_resources()
-    cpus = float(resources.get("CPU", 1.0))
-    per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable)) if runnable else 1.0
-    # MLflow's experiments are opened by the run's first task, in a worker (the driver never imports
-    # MLflow), while the other workers import torch and MLflow; the task is never larger than the
-    # cluster (a job that is runs alone later; this one must not wait for it)
-    tracking = ray.remote(open_tracking).options(num_cpus=min(per_job, cpus), max_retries=cfg.ray.max_retries,
-                                                 retry_exceptions=False, name="open_tracking").remote(
-        layout.location, tracking_uri, sorted({j.study for j in jobs}), sorted(committed_keys(layout)))
-    # warm only the workers the jobs ready now can keep busy (a chain of single jobs needs one);
-    # a worker first used later imports what its first job needs then
-    ready_now = sum(1 for j in runnable if not j.resources["num_gpus"] and all(d in done for d in j.dep_keys()))
-    for _ in range(int(min(ready_now, cpus // per_job)) - 1):   # never waited on: warm_up cannot fail
-        ray.remote(warm_up).options(num_cpus=per_job, name="warm_up").remote()
-    try:
-        while not ray.wait([tracking], timeout=0.5)[0]:   # a Ctrl-C while MLflow opens (a slow server) stops here
-            if stop.name:
-                if started_ray:
-                    ray.shutdown()
-                summary.cancelled = stop.name
-                summary.wall_s = time.perf_counter() - t_start
-                progress.close(summary)
-                return summary
-        exp_ids = ray.get(tracking)
-    except BaseException as exc:
-        if started_ray:
-            ray.shutdown()
-        if isinstance(exc, ray.exceptions.RayTaskError) and isinstance(exc.cause, Exception):
-            raise exc.cause from None   # the error as it was raised (Ray's wrapper adds its traceback text)
-        raise
-    stop.install()   # after ray.init, which may install its own handlers
 
-    remote = ray.remote(execute)
-    # a GPU task's worker process exits after it (a fresh CUDA context per job); `.options` cannot set
-    # max_calls, so GPU tasks go through their own remote function
-    remote_gpu = ray.remote(max_calls=1)(execute)
-    progress.slots = max(1.0, cpus // per_job)
-    pending: dict[ray.ObjectRef, Job] = {}
-    # quick leaves, then most work downstream first (critical path), and only what fits now, so Ray's
-    # queue keeps that order
-    waiting = {j.key: j for j in submission_order(jobs, runnable, measured)}
-    slots = Slots(cpus, float(resources.get("GPU", 0.0)))
-    sized_at = time.monotonic()
-    try:
-        while (waiting or pending) and not stop.name:
-            if address is not None and time.monotonic() - sized_at >= RESIZE_S:
-                # a cluster joined with --address gains and loses nodes while the run goes on (its
-                # workers may join after the driver started): what fits follows its size now
-                sized_at = time.monotonic()
-                now = ray.cluster_resources()
-                if slots.resize(float(now.get("CPU", 0.0)), float(now.get("GPU", 0.0))):
-                    progress.slots = max(1.0, slots.cpus // per_job)   # the ETA follows the cluster's size
-                    print(f"asyncwm: the Ray cluster now has {slots.cpus:g} CPU and {slots.gpus:g} GPU",
-                          file=out, flush=True)
-            for key in list(waiting):
-                j = waiting[key]
-                if any(d in summary.failed or d in blocked for d in j.dep_keys()):
-                    blocked.add(key)
-                    del waiting[key]
-                elif address is None and (reason := slots.never_fits(j)) is not None:
-                    # this local cluster never grows, and Ray would hold the task forever (a cluster
-                    # joined with --address may still gain the node it needs: there the task waits)
-                    refuse(layout, j, reason, summary, progress)
-                    del waiting[key]
-                elif all(d in done for d in j.dep_keys()) and slots.fits(j, bool(pending)):
-                    slots.take(j)
-                    task = remote_gpu if j.resources["num_gpus"] else remote
-                    ref = task.options(num_cpus=j.resources["num_cpus"], num_gpus=j.resources["num_gpus"],
-                                       max_retries=cfg.ray.max_retries, retry_exceptions=False,
-                                       name=j.name).remote(j.to_json(), layout.location, tracking_uri,
-                                                           exp_ids[j.study], provenance)
-                    pending[ref] = j
-                    progress.started(j)
-                    del waiting[key]
-            if not pending:
-                break
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
-            for ref in ready:
-                if stop.name:
-                    break   # a task that died of the same signal is no failure: cancel below
-                j = pending.pop(ref)
-                slots.give(j)
+class Run:
+    """One run from its cluster's start to its end, in named phases: `start` (the cluster, MLflow's
+    experiments, warm workers), `submit` (what is ready and fits, in `submission_order`), `collect`
+    (each ended task's `Outcome`), `stop` (cancel on a signal, else the blocked jobs; the cluster
+    left). A cluster that fails (`ClusterDown`) is not a job's failure: `recover` restarts a local
+    one (at most LOCAL_RESTARTS times) and resubmits its jobs; a joined one's run stops with the
+    resume command (`RunSummary.stopped`). A task lost with its node or worker, the cluster still
+    up, is submitted again (at most LOST_RESUBMITS times per job; after that the run stops)."""
+
+    def __init__(self, ctx: Context, executor, summary: RunSummary, progress: Progress, done: set[str],
+                 runnable: list[Job], blocked: set[str], measured: dict) -> None:
+        self.ctx, self.executor, self.summary, self.progress = ctx, executor, summary, progress
+        self.done, self.blocked = done, blocked
+        ordered = submission_order(ctx.jobs, runnable, measured)
+        self.rank = {j.key: i for i, j in enumerate(ordered)}
+        self.waiting = {j.key: j for j in ordered}
+        self.pending: dict[object, Job] = {}
+        self.tracking_uri = ctx.tracking_uri or ctx.layout.mlflow_uri
+        self.provenance = {"profile": ctx.cfg.name, "config_hash": config_hash(ctx.cfg),
+                           "code_version": code_version(), "device": ctx.cfg.device,
+                           "driver_host": socket.gethostname()}
+        self.exp_ids: dict | None = None
+        self.slots = Slots(0.0, 0.0)
+        self.per_job = max(1e-9, min(j.resources["num_cpus"] or 1.0 for j in runnable))
+        self.sized_at = time.monotonic()
+        self.restarts, self.lost = 0, Counter()
+        self.halt: str | None = None   # why the run stops before its end (no job's fault)
+
+    def execute(self) -> RunSummary:
+        try:
+            while True:
                 try:
-                    res = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001 - a system failure past Ray's retries
-                    reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                    ledger.record_failure(layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
-                                          reason, str(exc))
-                    res = {"status": "failed", "reason": reason, "wall_s": 0.0}
+                    if self.exp_ids is None and not self.start():
+                        break   # a signal while MLflow opened
+                    self.loop()
+                    break
+                except ClusterDown as exc:
+                    if not self.recover(str(exc.args[0])):
+                        break
+            return self.stop()
+        except BaseException:
+            self.executor.stop()
+            raise
+
+    # -- start ----------------------------------------------------------------------------------------------
+    def start(self) -> bool:
+        """The cluster up, MLflow's experiments open (the run's first task), one warm worker per slot the
+        jobs ready now can use. False when a signal came first."""
+        self.executor.start()
+        self.ctx.stop.install()   # ray.init may install its own handlers: a Ctrl-C while MLflow opens must reach ours
+        cpus, gpus = self.executor.capacity()
+        self.resized(cpus, gpus, say=False)
+        # the tracking task is never larger than the cluster (a job that is runs alone later; this one must not
+        # wait for it); warm only the workers the jobs ready now can keep busy (a chain of single jobs needs one)
+        ready_now = sum(1 for j in self.waiting.values()
+                        if not j.resources["num_gpus"] and all(d in self.done for d in j.dep_keys()))
+        args = (self.ctx.layout.location, self.tracking_uri, sorted({j.study for j in self.ctx.jobs}),
+                sorted(committed_keys(self.ctx.layout)))
+        self.exp_ids = self.executor.open_tracking(args, min(self.per_job, max(cpus, 1e-9)),
+                                                   (int(min(ready_now, cpus // self.per_job)) - 1, self.per_job),
+                                                   lambda: self.ctx.stop.name is not None)
+        self.ctx.stop.install()   # after ray.init, which may install its own handlers
+        return self.exp_ids is not None
+
+    def resized(self, cpus: float, gpus: float, say: bool = True) -> None:
+        if self.slots.resize(cpus, gpus):
+            self.progress.slots = max(1.0, cpus // self.per_job)   # the ETA follows the cluster's size
+            if say:
+                print(f"asyncwm: the Ray cluster now has {cpus:g} CPU and {gpus:g} GPU", file=self.ctx.out, flush=True)
+
+    def resize(self) -> None:
+        """A cluster joined with --address gains and loses nodes while the run goes on (its workers may
+        join after the driver started): what fits follows its size, read every RESIZE_S."""
+        if self.executor.local or time.monotonic() - self.sized_at < RESIZE_S:
+            return
+        self.sized_at = time.monotonic()
+        self.resized(*self.executor.capacity())
+
+    # -- submit ---------------------------------------------------------------------------------------------
+    def loop(self) -> None:
+        while (self.waiting or self.pending) and not self.ctx.stop.name and self.halt is None:
+            self.resize()
+            self.submit()
+            if not self.pending:
+                break
+            self.collect()
+            self.progress.tick(running=len(self.pending))
+
+    def submit(self) -> None:
+        """Block what waits on a failed job, refuse what never fits a local cluster, submit what is ready
+        and fits now (so Ray's own queue cannot reorder `submission_order`)."""
+        failed = self.summary.failed
+        for key in list(self.waiting):
+            j = self.waiting[key]
+            if any(d in failed or d in self.blocked for d in j.dep_keys()):
+                self.blocked.add(key)
+                del self.waiting[key]
+            elif self.executor.local and (reason := self.slots.never_fits(j)) is not None:
+                # this local cluster never grows, and Ray would hold the task forever (a cluster
+                # joined with --address may still gain the node it needs: there the task waits)
+                refuse(self.ctx.layout, j, reason, self.summary, self.progress)
+                del self.waiting[key]
+            elif all(d in self.done for d in j.dep_keys()) and self.slots.fits(j, bool(self.pending)):
+                self.slots.take(j)
+                args = (j.to_json(), self.ctx.layout.location, self.tracking_uri, self.exp_ids[j.study],
+                        self.provenance)
+                self.pending[self.executor.submit(j, args)] = j
+                self.progress.started(j)
+                del self.waiting[key]
+
+    # -- collect --------------------------------------------------------------------------------------------
+    def collect(self) -> None:
+        for handle, outcome in self.executor.wait(list(self.pending), 0.5):
+            if self.ctx.stop.name:
+                break   # a task that died of the same signal is no failure: cancelled in `stop`
+            if outcome.kind == "down":
+                raise ClusterDown(outcome.reason)   # every submitted task went with the cluster: `recover`
+            j = self.pending.pop(handle)
+            self.slots.give(j)
+            if outcome.kind == "lost":
+                self.resubmit(j, outcome.reason)
+                continue
+            if outcome.kind == "job":
+                ledger.record_failure(self.ctx.layout, j.key, {"stage": j.stage, "study": j.study, "name": j.name},
+                                      outcome.reason, outcome.detail)
+                res = {"status": "failed", "reason": outcome.reason, "wall_s": 0.0}
+            else:
+                res = outcome.result
                 raise_store_error(res)
-                if res["status"] == "done":
-                    done.add(j.key)
-                    summary.done.append(j.key)
-                else:
-                    summary.failed[j.key] = redact(res["reason"])
-                progress.finished(j, res)
-            progress.tick(running=len(pending))
-        if stop.name:
-            summary.cancelled = stop.name
-            started = cancel_pending(ray, pending, layout)
+            if res["status"] == "done":
+                self.done.add(j.key)
+                self.summary.done.append(j.key)
+            else:
+                self.summary.failed[j.key] = redact(res["reason"])
+            self.progress.finished(j, res)
+
+    def requeue(self, jobs: list[Job]) -> None:
+        """`jobs` wait to be submitted again, in their submission order; their tasks' running records go
+        (their workers are gone; a worker that still commits makes the next attempt a skip)."""
+        for j in jobs:
+            ledger.clear_running(self.ctx.layout, j.key)
+            self.progress.requeued(j)
+            self.waiting[j.key] = j
+        self.waiting = dict(sorted(self.waiting.items(), key=lambda kv: self.rank[kv[0]]))
+
+    def resubmit(self, job: Job, reason: str) -> None:
+        self.lost[job.key] += 1
+        if self.lost[job.key] > LOST_RESUBMITS:
+            self.halt = f"{job.name} lost its task {self.lost[job.key]} times ({reason})"
+            self.requeue([job])
+            return
+        print(f"asyncwm: {job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
+              f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", file=self.ctx.out, flush=True)
+        self.requeue([job])
+
+    def recover(self, reason: str) -> bool:
+        """The cluster failed: the submitted jobs wait again; a local cluster is started afresh (bounded,
+        said on the terminal) and True returned; else the run stops (`halt`) and False."""
+        lost = list(self.pending.values())
+        for j in lost:
+            self.slots.give(j)
+        self.pending.clear()
+        self.requeue(lost)
+        where = "the local Ray cluster" if self.executor.local else "the Ray cluster"
+        if not self.executor.local or self.restarts >= LOCAL_RESTARTS:
+            self.halt = f"{where} failed ({reason})" + (f" {self.restarts + 1} times" if self.restarts else "")
+            return False
+        self.restarts += 1
+        print(f"asyncwm: {where} failed ({reason}), not a failure of any job: starting a new one (restart "
+              f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", file=self.ctx.out,
+              flush=True)
+        self.executor.restart()
+        self.resized(*self.executor.capacity(), say=False)
+        return True
+
+    # -- stop -----------------------------------------------------------------------------------------------
+    def stop(self) -> RunSummary:
+        """Cancel what was submitted (a signal) or leave the cluster; the blocked jobs; the closing line."""
+        summary, pending = self.summary, self.pending
+        if self.ctx.stop.name:
+            summary.cancelled = self.ctx.stop.name
+            started = cancel_pending(pending, self.ctx.layout)
+            self.executor.cancel(list(pending))
+            if self.exp_ids is not None:
+                late = close_cancelled(pending, started, self.ctx.layout, self.tracking_uri,
+                                       list(self.exp_ids.values()), self.ctx.out)
+                summary.done += [j.key for j in pending.values() if j.key in late]
         else:   # what still waits depends, perhaps through other waiting jobs, on a failed or blocked one
-            blocked |= {j.key for j in dependents(list(waiting.values()), set(summary.failed) | blocked)}
-    finally:
-        if started_ray:
-            ray.shutdown()   # a local cluster's workers die with it; a remote one's with their owner
-    if summary.cancelled:
-        late = close_cancelled(pending, started, layout, tracking_uri, list(exp_ids.values()), out)
-        summary.done += [j.key for j in pending.values() if j.key in late]
-    summary.blocked = sorted(blocked)
-    summary.wall_s = time.perf_counter() - t_start
-    progress.close(summary)
-    return summary
+            self.executor.stop()
+            self.blocked |= {j.key for j in dependents(list(self.waiting.values()), set(summary.failed) | self.blocked)}
+            summary.stopped = self.halt
+        summary.blocked = sorted(self.blocked)
+        summary.wall_s = time.perf_counter() - self.ctx.t_start
+        self.progress.close(summary)
+        return summary
 
 
-def cancel_pending(ray, pending: dict, layout: Layout) -> set[str]:
-    """The submitted jobs that had started when the run was stopped. Nothing is `ray.cancel`ed: in Ray
-    2.61 a cancel racing the task's own completion can abort the driver ("Tried to complete task that
-    was not pending"), with or without `force`; the tasks die with `ray.shutdown()` instead (a local
-    cluster's workers with the cluster, a remote cluster's tasks with their owner, this driver)."""
+def cancel_pending(pending: dict, layout: Layout) -> set[str]:
+    """The submitted jobs that had started when the run was stopped (they end with the executor's
+    `cancel`: `RayExecutor.cancel` says how)."""
     return {r["key"] for r in ledger.running(layout)} & {j.key for j in pending.values()}
 
 

@@ -45,6 +45,11 @@ class Progress:
         self.running += 1
         self.inflight[job.key] = ((job.study, job.stage), self.clock())
 
+    def requeued(self, job: Job) -> None:
+        """`job`'s task was lost with its node or cluster: it waits to be submitted again."""
+        if self.inflight.pop(job.key, None) is not None:
+            self.running -= 1
+
     def finished(self, job: Job, res: dict) -> None:
         """`job` ended; one that never started (refused before submission) was not in flight."""
         if self.inflight.pop(job.key, None) is not None:

@@ -157,50 +157,12 @@ def select(args, command: str, layout, warn=None) -> Selection:
     explicit = any(getattr(args, name, None) is not None for name in ("profile", "sets", "study"))
     if recorded and not explicit:
         entries = recorded[-1:] if command == "run" else recorded
-        distinct: dict[tuple, dict] = {}
-        for entry in entries:          # the latest entry of each distinct (profile, sets, study)
-            profile, sets, study = _record_of(entry)
-            distinct.pop((profile, tuple(sets), study), None)
-            distinct[(profile, tuple(sets), study)] = entry
-        # one job per (study, stage, cell). A later run that plans a study differently (other --set
-        # values: some cell with another key) replaces every earlier job of that study it does not
-        # plan itself, so no table mixes two settings; then any job computed from a replaced one goes
-        jobs: dict[tuple, Job] = {}
-        cfg, runs, owner, replaced, notes = None, [], {}, set(), Counter()
-        for entry in distinct.values():
-            try:
-                cfg, planned = _entry_plan(entry)
-            except ConfigError as exc:
-                print(f"asyncwm: warning: skipping a recorded run ({describe(*_record_of(entry))}): {exc}",
-                      file=warn)
-                continue
-            keys = {j.key for j in planned}
-            changed = {j.study for j in planned if (e := jobs.get(cell_id(j))) is not None and e.key != j.key}
-            for cid, job in list(jobs.items()):
-                if job.study in changed and job.key not in keys:
-                    replaced.add(job.key)
-                    notes[describe(*_record_of(entry))] += 1
-                    del jobs[cid]
-                    owner.pop(cid, None)
-            for job in planned:
-                jobs[cell_id(job)] = job
-                owner[cell_id(job)] = len(runs)
-            runs.append(_record_of(entry))
-        stale = {j.key for j in dependents(list(jobs.values()), replaced)} if replaced else set()
-        for cid, job in list(jobs.items()):
-            if job.key in stale:
-                del jobs[cid]
-                owner.pop(cid, None)
-        runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose jobs all went: gone
-        for latest, n in notes.items():
-            print(f"asyncwm: note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
-                  f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
-                  "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", file=warn)
+        cfg, jobs, runs = _recorded_union(entries, layout, warn)
         if cfg is not None:
             if command == "run":
                 print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",
                       file=warn)
-            return Selection(layout, cfg, list(jobs.values()), runs, recorded)
+            return Selection(layout, cfg, jobs, runs, recorded)
     legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
     sets, study = list(args.sets or []), args.study or "all"
@@ -226,6 +188,51 @@ def select(args, command: str, layout, warn=None) -> Selection:
             print(f"asyncwm: warning: {layout.display} records runs of [{shown}]; using the flags given "
                   f"({describe(profile, sets, study)})", file=warn)
     return Selection(layout, cfg, jobs_list, [(profile, sets, study)], recorded)
+
+
+def _recorded_union(entries: list[dict], layout, warn) -> tuple[Profile | None, list[Job], list]:
+    """The union of the recorded runs `entries` (see the module docstring): the latest config planned, one
+    job per (study, stage, cell), and the (profile, sets, study) of each run that still owns a job."""
+    distinct: dict[tuple, dict] = {}
+    for entry in entries:          # the latest entry of each distinct (profile, sets, study)
+        profile, sets, study = _record_of(entry)
+        distinct.pop((profile, tuple(sets), study), None)
+        distinct[(profile, tuple(sets), study)] = entry
+    # one job per (study, stage, cell). A later run that plans a study differently (other --set
+    # values: some cell with another key) replaces every earlier job of that study it does not
+    # plan itself, so no table mixes two settings; then any job computed from a replaced one goes
+    jobs: dict[tuple, Job] = {}
+    cfg, runs, owner, replaced, notes = None, [], {}, set(), Counter()
+    for entry in distinct.values():
+        try:
+            cfg, planned = _entry_plan(entry)
+        except ConfigError as exc:
+            print(f"asyncwm: warning: skipping a recorded run ({describe(*_record_of(entry))}): {exc}",
+                  file=warn)
+            continue
+        keys = {j.key for j in planned}
+        changed = {j.study for j in planned if (e := jobs.get(cell_id(j))) is not None and e.key != j.key}
+        for cid, job in list(jobs.items()):
+            if job.study in changed and job.key not in keys:
+                replaced.add(job.key)
+                notes[describe(*_record_of(entry))] += 1
+                del jobs[cid]
+                owner.pop(cid, None)
+        for job in planned:
+            jobs[cell_id(job)] = job
+            owner[cell_id(job)] = len(runs)
+        runs.append(_record_of(entry))
+    stale = {j.key for j in dependents(list(jobs.values()), replaced)} if replaced else set()
+    for cid, job in list(jobs.items()):
+        if job.key in stale:
+            del jobs[cid]
+            owner.pop(cid, None)
+    runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose jobs all went: gone
+    for latest, n in notes.items():
+        print(f"asyncwm: note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
+              f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
+              "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", file=warn)
+    return cfg, list(jobs.values()), runs
 
 
 def manifest_profile(profile: str) -> str:

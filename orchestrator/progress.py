@@ -109,7 +109,8 @@ class Progress:
 
     def close(self, summary) -> None:
         print(self.line(), file=self.out)
-        verb = f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else "finished in"
+        verb = (f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else
+                "stopped after" if getattr(summary, "stopped", None) else "finished in")
         print(f"{verb} {fmt_s(summary.wall_s)}: {len(summary.done)} ran, {summary.skipped} skipped, "
               f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)
 

@@ -119,14 +119,16 @@ def refuse(layout: Layout, job: Job, reason: str, summary: RunSummary, progress:
 
 
 def run_grid(cfg: Profile, jobs: list[Job], layout: Layout, address: str | None = None, tracking_uri: str | None = None,
-             retry_failed: bool = False, out=sys.stderr, before_work: Callable[[], None] | None = None,
+             retry_failed: bool = False, out=None, before_work: Callable[[], None] | None = None,
              executor=None) -> RunSummary:
     """Run the jobs not committed yet; `before_work` is called once there is work (the CLI takes the root).
-    `executor`: what runs them (default a `RayExecutor` on `address`, else on a local cluster).
+    `executor`: what runs them (default a `RayExecutor` on `address`, else on a local cluster); `out`: the
+    terminal (default stderr).
 
     Nothing under the root changes before `before_work` returns: damaged results are found first
     but moved to quarantine, and failure records cleared for `retry_failed`, only after it."""
     t_start = time.perf_counter()
+    out = out or sys.stderr
     by_key = {j.key: j for j in jobs}
     seen = committed_keys(layout) & set(by_key)
     done, damaged = inspect_done(layout, jobs, seen)

@@ -1,9 +1,7 @@
 """The driver's decisions against a scripted executor, no Ray: submission order, refusal, blocking,
 retry, cancel, and a cluster's fault kept apart from a job's (`orchestrator.executor.Outcome`).
 
-`FakeExecutor` plays a cluster of `cpus` CPUs: each `wait` ends the oldest submitted task with the
-next outcome its script names for that job (by stage and rung / world, see `script_for`), default
-"done" (the worker's commit: a real result file, so a later run skips it). What a real Ray
+`fakes.FakeExecutor` plays a cluster (its docstring says how). What a real Ray
 cluster does with the same decision is covered by one real-Ray test each (the module docstring of
 tests/test_fault_raylet.py lists them).
 """
@@ -16,14 +14,15 @@ import signal
 from collections import Counter
 
 import pytest
+from fakes import FakeExecutor, short
 
 from orchestrator import driver
 from orchestrator.config import load_profile
-from orchestrator.executor import ClusterDown, Outcome, classify
+from orchestrator.executor import ClusterDown, classify
 from orchestrator.grid import plan
 from store import ledger
 from store.layout import Layout
-from store.results import committed_keys, write_result
+from store.results import committed_keys
 
 TINY = ["seeds=[0]", "act3.toy.episodes=12", "act3.schedules=[periodic]"]
 DEAD_SERVER = "http://127.0.0.1:9"   # nothing listens: a cancel's MLflow clean-up gives up at once
@@ -33,77 +32,6 @@ def reveal_jobs(*sets: str):
     """One world of the tiny Act 3 grid: toy_data, then trains A-ZOH, F-blind, F, each with its probe."""
     cfg = load_profile("smoke", [*TINY, *sets])
     return cfg, [j for j in plan(cfg, "act3") if "world=reveal" in j.name]
-
-
-def short(job) -> str:
-    """`toy`, `train A-ZOH`, `probe F` ... (the job's stage and rung)."""
-    rung = job.cell.get("rung")
-    return "toy" if job.stage == "toy_data" else f"{job.stage} {rung}"
-
-
-class FakeExecutor:
-    """A scripted cluster (see the module docstring). `events`: start / restart / stop / cancel, in order."""
-
-    def __init__(self, layout: Layout, cpus: float = 2, gpus: float = 0, local: bool = True,
-                 script: dict[str, list[str]] | None = None, on_wait=None) -> None:
-        self.layout, self.cpus, self.gpus, self.local = layout, cpus, gpus, local
-        self.script = {k: list(v) for k, v in (script or {}).items()}
-        self.on_wait = on_wait or (lambda n: None)
-        self.submitted: list[str] = []
-        self.running: dict[int, object] = {}
-        self.events: list[str] = []
-        self.waits = 0
-        self.max_running = 0
-        self.down_at_start: list[str] = []
-
-    def start(self) -> None:
-        self.events.append("start")
-
-    def capacity(self):
-        return self.cpus, self.gpus
-
-    def open_tracking(self, args, num_cpus, warm_ups, stopped):
-        self.warm_ups = warm_ups
-        return {study: "1" for study in args[2]}
-
-    def submit(self, job, args):
-        handle = len(self.submitted)
-        self.submitted.append(short(job))
-        self.running[handle] = job
-        self.max_running = max(self.max_running, len(self.running))
-        return handle
-
-    def wait(self, handles, timeout):
-        self.waits += 1
-        self.on_wait(self.waits)
-        handle = min(handles)
-        job = self.running[handle]
-        step = (self.script.get(short(job)) or ["done"]).pop(0)
-        if step == "down":
-            return [(handle, Outcome("down", reason="LocalRayletDiedError: The task's local raylet died."))]
-        del self.running[handle]
-        if step == "done":
-            write_result(self.layout, job.study, job.stage, job.key, [{"metric": "m", "value": 1.0}])
-            return [(handle, Outcome("result", result={"key": job.key, "status": "done", "wall_s": 0.1}))]
-        if step == "fail":   # the job's own error, recorded by the worker (workers.runner._failed)
-            ledger.record_failure(self.layout, job.key, {"stage": job.stage, "study": job.study, "name": job.name},
-                                  "FloatingPointError: loss is nan", "Traceback ...")
-            return [(handle, Outcome("result", result={"key": job.key, "status": "failed",
-                                                       "reason": "FloatingPointError: loss is nan", "wall_s": 0.1}))]
-        if step == "raise":   # the task raised out of the job's code (a RayTaskError)
-            return [(handle, Outcome("job", reason="KeyError: 'x'", detail="Traceback ... KeyError: 'x'"))]
-        assert step == "lost", step
-        return [(handle, Outcome("lost", reason="NodeDiedError: the node died"))]
-
-    def cancel(self, handles):
-        self.events.append(f"cancel {len(handles)}")
-
-    def restart(self):
-        self.events.append("restart")
-        self.running.clear()
-
-    def stop(self):
-        self.events.append("stop")
 
 
 def run(tmp_path, jobs, cfg, retry_failed=False, **fake):

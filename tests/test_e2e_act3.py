@@ -6,11 +6,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import fakes
 import pandas as pd
 import pytest
 from conftest import copy_root
 from mlflow import MlflowClient
 
+from orchestrator.cli import main
 from store.joblog import read_log
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
@@ -79,7 +81,7 @@ def nan_run(tmp_path_factory):
     return root, cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *NAN_SETS, check=False)
 
 
-def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
+def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path, monkeypatch, capsys):
     """A toy_data that can never fit the local cluster fails at once, before any cluster starts (a local
     cluster's CPUs are known beforehand); its training is blocked, and so is the probe behind the
     training (counted, not left out of the summary). Two schedules: the two refusals share one
@@ -98,9 +100,12 @@ def test_what_waits_behind_a_blocked_job_is_blocked_too(tmp_path):
     assert f"  2 jobs: {reason}" in p.stderr
     st = cli("status", "--root", str(root)).stdout
     assert st.count(reason) == 1 and f"2 jobs: {reason}" in st and st.count("toy_data world=reveal schedule=") == 2, st
-    # a refusal for resources is no failed computation: the next run with settings that fit runs it
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets)
-    assert "6 ran, 0 skipped, 0 failed, 0 blocked" in p.stderr, p.stderr
+    # a refusal for resources is no failed computation: the next run with settings that fit runs it (on a
+    # scripted executor: that a refused job runs once it fits is the driver's decision, not Ray's)
+    made = fakes.install(monkeypatch)
+    assert main(["run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets]) == 0
+    assert "6 ran, 0 skipped, 0 failed, 0 blocked" in capsys.readouterr().err
+    assert len(made[0].submitted) == 6
 
 
 def test_logs_of_a_failed_nan_job(nan_run):
@@ -119,7 +124,7 @@ def test_logs_of_a_failed_nan_job(nan_run):
     assert "last 2 lines of" in tail
 
 
-def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path, nan_run):
+def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path, nan_run, monkeypatch, capsys):
     root, p = nan_run
     sets = NAN_SETS
     assert p.returncode == 1
@@ -137,9 +142,11 @@ def test_nan_loss_fails_job_with_reason_and_blocks_dependents(tmp_path, nan_run)
     p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, check=False)
     assert "nothing" not in p.stderr and p.returncode == 1 and "re-run them with --retry-failed" in p.stderr
     assert len(runs_by_key(root)) == 2                    # not re-run without --retry-failed
-    p = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, "--retry-failed", check=False)
-    assert p.returncode == 1
-    assert sorted(s for v in runs_by_key(root).values() for s in v) == ["FAILED", "FAILED", "FINISHED"]
+    # --retry-failed submits the failed training again (on a scripted executor, where it fails again: a fresh
+    # attempt's MLflow run and record are the worker's, asserted with real Ray by tests/test_fault_worker.py)
+    made = fakes.install(monkeypatch, script={"train F": ["fail"]})
+    assert main(["run", "--profile", "smoke", "--study", "act3", "--root", str(root), *sets, "--retry-failed"]) == 1
+    assert made[0].submitted == ["train F"] and "1 jobs blocked" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("bad", [["--study", "act0"], ["--set", "act3.toy.episodes=-5"]])

@@ -425,9 +425,9 @@ def test_manifest_defaults_logs_and_union(tmp_path):
         assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
 
 
-def test_sigint_cancels_cleanly_a_second_exits_at_once_then_resume_completes(tmp_path):
-    """Ctrl-C stops the run cleanly (exit 130, nothing left running, the resume command printed); on
-    the resumed run a second Ctrl-C while it stops exits at once; the next resume completes the grid."""
+def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
+    """Ctrl-C stops the run cleanly (exit 130, nothing left running, the resume command printed); the
+    resume completes the grid, rewriting nothing committed."""
     root = tmp_path / "cancel"
     keys = planned_keys(root, *GRID28)
     assert len(keys) == 28
@@ -451,38 +451,36 @@ def test_sigint_cancels_cleanly_a_second_exits_at_once_then_resume_completes(tmp
     resume = shlex.split(out.split("resume with: ", 1)[1].splitlines()[0])
     assert resume[:2] == ["asyncwm", "run"]
 
-    # the resumed run: a second Ctrl-C while it is stopping exits at once
-    log2 = tmp_path / "resumed.log"
-    proc = start(*resume[1:], log=log2)
-    try:
-        assert wait_for(lambda: len(result_files(root)) > len(committed), proc), log2.read_text()
-        os.kill(proc.pid, signal.SIGINT)
-        assert wait_for(lambda: "stopping" in log2.read_text(), proc)
-        os.kill(proc.pid, signal.SIGINT)
-        rc = proc.wait(timeout=120)
-    finally:
-        kill_session(proc)
-    out2 = log2.read_text()
-    assert rc == 130 and "exiting now" in out2 and "Traceback" not in out2, out2
-    assert "resuming the last run recorded" in out2
-    try:   # what of its cluster is left (a worker ends its job's last write a moment later) goes too
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
-    assert workers_gone(root)
-    committed2 = result_files(root)
-    assert all(committed2[k] == t for k, t in committed.items())          # the resume rewrote nothing committed
-
+    # (a second Ctrl-C while the driver stops: test_a_second_interrupt_exits_at_once)
     p = cli(*resume[1:])
     assert "resuming the last run recorded" in p.stderr
     after = result_files(root)
     assert set(after) == keys                                             # the grid completes
-    assert all(after[k] == t for k, t in committed2.items())              # no key committed twice
+    assert all(after[k] == t for k, t in committed.items())               # no key committed twice
     assert len(list((root / "results").rglob("*.parquet"))) == 28
     runs = mlflow_runs(root)
     assert set(runs) == keys
     for statuses in runs.values():
         assert statuses.count("FINISHED") == 1 and "RUNNING" not in statuses
+
+
+def test_a_second_interrupt_exits_at_once():
+    """The driver's signal handler (`orchestrator.driver.StopSignal`): the first SIGINT says it stops and lets
+    the run wind down; a second, while it does, exits at once with status 130 (whatever the driver waits on:
+    here a sleep standing for `ray.shutdown`). Moved out of the real-Ray cancel test above: the handler is
+    the driver's, the same with or without a cluster."""
+    code = ("import os, signal, sys, time\n"
+            "from orchestrator.driver import StopSignal\n"
+            "stop = StopSignal().install()\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "print('name', stop.name, flush=True)\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "time.sleep(60)\n"
+            "print('not reached')\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=60)
+    assert p.returncode == 130 and p.stdout == "name SIGINT\n", (p.stdout, p.stderr)
+    assert "asyncwm: SIGINT: stopping (cancelling running jobs; again to exit at once)" in p.stderr
+    assert "second interrupt: exiting now" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):

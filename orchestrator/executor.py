@@ -30,6 +30,7 @@ DESIGN §4: only the job's own exception is the job's failure):
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 
@@ -68,6 +69,17 @@ def classify(exc: BaseException) -> Outcome:
     if names & set(CLUSTER_FAULTS) or "RayError" not in names:
         return Outcome("down", reason=one_line(exc), detail=str(exc))
     return Outcome("lost", reason=one_line(exc), detail=str(exc))   # NodeDied, WorkerCrashed, ObjectLost, ...
+
+
+@contextlib.contextmanager
+def cluster_call():
+    """A call to the cluster itself (its size, a submission, a wait) that raises Ray's error or loses its
+    connection means the cluster is gone (any other error is a bug here, raised as it is)."""
+    from ray.exceptions import RayError
+    try:
+        yield
+    except (RayError, ConnectionError) as exc:
+        raise ClusterDown(one_line(exc)) from None
 
 
 def start_ray(cfg, address: str | None) -> bool:
@@ -121,7 +133,8 @@ class RayExecutor:
 
     def capacity(self) -> tuple[float, float]:
         import ray
-        res = ray.cluster_resources()
+        with cluster_call():
+            res = ray.cluster_resources()
         return float(res.get("CPU", 0.0)), float(res.get("GPU", 0.0))
 
     def open_tracking(self, args: tuple, num_cpus: float, warm_ups: tuple[int, float], stopped) -> dict | None:
@@ -150,13 +163,15 @@ class RayExecutor:
 
     def submit(self, job, args: tuple):
         task = self._remote_gpu if job.resources["num_gpus"] else self._remote
-        return task.options(num_cpus=job.resources["num_cpus"], num_gpus=job.resources["num_gpus"],
-                            max_retries=self.cfg.ray.max_retries, retry_exceptions=False,
-                            name=job.name).remote(*args)
+        with cluster_call():
+            return task.options(num_cpus=job.resources["num_cpus"], num_gpus=job.resources["num_gpus"],
+                                max_retries=self.cfg.ray.max_retries, retry_exceptions=False,
+                                name=job.name).remote(*args)
 
     def wait(self, handles: list, timeout: float) -> list[tuple[object, Outcome]]:
         import ray
-        ready, _ = ray.wait(handles, num_returns=1, timeout=timeout)
+        with cluster_call():
+            ready, _ = ray.wait(handles, num_returns=1, timeout=timeout)
         out = []
         for ref in ready:
             try:

@@ -3,10 +3,12 @@
 The cluster is a real multi-node `ray.cluster_utils.Cluster` (one GCS, a raylet per node, all on
 127.0.0.1); the sweep is `asyncwm run --address <gcs>` in its own process, so it joins the cluster
 as a driver exactly as it would join a remote one. While a training runs on the second node that
-node is killed (every process of it, SIGKILL); a fresh node joins so capacity remains. The grid
-must still complete: Ray re-runs the lost task (a system failure, `max_retries`), the re-run
-resumes from the epoch checkpoint on the shared store, and MLflow ends with one FINISHED run per
-key and no RUNNING run.
+node is killed (every process of it, SIGKILL); a fresh node joins so capacity remains. Ray's own
+retries are off (`ray.max_retries=0`, tests/test_fault_worker.py covers them), so the lost task
+reaches the driver (`NodeDiedError` / `WorkerCrashedError`): a cluster's fault, not the job's
+(`orchestrator.executor.classify`). The driver submits it again, records no failure, and the grid
+completes: the re-run resumes from the epoch checkpoint on the shared store, and MLflow ends with
+one FINISHED run per key and no RUNNING run.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from store.atomic import pid_alive
 
 pytestmark = pytest.mark.slow
 
-SETS = ["--set", "seeds=[0, 1]", "--set", "train.epochs=30"]      # 8 toy_data + 24 train + 24 probe
+SETS = ["--set", "seeds=[0, 1]", "--set", "train.epochs=30",      # 8 toy_data + 24 train + 24 probe
+        "--set", "ray.max_retries=0"]
 N_JOBS = 56
 
 
@@ -141,6 +144,7 @@ def test_lose_a_node_mid_sweep_grid_completes(tmp_path, cluster, driver_proc):
     assert rc == 0, out
     assert 0 < n_at_kill < N_JOBS
     assert f"{N_JOBS} ran, 0 skipped, 0 failed, 0 blocked" in out, out
+    assert "its task was lost with its worker or node (" in out and "submitting it again (1 of 2)" in out, out
 
     keys = committed(root)
     assert len(keys) == len(set(keys)) == N_JOBS and set(keys) == planned   # every key committed exactly once

@@ -383,6 +383,9 @@ class Run:
         print(f"asyncwm: {where} failed ({reason}), not a failure of any job: starting a new one (restart "
               f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", file=self.ctx.out,
               flush=True)
+        if self.exp_ids is None:   # it failed while starting: `start` starts it again
+            self.executor.stop()
+            return True
         self.executor.restart()
         self.resized(*self.executor.capacity(), say=False)
         return True

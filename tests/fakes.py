@@ -10,7 +10,7 @@ this process use fakes (their list is returned).
 
 from __future__ import annotations
 
-from orchestrator.executor import Outcome
+from orchestrator.executor import ClusterDown, Outcome
 from store import ledger
 from store.layout import Layout
 from store.results import write_result
@@ -26,7 +26,7 @@ class FakeExecutor:
     """A scripted cluster (see the module docstring). `events`: start / restart / stop / cancel, in order."""
 
     def __init__(self, layout: Layout, cpus: float = 2, gpus: float = 0, local: bool = True,
-                 script: dict[str, list[str]] | None = None, on_wait=None) -> None:
+                 script: dict[str, list[str]] | None = None, on_wait=None, fail_starts: int = 0) -> None:
         self.layout, self.cpus, self.gpus, self.local = layout, cpus, gpus, local
         self.script = {k: list(v) for k, v in (script or {}).items()}
         self.on_wait = on_wait or (lambda n: None)
@@ -35,10 +35,13 @@ class FakeExecutor:
         self.events: list[str] = []
         self.waits = 0
         self.max_running = 0
-        self.down_at_start: list[str] = []
+        self.fail_starts = fail_starts   # the first `fail_starts` starts find no cluster
 
     def start(self) -> None:
         self.events.append("start")
+        if self.fail_starts:
+            self.fail_starts -= 1
+            raise ClusterDown("ConnectionError: the GCS did not answer")
 
     def capacity(self):
         return self.cpus, self.gpus

@@ -190,6 +190,15 @@ def test_a_local_cluster_that_keeps_dying_stops_the_run_then_a_plain_run_finishe
     assert ex.submitted == ["train F", "probe F"] and summary.ok
 
 
+def test_a_local_cluster_that_fails_to_start_is_started_again_and_a_joined_one_stops(tmp_path):
+    cfg, jobs = reveal_jobs()
+    summary, ex, _, _ = run(tmp_path, jobs, cfg, fail_starts=1)
+    assert ex.events == ["start", "stop", "start", "stop"] and summary.ok and len(summary.done) == 7
+    summary, ex, _, layout = run(tmp_path / "b", jobs, cfg, fail_starts=1, local=False)
+    assert ex.events == ["start", "stop"] and summary.stopped == "the Ray cluster failed (ConnectionError: the GCS " \
+        "did not answer)" and summary.failed == {} and ledger.failures(layout) == []
+
+
 def test_a_joined_cluster_that_goes_down_stops_at_once_without_restarting(tmp_path):
     cfg, jobs = reveal_jobs()
     summary, ex, _, layout = run(tmp_path, jobs, cfg, cpus=1, local=False, script={"toy": ["down"]})

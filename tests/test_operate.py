@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import fakes
 import pytest
 from mlflow import MlflowClient
 
@@ -264,7 +265,7 @@ def test_a_plain_run_logs_to_the_server_the_last_run_used(tmp_path, capsys):
     assert f"pass --tracking-uri sqlite:///{layout.mlflow_db} to use the root's own database instead" in err
 
 
-def test_what_changed_before_the_root_was_taken_is_read_again(tmp_path, monkeypatch):
+def test_what_changed_before_the_root_was_taken_is_read_again(tmp_path):
     """`run` reads what is committed before it takes the root (a run with nothing to do takes nothing); an
     `invalidate` in between removes a result it counted as done: it is read again once the root is held, so the
     removed job runs instead of its dependents failing on a missing input."""
@@ -278,15 +279,12 @@ def test_what_changed_before_the_root_was_taken_is_read_again(tmp_path, monkeypa
     toy, train, probe = (next(j for j in jobs if j.stage == stage) for stage in ("toy_data", "train", "probe"))
     for job in (toy, train):
         write_result(layout, job.study, job.stage, job.key, [{**job.cell, "metric": "m", "value": 1.0}])
-    seen = {}
-
-    def fake_run(cfg, jobs, layout, address, tracking_uri, out, t_start, done, failed_before, todo, summary, stop):
-        seen.update(done=set(done), todo={j.key for j in todo}, skipped=summary.skipped)
-        return summary
-
-    monkeypatch.setattr(driver, "_run", fake_run)
-    driver.run_grid(cfg, jobs, layout, before_work=lambda: layout.result_path(toy.study, toy.stage, toy.key).unlink())
-    assert seen == {"done": {train.key}, "todo": {toy.key, probe.key}, "skipped": 1}
+    ex = fakes.FakeExecutor(layout)   # a scripted cluster (tests/fakes.py)
+    summary = driver.run_grid(cfg, jobs, layout, executor=ex,
+                              before_work=lambda: layout.result_path(toy.study, toy.stage, toy.key).unlink())
+    # the removed toy_data runs again; the probe, whose training is still committed, is ready at once and, a
+    # quick leaf, goes first; the training is not run again
+    assert ex.submitted == ["probe F", "toy"] and summary.skipped == 1 and summary.ok
 
 
 def test_while_a_driver_holds_the_root_nothing_else_moves_or_removes_files(tmp_path, capsys):

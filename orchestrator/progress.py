@@ -45,6 +45,11 @@ class Progress:
         self.running += 1
         self.inflight[job.key] = ((job.study, job.stage), self.clock())
 
+    def requeued(self, job: Job) -> None:
+        """`job`'s task was lost with its node or cluster: it waits to be submitted again."""
+        if self.inflight.pop(job.key, None) is not None:
+            self.running -= 1
+
     def finished(self, job: Job, res: dict) -> None:
         """`job` ended; one that never started (refused before submission) was not in flight."""
         if self.inflight.pop(job.key, None) is not None:
@@ -104,7 +109,8 @@ class Progress:
 
     def close(self, summary) -> None:
         print(self.line(), file=self.out)
-        verb = f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else "finished in"
+        verb = (f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else
+                "stopped after" if getattr(summary, "stopped", None) else "finished in")
         print(f"{verb} {fmt_s(summary.wall_s)}: {len(summary.done)} ran, {summary.skipped} skipped, "
               f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)
 

@@ -262,7 +262,7 @@ def cmd_run(args, sel: Selection) -> int:
     except ValueError as exc:
         print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
         return 2
-    if layout.remote is not None and not args.tracking_uri:
+    if not layout.holds_database and not args.tracking_uri:
         print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
               "the default sqlite file lives under a local root)", file=sys.stderr)
         return 2
@@ -291,9 +291,9 @@ def cmd_run(args, sel: Selection) -> int:
             print(f"asyncwm: took over {layout.display} from a holder that is gone (pid {dead.get('pid', '?')} on "
                   f"{dead.get('host', '?')}, since {dead.get('since', '?')})", file=sys.stderr)
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
-            if layout.remote is None or record.get("alive") is not None:
+            if layout.lock_covers_root or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])
-        if layout.remote is None:   # (a filesystem-URI root's lock is per host: another host may drive it)
+        if layout.lock_covers_root:   # (a filesystem-URI root's lock is per host: another host may drive it)
             manifest.close_open_runs(layout)
         started["id"] = manifest.start_run(layout, manifest_profile(sel.profile), sel.sets, sel.study,
                                            sel.cfg.model_dump(mode="json"), code_version(), args.tracking_uri)
@@ -352,7 +352,7 @@ def cmd_report(args, sel: Selection) -> int:
     except ReferenceError as exc:
         print(f"asyncwm: error: {exc}", file=sys.stderr)
         return 2
-    for name, (table, missing) in ((k, v) for k, v in out.items() if k not in ("paths", "references")):
+    for name, (table, missing) in ((k, v) for k, v in out.items() if k not in ("paths", "references", "uploaded")):
         if name == "verdicts":   # its rows read the other tables: say how many wait for missing cells
             from analysis.rules import INCOMPLETE
             waiting = int(table["reason"].astype(str).str.contains(INCOMPLETE, regex=False).sum())
@@ -364,7 +364,7 @@ def cmd_report(args, sel: Selection) -> int:
         print(comparison.summary())
     print(f"report: {out['paths']['html']}")
     print(f"markdown: {out['paths']['md']}")
-    if sel.layout.remote is not None:
+    if out.get("uploaded"):
         print(f"uploaded to {sel.layout.display}/report/")
     return 0
 

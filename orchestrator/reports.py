@@ -107,5 +107,5 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
                               bounds=cfg.verdicts if cfg else None, references=references,
                               note=profile_note(profile, paper) if cfg else "",
                               title=f"asyncwm report — profile {cfg.name}" if cfg else "asyncwm report")
-    layout.push_report()   # remote root: the report also lands under <uri>/report/
+    out["uploaded"] = layout.push_report()   # files uploaded to a URI root's <uri>/report/ (0 on a local root)
     return out

@@ -30,7 +30,7 @@ class WorkerStoreError(OSError):
 
 def estimate_bytes(layout, todo, done_index: dict[str, tuple[str, str]]) -> int:
     """Rough bytes the jobs `todo` will write (see the module docstring)."""
-    measured = committed_sizes(layout, done_index) if layout.remote is None else {}
+    measured = committed_sizes(layout, done_index)
     total = 0 if layout.mlflow_db.exists() else BASE_BYTES
     for job in todo:
         seen = measured.get(job.stage)
@@ -40,9 +40,9 @@ def estimate_bytes(layout, todo, done_index: dict[str, tuple[str, str]]) -> int:
 
 def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
     """One warning line when the root's file system has less free space than the run is estimated to write."""
-    if layout.remote is not None or not todo:
+    if not todo:
         return
-    free = free_bytes(layout.root)
+    free = free_bytes(layout.root)   # artifacts are written here first (a URI root's: this node's cache)
     todo_keys = {t.key for t in todo}
     need = estimate_bytes(layout, todo, {j.key: (j.study, j.stage) for j in jobs if j.key not in todo_keys})
     if free is not None and free < need:

@@ -100,14 +100,10 @@ def describe(profile: str, sets: list[str], study: str) -> str:
 
 def root_arg(args) -> str | Path:
     """The root the flags name (a URI kept as given, credentials refused), absolute."""
-    from store.layout import local_path
-    from store.redact import check_uri
-    from store.remote import is_remote_uri
+    from store.fs import root_location
     given = getattr(args, "root", None) or os.environ.get(ROOT_ENV) or None
-    if given and is_remote_uri(given):
-        return check_uri(given, "--root")
-    if given:   # a path, or a file:// URI (a local root too)
-        return Path(local_path(given)).expanduser().resolve()
+    if given:   # a URI, a path, or a file:// URI (a local root too)
+        return root_location(given)
     if getattr(args, "profile", None):
         return Path(RUNS_DIR, profile_label(args.profile)).resolve()
     from store.manifest import latest_root
@@ -252,11 +248,10 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
     except ValueError as exc:   # credentials in a URI, an unreadable filesystem URI, a bad umask
         print(f"asyncwm: error: {redact(str(exc))}", file=err)
         return None, 2
-    if layout.remote is None:
-        from store.layout import root_problem
-        if (problem := root_problem(layout.root, must_exist, writes=command == "run")) is not None:
-            print(f"asyncwm: error: {problem[1]}", file=err)
-            return None, problem[0]
+    from store.layout import root_problem
+    if (problem := root_problem(layout, must_exist, writes=command == "run")) is not None:
+        print(f"asyncwm: error: {problem[1]}", file=err)
+        return None, problem[0]
     if command != "run":   # `run` logs where its own --tracking-uri says; the others read where its runs logged
         from store.manifest import with_recorded_server
         layout = with_recorded_server(layout)

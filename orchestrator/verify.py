@@ -126,12 +126,8 @@ def cmd_verify(args) -> int:
     except ValueError as exc:
         print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
         return 2
-    if layout.remote is not None:
-        print("asyncwm verify: error: a filesystem URI root is not verified (checksums are checked on local "
-              "roots only)", file=sys.stderr)
-        return 2
     from store.layout import root_problem
-    if (problem := root_problem(layout.root, must_exist=True)) is not None:
+    if (problem := root_problem(layout, must_exist=True)) is not None:
         print(f"asyncwm: error: {problem[1]}", file=sys.stderr)
         return problem[0]
     study = None if args.target_study == "all" else args.target_study

@@ -4,21 +4,21 @@ A commit records ``{relative path: [sha256, size]}`` of the files in the job's a
 (:func:`checksum_folder`; names starting with '.' and ``*.log`` files are not recorded) in its
 result file's schema metadata (:data:`store.results.ARTIFACTS_KEY`). :func:`check_job` lists
 what is wrong with one committed job: a result file that cannot be read, a recorded artifact
-that is missing or has another size (cheap: a footer read and a stat per file) and, with
-``full=True``, another sha256 or a row group that cannot be read. :func:`quarantine` moves a
+that is missing or has another size (cheap: a footer read and one listing of the job's folder) and,
+with ``full=True``, another sha256 or a row group that cannot be read. :func:`quarantine` moves a
 damaged job's result file and artifact folder to ``<root>/quarantine/<UTC time>-<pid>/`` under
 the same relative paths, with ``reasons.json``; nothing is ever deleted. Results committed
-before checksums were recorded are checked for readability only. On a URI root (see
-:mod:`store.remote`) the checks find nothing: reading every footer remotely is not cheap.
+before checksums were recorded are checked for readability only. Every check and move goes
+through the root's filesystem (:mod:`store.fs`), so a URI root (``s3://…``) is checked and
+quarantined in the bucket itself, exactly as a local root is on disk; only this node's cached copy
+of a set-aside job's artifacts is dropped (:meth:`store.layout.Layout.forget_artifacts`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
-import shutil
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -26,7 +26,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from store.atomic import atomic_write_json
+from store.fs import StoreFS
 from store.layout import Layout
 from store.results import ARTIFACTS_KEY, check_name
 
@@ -49,11 +49,8 @@ def artifact_folder(layout: Layout, stage: str, key: str) -> Path:
 
 
 def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
     with open(path, "rb") as fh:
-        while chunk := fh.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
+        return _sha256_stream(fh)
 
 
 def _recorded_files(folder: Path) -> list[Path]:
@@ -73,89 +70,106 @@ def checksum_folder(folder: Path) -> dict[str, list]:
     return {p.relative_to(folder).as_posix(): [sha256_file(p), p.stat().st_size] for p in _recorded_files(folder)}
 
 
-def recorded_checksums(path: Path, read_rows: bool = False) -> dict[str, list]:
-    """The checksums a result file records ({} for files written before they were recorded).
+def _sha256_stream(stream) -> str:
+    digest = hashlib.sha256()
+    while chunk := stream.read(_CHUNK):
+        digest.update(chunk)
+    return digest.hexdigest()
 
-    Raises OSError / ``pyarrow.ArrowException`` when the file cannot be read (its footer, or
-    with ``read_rows`` every row group).
+
+def recorded_checksums(fs: StoreFS, rel: str, read_rows: bool = False) -> dict[str, list]:
+    """The checksums the result file `rel` records ({} for files written before they were recorded).
+
+    FileNotFoundError when there is none; OSError / ``pyarrow.ArrowException`` when it cannot be
+    read (its footer, or with ``read_rows`` every row group).
     """
-    parquet = pq.ParquetFile(path)
-    if read_rows:
-        parquet.read()
-    metadata = parquet.schema_arrow.metadata or {}
+    with fs.open_input_file(rel) as source:
+        parquet = pq.ParquetFile(source)
+        if read_rows:
+            parquet.read()
+        metadata = parquet.schema_arrow.metadata or {}
     return json.loads(metadata[ARTIFACTS_KEY]) if ARTIFACTS_KEY in metadata else {}
 
 
-def check_job(layout: Layout, study: str, stage: str, key: str, full: bool = False) -> Damage | None:
-    """None when the committed job looks intact, else its :class:`Damage`.
+def _store_folder(layout: Layout, stage: str, key: str) -> str:
+    """The artifact folder of a job in the store (relative to the root)."""
+    return layout.rel(artifact_folder(layout, stage, key))
 
-    Always: the result file's footer reads and each recorded artifact exists with its size.
-    ``full``: also every row group reads and every artifact's sha256 matches.
+
+def check_job(layout: Layout, study: str, stage: str, key: str, full: bool = False) -> Damage | None:
+    """None when the committed job looks intact in the store, else its :class:`Damage`.
+
+    Always: the result file's footer reads and each recorded artifact exists with its size (one
+    listing of the job's folder). ``full``: also every row group reads and every artifact's sha256
+    matches (each artifact read once, from the store itself: on a URI root not the node's cache).
     """
-    if layout.remote is not None:
-        return None
-    path = layout.result_path(study, stage, key)
+    rel = layout.rel(layout.result_path(study, stage, key))
     try:
-        recorded = recorded_checksums(path, read_rows=full)
+        recorded = recorded_checksums(layout.fs, rel, read_rows=full)
     except FileNotFoundError:
         return None   # not committed (or removed meanwhile): nothing to trust or distrust
     except (OSError, pa.ArrowException, ValueError) as exc:
         first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
-        return Damage(study, stage, key, (f"unreadable result file {path}: {first}",))
-    folder = artifact_folder(layout, stage, key)
-    problems = []
-    for rel, (sha, size) in sorted(recorded.items()):
-        file = folder / rel
-        try:
-            actual = file.stat().st_size
-        except FileNotFoundError:
-            problems.append(f"missing artifact {file}")
-            continue
-        if actual != size:
-            problems.append(f"artifact {file}: {actual} bytes, {size} recorded")
-        elif full and sha256_file(file) != sha:
-            problems.append(f"artifact {file}: sha256 differs from the recorded one")
+        return Damage(study, stage, key, (f"unreadable result file {layout.display}/{rel}: {first}",))
+    problems = _artifact_problems(layout, _store_folder(layout, stage, key), recorded, full)
     return Damage(study, stage, key, tuple(problems)) if problems else None
 
 
-def quarantine(layout: Layout, damaged: list[Damage]) -> Path | None:
+def _artifact_problems(layout: Layout, folder: str, recorded: dict[str, list], full: bool) -> list[str]:
+    sizes = layout.fs.sizes(folder) if recorded else {}
+    problems = []
+    for rel, (sha, size) in sorted(recorded.items()):
+        shown = f"{layout.display}/{folder}/{rel}"
+        if rel not in sizes:
+            problems.append(f"missing artifact {shown}")
+        elif sizes[rel] != size:
+            problems.append(f"artifact {shown}: {sizes[rel]} bytes, {size} recorded")
+        elif full and _sha256_of(layout.fs, f"{folder}/{rel}") != sha:
+            problems.append(f"artifact {shown}: sha256 differs from the recorded one")
+    return problems
+
+
+def _sha256_of(fs: StoreFS, rel: str) -> str | None:
+    try:
+        with fs.fs.open_input_stream(rel) as stream:
+            return _sha256_stream(stream)
+    except OSError:
+        return None
+
+
+def quarantine(layout: Layout, damaged: list[Damage]) -> str | None:
     """Move each damaged job's result file and artifact folder aside; returns the quarantine folder.
 
-    ``<root>/quarantine/<UTC time>-<pid>/results/…`` and ``…/artifacts/<stage>/<key>/`` keep
-    their paths relative to the root; ``reasons.json`` says why. The job is then not committed.
+    ``<root>/quarantine/<UTC time>-<pid>/results/…`` and ``…/artifacts/<stage>/<key>/`` keep their
+    paths relative to the root, on the root's own filesystem (a URI root's quarantine is in the
+    bucket); ``reasons.json`` says why. The result file moves first: the job is then not committed.
+    This node's cached copy of the artifacts is dropped. Returns the folder as :attr:`Layout.display` names it.
     """
     if not damaged:
         return None
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-    target = layout.root / "quarantine" / f"{stamp}-{os.getpid()}"
+    target = f"quarantine/{stamp}-{os.getpid()}"
     moved: list[dict] = []
     for d in damaged:
         paths = []
-        for source in (layout.result_path(d.study, d.stage, d.key), artifact_folder(layout, d.stage, d.key)):
-            if source.exists():
-                dest = target / source.relative_to(layout.root)
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(source, dest)   # same file system: a rename, never a copy
-                paths.append(str(dest))
+        for source in (layout.rel(layout.result_path(d.study, d.stage, d.key)), _store_folder(layout, d.stage, d.key)):
+            paths += [f"{layout.display}/{p}" for p in layout.fs.move_tree(source, f"{target}/{source}")]
+        layout.forget_artifacts(d.stage, d.key)
         moved.append({"study": d.study, "stage": d.stage, "key": d.key, "problems": list(d.problems), "moved": paths})
-    atomic_write_json(target / "reasons.json", moved, indent=1)
-    return target
+    layout.fs.write_bytes(f"{target}/reasons.json", json.dumps(moved, indent=1).encode())
+    return f"{layout.display}/{target}"
+
+
+def has_artifacts(layout: Layout, stage: str, key: str) -> bool:
+    """Whether the store holds an artifact folder for the job (its files, or resume points)."""
+    return layout.fs.is_dir(_store_folder(layout, stage, key))
 
 
 def remove_job(layout: Layout, study: str, stage: str, key: str) -> None:
     """Delete one job's artifacts (resume points first: a crash midway leaves it visibly damaged), then its result."""
-    folder = artifact_folder(layout, stage, key)
-    if folder.exists():
-        shutil.rmtree(folder)
-    result = layout.result_path(study, stage, key)
-    if layout.remote is not None:
-        prefix = layout.rel(folder)
-        for rel in layout.remote.list_files(prefix, recursive=True):
-            layout.remote.delete(f"{prefix}/{rel}")
-        with contextlib.suppress(FileNotFoundError):
-            layout.remote.delete(layout.rel(result))
-        return
-    result.unlink(missing_ok=True)
+    layout.forget_artifacts(stage, key)
+    layout.fs.remove_tree(_store_folder(layout, stage, key))
+    layout.fs.delete_file(layout.rel(layout.result_path(study, stage, key)), missing_ok=True)
 
 
 def committed_sizes(layout, stage_of: dict[str, tuple[str, str]], sample: int = 20) -> dict[str, list[int]]:
@@ -164,13 +178,12 @@ def committed_sizes(layout, stage_of: dict[str, tuple[str, str]], sample: int = 
     for key, (study, stage) in stage_of.items():
         if len(sizes.get(stage, ())) >= sample:
             continue
-        path = layout.result_path(study, stage, key)
+        rel = layout.rel(layout.result_path(study, stage, key))
         try:
-            meta = pq.read_schema(path).metadata or {}
-            if ARTIFACTS_KEY in meta:
-                artifacts = json.loads(meta[ARTIFACTS_KEY])
-                sizes.setdefault(stage, []).append(path.stat().st_size + sum(s for _, s in artifacts.values()))
-        except (OSError, ValueError):
+            artifacts = recorded_checksums(layout.fs, rel)
+            if artifacts:
+                sizes.setdefault(stage, []).append(layout.fs.info(rel).size + sum(s for _, s in artifacts.values()))
+        except (OSError, pa.ArrowException, ValueError):
             continue
     return sizes
 

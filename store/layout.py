@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import os
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow.fs as pafs
+
+from store.fs import SAME_FOLDER, StoreFS, local_path, open_root  # noqa: F401  (local_path: re-exported)
 from store.redact import check_uri, display_uri
-from store.remote import COMPLETE, RemoteRoot, is_remote_uri
+from store.remote import RemoteRoot
 
 UMASK_ENV = "ASYNCWM_UMASK"
 DEFAULT_UMASK = 0o077   # owner-only: files 0600, folders 0700
@@ -33,15 +36,6 @@ def store_umask() -> int:
     return value
 
 
-def local_path(root: str | os.PathLike) -> str:
-    """A local root as a path: ``file:///x/y`` -> ``/x/y`` (percent-escapes decoded); a path as it is."""
-    root = str(root)
-    if root.startswith("file://"):
-        from urllib.parse import unquote, urlparse
-        return unquote(urlparse(root).path)
-    return root
-
-
 @dataclass(frozen=True)
 class Layout:
     """Where everything a profile writes lives.
@@ -55,31 +49,37 @@ class Layout:
 
     Properties only compute paths; :meth:`artifacts_dir` and :meth:`ensure` create folders.
 
-    ``root`` may also be a pyarrow filesystem URI (``s3://bucket/prefix?…``): then
-    :attr:`remote` holds the filesystem, results and ledger records live there, and ``root``
-    is this node's cache folder for artifacts and the report (see :mod:`store.remote`).
+    :attr:`fs` (a :class:`store.fs.StoreFS`) is how the store is read and written, whatever the root
+    is: :func:`store.fs.open_root` opens it. ``root`` is the local folder this process works in: the
+    root itself, or for a pyarrow filesystem URI root (``s3://bucket/prefix?…``) this node's cache
+    folder for artifacts and the report, with :attr:`remote` its mirror (see :mod:`store.remote`).
     """
 
     root: Path
     tracking_uri_override: str | None = None
-    remote: RemoteRoot | None = None
+    fs: StoreFS = field(init=False, repr=False, compare=False)
+    remote: RemoteRoot | None = field(init=False, default=None, repr=False, compare=False)
+    mirror: object = field(init=False, repr=False, compare=False)   # store.fs.SameFolder or the RemoteRoot
+    location: str = field(init=False, compare=False)
+    #: the driver lock (``driver.lock`` in :attr:`root`) excludes every other driver of the store: true on a
+    #: local folder; a URI root's lock is in this node's cache, so another host may drive the store meanwhile
+    lock_covers_root: bool = field(init=False, compare=False)
+    #: the root can hold the default tracking database (``mlflow.db``, sqlite on a local folder)
+    holds_database: bool = field(init=False, compare=False)
 
     def __post_init__(self) -> None:
         os.umask(store_umask())   # the store's files and folders (and the node cache) get its modes
         if self.tracking_uri_override:
             check_uri(self.tracking_uri_override, "tracking URI")
-        if self.remote is None and is_remote_uri(self.root):
-            object.__setattr__(self, "remote", RemoteRoot(str(self.root)))
-        if self.remote is not None:
-            object.__setattr__(self, "root", self.remote.cache)
-            return
-        # Absolute, so that a sqlite URI and file URIs stay valid whatever the worker's cwd.
-        object.__setattr__(self, "root", Path(local_path(self.root)).expanduser().resolve())
+        opened = open_root(self.root)
+        for name, value in (("fs", opened.fs), ("remote", opened.remote), ("root", opened.workdir),
+                            ("location", opened.location), ("mirror", opened.remote or SAME_FOLDER),
+                            ("lock_covers_root", opened.on_this_host), ("holds_database", opened.on_this_host)):
+            object.__setattr__(self, name, value)
 
-    @property
-    def location(self) -> str:
-        """What names this store to other processes and nodes: the URI, or the absolute path."""
-        return self.remote.uri if self.remote is not None else str(self.root)
+    def with_tracking(self, uri: str | None) -> Layout:
+        """This root with another tracking URI."""
+        return Layout(self.location, uri)
 
     @property
     def display(self) -> str:
@@ -100,35 +100,31 @@ class Layout:
         return self.results_dir / f"study={study}" / f"stage={stage}" / f"{key}.parquet"
 
     def artifacts_dir(self, stage: str, key: str, create: bool = True) -> Path:
-        """``<root>/artifacts/<stage>/<key>/``, created on demand.
+        """``<root>/artifacts/<stage>/<key>/`` as this process sees it, created on demand.
 
-        Remote root: ``create=False`` asks for a dependency's committed artifacts, downloaded
-        into the cache unless a complete copy is there; ``create=True`` is the job's own folder
-        (the cache's copy, holding this node's resume points, or the remote one if none).
+        On a URI root (:attr:`mirror`) ``create=False`` asks for a dependency's committed artifacts,
+        downloaded into the cache unless a complete copy is there; ``create=True`` is the job's own
+        folder (the cache's copy, holding this node's resume points, or the remote one if none).
         """
         path = self.root / "artifacts" / stage / key
-        if self.remote is not None:
-            rel = self.rel(path)
-            if not create and not (path / COMPLETE).exists():
-                self.remote.pull_dir(rel, path)
-            elif create and not path.exists():
-                self.remote.pull_dir(rel, path)
+        self.mirror.fetch(self.rel(path), path, own=create)
         if create:
             path.mkdir(parents=True, exist_ok=True)
         return path
 
     def push_artifacts(self, stage: str, key: str) -> int:
-        """Remote root: upload the job's own artifact folder (before its result commits)."""
+        """Upload the job's own artifact folder to a URI root before its result commits (a local root's
+        folder is the store's own: 0)."""
         path = self.root / "artifacts" / stage / key
-        if self.remote is None or not path.is_dir():
-            return 0
-        return self.remote.push_dir(path, self.rel(path))
+        return self.mirror.push_dir(path, self.rel(path)) if path.is_dir() else 0
+
+    def forget_artifacts(self, stage: str, key: str) -> None:
+        """Drop this node's cached copy of a job's artifacts (set aside or removed in the store)."""
+        self.mirror.forget(self.root / "artifacts" / stage / key)
 
     def push_report(self) -> int:
-        """Remote root: upload ``report/`` to ``<uri>/report/``."""
-        if self.remote is None or not self.report_dir.is_dir():
-            return 0
-        return self.remote.push_dir(self.report_dir, "report")
+        """Upload ``report/`` to a URI root's ``<uri>/report/``; returns how many files (0 on a local root)."""
+        return self.mirror.push_dir(self.report_dir, "report") if self.report_dir.is_dir() else 0
 
     @property
     def mlflow_db(self) -> Path:
@@ -164,18 +160,11 @@ class Layout:
 
     def ensure(self) -> Layout:
         """Create the top-level folders and the store's id (idempotent); returns ``self``."""
-        if self.remote is not None:
-            self.remote.make_dirs(["results", "ledger/running", "ledger/failed", "artifacts"])
-        for path in (self.results_dir, self.mlartifacts, self.report_dir, self.ledger_dir):
+        self.fs.make_dirs(["results", "ledger/running", "ledger/failed", "artifacts"])
+        for path in (self.mlartifacts, self.report_dir, self.root / "artifacts"):
             path.mkdir(parents=True, exist_ok=True)
-        (self.root / "artifacts").mkdir(parents=True, exist_ok=True)
         if self.store_id is None:
-            new = uuid.uuid4().hex
-            if self.remote is not None:
-                self.remote.write_bytes(STORE_ID, new.encode())
-            else:
-                from store.atomic import atomic_write_text
-                atomic_write_text(self.root / STORE_ID, new + "\n")
+            self.fs.write_bytes(STORE_ID, (uuid.uuid4().hex + "\n").encode())
         return self
 
     @property
@@ -184,7 +173,7 @@ class Layout:
         carry it (tag ``asyncwm.root``), so stores sharing one tracking server leave each other's runs alone,
         and a store moved or copied keeps its runs. None for a store older than the id."""
         try:
-            raw = self.remote.read_bytes(STORE_ID) if self.remote is not None else (self.root / STORE_ID).read_bytes()
+            raw = self.fs.read_bytes(STORE_ID)
         except OSError:
             return None
         text = raw.decode("utf-8", errors="replace").strip()
@@ -195,55 +184,56 @@ STORE_ID = "store-id"
 STORE_MARKS: tuple[str, ...] = ("manifest.json", "results", "ledger", "mlflow.db")   # what a store holds
 
 
-def is_store(root: Path) -> bool:
-    """Whether the local folder ``root`` holds an asyncwm store (any of `STORE_MARKS`)."""
-    return any((Path(root) / mark).exists() for mark in STORE_MARKS)
+def _is_store(fs: StoreFS, rel: str = "") -> bool:
+    """Whether the folder `rel` of `fs` holds an asyncwm store (any of `STORE_MARKS`)."""
+    infos = fs.fs.get_file_info([f"{rel}/{mark}" if rel else mark for mark in STORE_MARKS])
+    return any(i.type != pafs.FileType.NotFound for i in infos)
 
 
-def stores_under(base: Path, limit: int = 8) -> list[Path]:
-    """The stores among ``base``'s immediate subfolders (e.g. ``asyncwm-runs/`` holds one per profile)."""
+def _stores_under(layout: Layout, limit: int = 8) -> list[str]:
+    """The stores among the root's immediate subfolders (e.g. ``asyncwm-runs/`` holds one per profile)."""
     try:
-        children = sorted(p for p in Path(base).iterdir() if p.is_dir())
+        children = sorted(i.base_name for i in layout.fs.children() if i.type == pafs.FileType.Directory)
     except OSError:
         return []
-    return [p for p in children if is_store(p)][:limit]
+    return [f"{layout.display}/{name}" for name in children if _is_store(layout.fs, name)][:limit]
 
 
-def _foreign(root: Path) -> list[str]:
-    """What in the folder ``root`` is neither a store's nor harmless beside one (dotfiles such as .gitkeep,
+def _foreign(layout: Layout) -> list[str]:
+    """What in the root's folder is neither a store's nor harmless beside one (dotfiles such as .gitkeep,
     profile files, a driver lock or a quarantine a store left)."""
     keep = ("driver.lock", "quarantine")
-    return sorted(p.name for p in root.iterdir()
-                  if not p.name.startswith(".") and not p.name.endswith((".yaml", ".yml")) and p.name not in keep)
+    return sorted(i.base_name for i in layout.fs.children() if not i.base_name.startswith(".")
+                  and not i.base_name.endswith((".yaml", ".yml")) and i.base_name not in keep)
 
 
-def root_problem(root: Path, must_exist: bool, writes: bool = True) -> tuple[int, str] | None:
-    """(exit status, message) when the local path ``root`` cannot be a store root for a command, else None.
+def root_problem(root: str | os.PathLike | Layout, must_exist: bool, writes: bool = True) -> tuple[int, str] | None:
+    """(exit status, message) when ``root`` (a path, a URI or a Layout) cannot be a store root for a command, else None.
 
     A file is never a root (2). A folder that holds no store: an error for a command that reads one
     (``must_exist``: 1, naming any stores one level down), and for one that ``writes`` there when it
     holds other files (2: a store never mixes with them); an absent folder, or one with nothing but dotfiles,
     profile files, a lock or a quarantine, is a new store. A command that neither needs a store nor
-    writes (``plan``) is refused only a file."""
-    root = Path(root)
-    if root.exists() and not root.is_dir():
-        return 2, f"--root {root} is a file, not a store folder"
-    if root.is_dir() and is_store(root):
+    writes (``plan``) is refused only a file. Asked through the root's filesystem (a URI prefix alike)."""
+    layout = root if isinstance(root, Layout) else Layout(root)
+    kind, shown = layout.fs.info("").type, layout.display
+    if kind == pafs.FileType.File:
+        return 2, f"--root {shown} is a file, not a store folder"
+    if kind == pafs.FileType.Directory and _is_store(layout.fs):
         return None
     if must_exist:
-        if not root.is_dir():
-            return 1, (f"no store at {root}: nothing has run there (start one with `asyncwm run --root {root} "
+        if kind != pafs.FileType.Directory:
+            return 1, (f"no store at {shown}: nothing has run there (start one with `asyncwm run --root {shown} "
                        f"--profile …`, or pass --root / set ASYNCWM_ROOT)")
-        inner = stores_under(root)
-        hint = (f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else
-                "; nothing has run there")
-        return 1, (f"no store at {root}: the folder holds no asyncwm store (no manifest.json, results/, ledger/ "
+        inner = _stores_under(layout)
+        hint = f"; the stores under it: {', '.join(inner)}" if inner else "; nothing has run there"
+        return 1, (f"no store at {shown}: the folder holds no asyncwm store (no manifest.json, results/, ledger/ "
                    f"or mlflow.db){hint}")
-    if writes and root.is_dir() and (other := _foreign(root)):
-        inner = stores_under(root)
-        hint = f"; the stores under it: {', '.join(str(p) for p in inner)}" if inner else ""
-        shown = ", ".join(other[:5]) + (", …" if len(other) > 5 else "")
-        return 2, (f"{root} holds other files ({shown}) and no asyncwm store{hint}: give a new or empty folder, "
+    if writes and kind == pafs.FileType.Directory and (other := _foreign(layout)):
+        inner = _stores_under(layout)
+        hint = f"; the stores under it: {', '.join(inner)}" if inner else ""
+        listed = ", ".join(other[:5]) + (", …" if len(other) > 5 else "")
+        return 2, (f"{shown} holds other files ({listed}) and no asyncwm store{hint}: give a new or empty folder, "
                    "or an existing store, as the root (--root or $ASYNCWM_ROOT)")
     return None
 

@@ -4,7 +4,8 @@
 study, cell name); ``ledger/failed/<key>.json`` says its last attempt failed, with the reason
 and traceback. Both are advisory: the committed result file is the only truth of "done"
 (a SIGKILLed worker never clears its running record, so :func:`running` reports whether the
-pid is still alive when it ran on this host). Every file is written atomically, and every
+pid is still alive when it ran on this host). Every file is written atomically through the root's
+filesystem (:mod:`store.fs`), and every
 string in a record is scrubbed of credentials first (:func:`store.redact.redact`).
 """
 
@@ -18,7 +19,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from store.atomic import atomic_write_text, pid_alive
+from store.atomic import pid_alive
 from store.layout import Layout
 from store.redact import redact_record
 from store.results import check_name
@@ -40,35 +41,22 @@ def _failed_dir(layout: Layout) -> Path:
 
 def _write(layout: Layout, path: Path, record: dict[str, Any]) -> Path:
     text = json.dumps(redact_record(record), indent=2, sort_keys=True, default=str) + "\n"
-    if layout.remote is not None:   # one object PUT: atomic
-        layout.remote.write_bytes(layout.rel(path), text.encode())
-        return path
-    return atomic_write_text(path, text)
+    layout.fs.write_bytes(layout.rel(path), text.encode())
+    return path
 
 
 def _read_text(layout: Layout, path: Path) -> str:
     """FileNotFoundError when absent."""
-    if layout.remote is not None:
-        return layout.remote.read_bytes(layout.rel(path)).decode("utf-8")
-    return path.read_text(encoding="utf-8")
+    return layout.fs.read_bytes(layout.rel(path)).decode("utf-8")
 
 
 def _unlink(layout: Layout, path: Path) -> None:
-    with contextlib.suppress(FileNotFoundError):
-        if layout.remote is not None:
-            layout.remote.delete(layout.rel(path))
-        else:
-            path.unlink()
+    layout.fs.delete_file(layout.rel(path), missing_ok=True)
 
 
 def _read_all(layout: Layout, directory: Path) -> list[dict[str, Any]]:
     records: list[dict[str, Any]] = []
-    try:
-        names = layout.remote.list_files(layout.rel(directory)) if layout.remote is not None else \
-            sorted(os.listdir(directory))
-    except FileNotFoundError:
-        return records
-    for name in names:
+    for name in layout.fs.list_files(layout.rel(directory)):
         if name.startswith(".") or not name.endswith(".json"):
             continue
         try:

@@ -4,9 +4,10 @@
 path), ``sets`` (the ``--set`` list), ``study``, ``config`` (the resolved profile as JSON),
 ``code_version``, ``host``, ``pid``, ``started_at``, and once the run ends ``ended_at`` and
 ``outcome`` (finished, failed, cancelled, crashed, stopped). An entry without ``outcome`` belongs
-to a driver that is running or died; the next driver to hold a local root marks such entries
-``interrupted`` (with ``noticed_at``, and no ``ended_at``: when it died is not known). Only the driver holding the root's lock writes it; every
-write replaces the whole file atomically.
+to a driver that is running or died; the next driver to hold a root whose lock covers the whole
+root (:attr:`store.layout.Layout.lock_covers_root`) marks such entries ``interrupted`` (with
+``noticed_at``, and no ``ended_at``: when it died is not known). Only the driver holding the root's
+lock writes it; every write replaces the whole file atomically (through :mod:`store.fs`).
 """
 
 from __future__ import annotations
@@ -15,12 +16,10 @@ import json
 import os
 import socket
 import uuid
-from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from store.atomic import atomic_write_text
 from store.layout import Layout
 
 MANIFEST_NAME = "manifest.json"
@@ -41,9 +40,7 @@ class ManifestUnreadable(OSError):
 def _read_raw(layout: Layout) -> tuple[bytes | None, str | None]:
     """(the manifest's bytes or None when there is none, why it cannot be read or None)."""
     try:
-        if layout.remote is not None:
-            return layout.remote.read_bytes(MANIFEST_NAME), None
-        return manifest_path(layout.root).read_bytes(), None
+        return layout.fs.read_bytes(MANIFEST_NAME), None
     except FileNotFoundError:
         return None, None
     except OSError as exc:
@@ -82,7 +79,7 @@ def with_recorded_server(layout: Layout) -> Layout:
     one already or the run used the root's own database."""
     if layout.tracking_uri_override or (server := recorded_tracking_uri(layout)) is None:
         return layout
-    return replace(layout, tracking_uri_override=server)
+    return layout.with_tracking(server)
 
 
 def problem(layout: Layout) -> str | None:
@@ -103,19 +100,13 @@ def set_aside_unreadable(layout: Layout) -> str | None:
     if not raw or _parse(raw)[1] is None:
         return None
     name = f"{MANIFEST_NAME}.unreadable-{datetime.now(UTC).strftime('%Y%m%dT%H%M%SZ')}"
-    if layout.remote is not None:
-        layout.remote.write_bytes(name, raw)
-    else:
-        os.replace(manifest_path(layout.root), Path(layout.root) / name)
+    layout.fs.move_tree(MANIFEST_NAME, name)
     return name
 
 
 def _write(layout: Layout, runs: list[dict[str, Any]]) -> None:
     text = json.dumps({"runs": runs}, indent=1, sort_keys=True, default=str) + "\n"
-    if layout.remote is not None:
-        layout.remote.write_bytes(MANIFEST_NAME, text.encode())
-    else:
-        atomic_write_text(manifest_path(layout.root), text)
+    layout.fs.write_bytes(MANIFEST_NAME, text.encode())
 
 
 def start_run(layout: Layout, profile: str, sets: list[str], study: str, config: dict[str, Any],

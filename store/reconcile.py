@@ -13,7 +13,6 @@ done whose result is gone.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from pathlib import Path
 
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
@@ -75,7 +74,7 @@ def retire_in_root(layout, jobs: Iterable, why: str, out) -> None:
         keys_by_study.setdefault(job.study, set()).add(job.key)
     if not keys_by_study:
         return
-    db = None if layout.remote is not None else Path(layout.root) / "mlflow.db"
+    db = layout.mlflow_db
     if layout.tracking_uri_override:
         from store.endpoints import tracking_server_down
         from store.redact import display_uri

@@ -2,9 +2,10 @@
 
 With a URI root every node reads and writes the same store without a shared mount:
 
-- results (Parquet) and ledger records (JSON) are written straight to the filesystem. An object
-  store PUT is atomic (an object appears whole or not at all), which gives what the local store
-  gets from temp file + rename; readers use ``pyarrow.dataset`` with the same filesystem.
+- results (Parquet), ledger records, the manifest and the quarantine go through the same
+  :class:`store.fs.StoreFS` calls as on a local root (a temp name moved into place: on an object
+  store a server-side copy, so an object appears whole or not at all); readers use
+  ``pyarrow.dataset`` with the same filesystem, and `verify` checks the objects themselves.
 - artifacts (datasets, checkpoints) are produced and consumed by the job code as local folders:
   each node keeps a cache, ``$ASYNCWM_CACHE`` (default ``~/.cache/asyncwm``) / ``<hash of the
   URI>/``. A job's own folder is uploaded when the job finishes, *before* its result commits,
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
+from store.fs import StoreFS
 from store.redact import MASK, check_uri, display_uri, redact
 
 COMPLETE = ".asyncwm-complete"   # marker: this cached folder is a full copy of the remote one
@@ -67,7 +69,7 @@ def check_key(key: str, local: Path) -> None:
 
 
 class RemoteRoot:
-    """The filesystem and base path of a URI root, plus this node's cache folder."""
+    """A URI root's filesystem (a :class:`store.fs.StoreFS` over it) and this node's cache folder."""
 
     def __init__(self, uri: str, cache_base: str | os.PathLike | None = None) -> None:
         self.uri = check_uri(uri, "store root")
@@ -76,52 +78,35 @@ class RemoteRoot:
         except (ValueError, OSError) as exc:  # pyarrow's ArrowInvalid is a ValueError
             raise ValueError(f"cannot open store root {display_uri(uri)}: {_scrub(str(exc), uri)}") from None
         self.base = self.base.rstrip("/")
+        self.store = StoreFS(self.fs, self.base)
         base = Path(cache_base or os.environ.get("ASYNCWM_CACHE") or Path.home() / ".cache" / "asyncwm")
         self.cache = (base / hashlib.sha256(uri.encode()).hexdigest()[:16]).expanduser().resolve()
 
-    def path(self, rel: str) -> str:
-        return f"{self.base}/{rel}" if rel else self.base
-
-    # -- files -----------------------------------------------------------------------------
-    def write_bytes(self, rel: str, data: bytes) -> None:
-        with self.fs.open_output_stream(self.path(rel)) as out:
-            out.write(data)
-
     def read_bytes(self, rel: str) -> bytes:
-        try:
-            with self.fs.open_input_stream(self.path(rel)) as f:
-                return f.read()
-        except OSError as exc:
-            if not self.exists(rel):
-                raise FileNotFoundError(self.path(rel)) from exc
-            raise
-
-    def exists(self, rel: str) -> bool:
-        return self.fs.get_file_info(self.path(rel)).type == pafs.FileType.File
-
-    def delete(self, rel: str) -> None:
-        """Delete a file; FileNotFoundError when there is none."""
-        if not self.exists(rel):
-            raise FileNotFoundError(self.path(rel))
-        self.fs.delete_file(self.path(rel))
+        return self.store.read_bytes(rel)
 
     def list_files(self, rel: str, recursive: bool = False) -> list[str]:
-        """Paths (relative to `rel`) of the files under `rel`; [] when it does not exist."""
-        prefix = self.path(rel).rstrip("/") + "/"
-        infos = self.fs.get_file_info(pafs.FileSelector(self.path(rel), allow_not_found=True, recursive=recursive))
-        return sorted(i.path[len(prefix):] for i in infos if i.type == pafs.FileType.File and i.path.startswith(prefix))
+        return self.store.list_files(rel, recursive)
 
-    def make_dirs(self, rels: list[str]) -> None:
-        for rel in rels:
-            self.fs.create_dir(self.path(rel), recursive=True)
+    # -- this node's copies of artifact folders ---------------------------------------------------
+    def fetch(self, rel: str, local: Path, own: bool) -> None:
+        """A dependency's folder (`own` False) unless a complete copy is cached; the job's own folder
+        (`own`) only when the cache has none (it may hold this node's resume points)."""
+        if (own and not local.exists()) or (not own and not (local / COMPLETE).exists()):
+            self.pull_dir(rel, local)
 
-    # -- folders -----------------------------------------------------------------------------
+    def forget(self, local: Path) -> None:
+        """Drop a cached copy (its store folder was set aside or removed): the next use downloads or starts over."""
+        shutil.rmtree(local, ignore_errors=True)
+
     def push_dir(self, local: Path, rel: str) -> int:
-        """Upload every file under `local` (temp files and markers excluded); returns the count."""
+        """Upload every file under `local` (temp files and markers excluded), one PUT each (an object
+        appears whole or not at all; the result commit that follows is what makes them count); returns
+        the count."""
         n = 0
         for p in sorted(Path(local).rglob("*")):
             if p.is_file() and not any(_skip(part) for part in p.relative_to(local).parts):
-                self.write_bytes(f"{rel}/{p.relative_to(local).as_posix()}", p.read_bytes())
+                self.store.put(f"{rel}/{p.relative_to(local).as_posix()}", p.read_bytes())
                 n += 1
         (Path(local) / COMPLETE).touch()
         return n

@@ -4,7 +4,8 @@ Layout (hive-partitioned, long format, one row per value)::
 
     <root>/results/study=<study>/stage=<stage>/<key>.parquet
 
-A job commits by writing its file atomically (:mod:`store.atomic`); a job with zero rows still
+A job commits by writing its file atomically through the root's filesystem (:mod:`store.fs`: a
+hidden temp name moved into place, on a local folder and an object store alike); a job with zero rows still
 writes a zero-row file, so "committed" is exactly "the file exists" (:mod:`store.integrity`
 checks that it is also intact). The file's schema metadata :data:`ARTIFACTS_KEY` records the
 sha256 and size of the job's artifact files, so the record commits in the same rename. Parquet
@@ -16,7 +17,6 @@ an unreadable file with a :class:`DamagedResultWarning` instead of failing as a 
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 import warnings
@@ -31,7 +31,6 @@ import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from store.atomic import atomic_write
 from store.layout import Layout
 
 _REQUIRED = ("key", "study", "stage", "metric", "value")
@@ -189,58 +188,29 @@ def write_result(
     if artifacts is not None:
         table = table.replace_schema_metadata({ARTIFACTS_KEY: json.dumps(dict(artifacts), sort_keys=True)})
     path = layout.result_path(study, stage, key)
-    if layout.remote is not None:  # an object PUT is atomic: the file appears whole or not at all
-        sink = pa.BufferOutputStream()
-        pq.write_table(table, sink, compression="zstd")
-        layout.remote.write_bytes(layout.rel(path), sink.getvalue().to_pybytes())
-        return path
-    with atomic_write(path, "wb") as fh:
-        pq.write_table(table, fh, compression="zstd")
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd")
+    layout.fs.write_bytes(layout.rel(path), sink.getvalue().to_pybytes())   # temp name, then moved into place
     return path
 
 
-def _iter_remote_files(layout: Layout, study: str | None, stage: str | None):
-    for rel in layout.remote.list_files("results", recursive=True):
-        parts = rel.split("/")
-        if (len(parts) != 3 or not parts[0].startswith("study=") or not parts[1].startswith("stage=")
-                or not parts[2].endswith(".parquet") or parts[2].startswith((".", "_"))):
-            continue
-        s, g = parts[0][len("study="):], parts[1][len("stage="):]
-        if (study is None or s == study) and (stage is None or g == stage):
-            yield s, g, parts[2][: -len(".parquet")]
+def _partition(name: str, field: str) -> str | None:
+    """``study=act3`` -> ``act3`` (None for any other name)."""
+    return name[len(field) + 1:] if name.startswith(f"{field}=") else None
 
 
 def _iter_result_files(layout: Layout, study: str | None = None, stage: str | None = None):
-    """Yield ``(study, stage, key)`` of committed files, by listing names only."""
-    if layout.remote is not None:
-        yield from _iter_remote_files(layout, study, stage)
-        return
-    root = layout.results_dir
-    try:
-        study_dirs = list(os.scandir(root))
-    except FileNotFoundError:
-        return
-    for sd in study_dirs:
-        if not sd.name.startswith("study=") or not sd.is_dir():
+    """Yield ``(study, stage, key)`` of committed files, by listing names only (one listing per folder)."""
+    fs = layout.fs
+    for sd in fs.children("results"):
+        s = _partition(sd.base_name, "study")
+        if s is None or sd.type != pafs.FileType.Directory or study not in (None, s):
             continue
-        s = sd.name[len("study=") :]
-        if study is not None and s != study:
-            continue
-        try:
-            stage_dirs = list(os.scandir(sd.path))
-        except FileNotFoundError:
-            continue
-        for gd in stage_dirs:
-            if not gd.name.startswith("stage=") or not gd.is_dir():
+        for gd in fs.children(sd.path):
+            g = _partition(gd.base_name, "stage")
+            if g is None or gd.type != pafs.FileType.Directory or stage not in (None, g):
                 continue
-            g = gd.name[len("stage=") :]
-            if stage is not None and g != stage:
-                continue
-            try:
-                names = [e.name for e in os.scandir(gd.path)]
-            except FileNotFoundError:
-                continue
-            for name in names:
+            for name in fs.list_files(gd.path):
                 if name.endswith(".parquet") and not name.startswith((".", "_")):
                     yield s, g, name[: -len(".parquet")]
 
@@ -257,9 +227,7 @@ def committed_index(layout: Layout) -> dict[str, tuple[str, str]]:
 
 def is_committed(layout: Layout, study: str, stage: str, key: str) -> bool:
     """Whether one job's result file exists."""
-    if layout.remote is not None:
-        return layout.remote.exists(layout.rel(layout.result_path(study, stage, key)))
-    return layout.result_path(study, stage, key).is_file()
+    return layout.fs.is_file(layout.rel(layout.result_path(study, stage, key)))
 
 
 def _filter_expression(filters: Mapping[str, Any] | ds.Expression | None) -> ds.Expression | None:
@@ -319,15 +287,9 @@ def read_table(
     empty = RESULT_SCHEMA.empty_table()
     if columns is not None:
         empty = empty.select(columns)
-    fs = None
-    if layout.remote is not None:
-        fs, source = layout.remote.fs, layout.remote.path(layout.rel(root))
-        if fs.get_file_info(source).type != pafs.FileType.Directory:
-            return empty
-    elif not root.is_dir():
+    fs, source = layout.fs.fs, layout.rel(root)
+    if not layout.fs.is_dir(source):
         return empty
-    else:
-        source = str(root)
     for attempt in range(5):
         try:
             dataset = ds.dataset(
@@ -372,8 +334,6 @@ def _read_readable(files: list[str], fs, columns: list[str] | None, expr: ds.Exp
 
 
 def _any_vanished(files: list[str], fs) -> bool:
-    if fs is None:
-        return not all(os.path.exists(f) for f in files)
     return any(info.type == pafs.FileType.NotFound for info in fs.get_file_info(files))
 
 

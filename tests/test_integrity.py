@@ -54,7 +54,7 @@ def test_commit_records_checksums_and_checks_find_damage(tmp_path):
     result.write_bytes(result.read_bytes()[:-30])                         # truncated result file
     damage = check_job(layout, "act3", "train", "k2")
     assert "unreadable result file" in damage.problems[0]
-    target = quarantine(layout, [damage])
+    target = Path(quarantine(layout, [damage]))   # a local root: its absolute path
     assert not result.exists() and not artifact_folder(layout, "train", "k2").exists()
     assert (target / "results" / "study=act3" / "stage=train" / "k2.parquet").is_file()
     assert (target / "artifacts" / "train" / "k2" / "ckpt" / "step.bin").read_bytes() == b"y" * 10

@@ -1,6 +1,7 @@
 """A store root on a pyarrow filesystem URI: S3 served by a local moto server on 127.0.0.1."""
 
 import io
+import json
 import os
 import socket
 import subprocess
@@ -157,3 +158,82 @@ def test_pull_refuses_a_key_through_a_symlink_out_of_the_destination(tmp_path):
     (local / "link").symlink_to(tmp_path / "elsewhere")
     with pytest.raises(ValueError, match="outside the destination"):
         check_key("link/w.bin", local)
+
+
+@pytest.fixture(params=["local", "s3"])
+def store_fs(request, tmp_path):
+    """The same StoreFS calls on both backends: a local folder and a moto bucket."""
+    from store.fs import open_root
+    if request.param == "local":
+        return open_root(tmp_path / "root").fs
+    bucket = request.getfixturevalue("bucket")
+    return open_root(bucket[0]).fs
+
+
+def test_store_fs_is_one_path_on_local_and_s3(store_fs):
+    fs = store_fs
+    fs.write_bytes("ledger/failed/k1.json", b'{"a": 1}')            # a folder that is not there yet
+    fs.write_bytes("ledger/failed/k1.json", b'{"a": 2}')            # replaced whole
+    assert fs.read_bytes("ledger/failed/k1.json") == b'{"a": 2}'
+    assert fs.list_files("ledger/failed") == ["k1.json"]             # no temp name left behind
+    with pytest.raises(FileNotFoundError):
+        fs.read_bytes("ledger/failed/nope.json")
+    with pytest.raises(FileNotFoundError):
+        fs.delete_file("ledger/failed/nope.json")
+    fs.put("artifacts/train/k/best.safetensors", b"x" * 7)
+    fs.put("artifacts/train/k/sub/w.bin", b"yz")
+    assert fs.sizes("artifacts/train/k") == {"best.safetensors": 7, "sub/w.bin": 2}
+    moved = fs.move_tree("artifacts/train/k", "quarantine/t/artifacts/train/k")
+    assert moved == ["quarantine/t/artifacts/train/k/best.safetensors", "quarantine/t/artifacts/train/k/sub/w.bin"]
+    assert fs.sizes("artifacts/train/k") == {} and not fs.is_dir("artifacts/train/k")
+    assert fs.read_bytes("quarantine/t/artifacts/train/k/sub/w.bin") == b"yz"
+    fs.remove_tree("quarantine")
+    assert fs.sizes("quarantine") == {} and fs.list_files("ledger/failed") == ["k1.json"]
+
+
+def test_damage_on_s3_root_is_found_set_aside_in_the_bucket_and_recomputed(bucket, tmp_path):
+    """A truncated result and a same-size garbage checkpoint in the bucket (node a's cache still holds the good
+    copy): `verify` exits 1 naming both; `run` sets them aside under the bucket's quarantine before the probe
+    that reads the checkpoint runs, recomputes both, and the rows equal the clean run's."""
+    from store.results import read_results
+    uri, fs, name = bucket
+    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a")}
+    small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
+             "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
+    track = ["--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
+    assert cli("run", *small, "--root", uri, *track, env=env).returncode == 0
+    values = ["key", "stage", "rung", "protocol", "metric", "value"]
+    rows = lambda: read_results(Layout(uri))[values].sort_values(values[:5]).reset_index(drop=True)  # noqa: E731
+    before = rows()
+    plan = json.loads(cli("plan", *small, "--root", uri, "--json", env=env).stdout)["jobs"]
+    probe = next(j for j in plan if j["stage"] == "probe")
+    train = probe["deps"]["model"][1]
+    base = f"{name}/runs"
+    result = f"{base}/results/study=act3/stage=probe/{probe['key']}.parquet"
+    ckpt = f"{base}/artifacts/train/{train}/best.safetensors"
+    with fs.open_input_stream(result) as f:
+        data = f.read()
+    with fs.open_output_stream(result) as f:
+        f.write(data[:-40])                                              # a torn upload
+    size = fs.get_file_info(ckpt).size
+    with fs.open_output_stream(ckpt) as f:
+        f.write(b"\0" * size)                                            # same size: only the sha256 sees it
+
+    p = cli("verify", "--root", uri, "--dry-run", env=env)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "verified 7 committed jobs" in p.stdout and "2 damaged (nothing moved)" in p.stdout
+    assert f"damaged {probe['key'][:12]}" in p.stdout and "unreadable result file s3://" in p.stdout
+    assert f"damaged {train[:12]}" in p.stdout and "sha256 differs" in p.stdout
+
+    p = cli("run", "--root", uri, *track, env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert f"damaged {probe['key'][:12]}" in p.stderr and f"damaged {train[:12]}" in p.stderr
+    assert "2 ran, 5 skipped, 0 failed" in p.stderr and "Traceback" not in p.stderr
+    kept = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{base}/quarantine", recursive=True))
+            if i.type == pafs.FileType.File]
+    assert any(k.endswith(f"artifacts/train/{train}/best.safetensors") for k in kept)
+    assert any(k.endswith(f"results/study=act3/stage=probe/{probe['key']}.parquet") for k in kept)
+    assert any(k.endswith("reasons.json") for k in kept)
+    pd.testing.assert_frame_equal(rows(), before)                        # recomputed: the same numbers
+    p = cli("verify", "--root", uri, env=env)
+    assert p.returncode == 0 and p.stdout.strip().endswith("all intact"), p.stdout + p.stderr

@@ -30,6 +30,7 @@ from configs import PROFILES
 from jobs.config import Profile
 from orchestrator.config import ConfigError, is_profile_file, load_profile, profile_label, validate
 from orchestrator.grid import STUDY_CHOICES, plan
+from orchestrator.holdings import unrecorded_profile
 from orchestrator.schedule import dependents
 from workers.job import Job
 
@@ -197,7 +198,9 @@ def select(args, command: str, layout, warn=None) -> Selection:
                 print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",
                       file=warn)
             return Selection(layout, cfg, list(jobs.values()), runs, recorded)
-    legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
+    # a root with no manifest: the profile its results name (saying what it holds), else its folder's name
+    legacy = None if recorded or args.profile else unrecorded_profile(layout, warn)
+    legacy = legacy or (layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE)
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
     sets, study = list(args.sets or []), args.study or "all"
     if command == "run" and recorded and not args.profile:

@@ -9,6 +9,9 @@
 
 A damaged job's result file and artifact folder are moved to ``<root>/quarantine/<time>/``
 (never deleted) and it counts as not done: the next `run` recomputes it, then what waits on it.
+A URI root (``s3://…``) is checked and quarantined in the bucket itself, through the same
+:mod:`store.fs` calls as a local root: the checksums are of the stored objects, never of this
+node's cached copies (a set-aside job's cached copy is dropped).
 Files are moved only by whoever holds the root's driver lock: `run` once it holds it, `verify` and
 `status` only while no driver does (else they report the damage and leave the files in place).
 """

@@ -1,5 +1,8 @@
 """`asyncwm status`: coverage per study/stage, per-stage durations, running and interrupted jobs, failures.
 
+On a root without ``manifest.json`` the selection has said what the root holds (:mod:`orchestrator.holdings`);
+``--json`` then also lists it under ``holdings``.
+
 A job whose running record outlived its owner (the worker's pid is gone, or its driver is) is
 `interrupted`, never `running`; the output then says which command resumes.
 """
@@ -14,6 +17,13 @@ from orchestrator.progress import fmt_s
 from orchestrator.schedule import stage_durations
 from orchestrator.states import STATES, job_states, live_running, mark_blocked
 from store import ledger
+
+
+def _holdings(layout) -> list[dict]:
+    """A root without a manifest: its committed jobs per study and stage, with their profiles and config hashes."""
+    from store.holdings import holdings
+    return [{"study": st, "stage": sg, "results": h.results, "profiles": dict(h.profiles),
+             "config_hashes": dict(h.config_hashes)} for (st, sg), h in holdings(layout).items()]
 
 
 def cmd_status(args, sel) -> int:
@@ -43,7 +53,8 @@ def cmd_status(args, sel) -> int:
                    "coverage": [{"study": st, "stage": sg, **{k: c[k] for k in STATES}, "total": sum(c.values()),
                                  **{f"{k}": v for k, v in durations.get((st, sg), {}).items()}}
                                 for (st, sg), c in sorted(cov.items())],
-                   "running": runs, "interrupted": interrupted, "failures": fails}, sys.stdout, indent=1,
+                   "running": runs, "interrupted": interrupted, "failures": fails,
+                   **({} if sel.recorded else {"holdings": _holdings(layout)})}, sys.stdout, indent=1,
                   default=str)
         print()
         return 0

@@ -1,16 +1,19 @@
 """The store's one filesystem: every read and write under a root goes through a :class:`StoreFS`.
 
 A root is a local folder or a pyarrow filesystem URI (``s3://bucket/prefix?…``, see
-:mod:`store.remote`). :func:`open_root` is the one place that tells them apart: it builds a
-``pyarrow.fs.SubTreeFileSystem`` over ``LocalFileSystem`` or over the URI's filesystem, and says
-which local folder this process works in (the root itself, or the node's cache of a URI root).
+:mod:`store.remote`). :func:`root_location` is the one place in the store that tells them apart;
+:func:`open_root` then builds a ``pyarrow.fs.SubTreeFileSystem`` over ``LocalFileSystem`` or over
+the URI's filesystem, and says which local folder this process works in (the root itself, or the
+node's cache of a URI root) and what the backend offers: an exclusive ``flock`` and a sqlite
+database in the root on a folder of this host, neither on an object store.
 Results, ledger records, the manifest, the store id, checksums, `verify`, the quarantine and
 `invalidate` then use the same calls on either backend:
 
 - :meth:`StoreFS.write_bytes` writes a temp name (``.<name>.tmp-<pid>-<hex>``, hidden from
   readers) and moves it into place. On a local folder the move is a rename (atomic; the file
   and its folder are fsynced first, the durability a local backend has); on an object store
-  the move is a server-side copy, and an object appears whole or not at all.
+  the move is a server-side copy (CopyObject, then DeleteObject of the temp name), and an object
+  appears whole or not at all.
 - :meth:`StoreFS.move_tree` moves a file or every file under a folder, one move per file (an
   object store has no folder rename), so a quarantine is the same walk on both backends.
 - a missing file raises ``FileNotFoundError`` from every method that reads one.

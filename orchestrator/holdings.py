@@ -57,14 +57,16 @@ def chosen_profile(held: dict) -> tuple[str | None, Counter]:
     return (usable[0] if usable else None), named
 
 
-def unrecorded_profile(layout, warn) -> str | None:
-    """For a root with no manifest: say on `warn` what it holds and return the profile to plan with (None
-    when it holds no result, or none names a built-in profile)."""
+def unrecorded_profile(layout, warn) -> tuple[str | None, str | None]:
+    """For a root with no manifest: say on `warn` what it holds and return (the profile to plan with, the one
+    study it holds); None for what cannot be told (no result; no built-in profile named; several studies)."""
     from store.holdings import holdings
     held = holdings(layout)
     if not held:
-        return None
+        return None, None
     profile, named = chosen_profile(held)
+    studies = sorted({study for study, _ in held})
+    study = studies[0] if len(studies) == 1 else None
     print(f"asyncwm: note: {layout.display} has no manifest.json (a root written before roots recorded their runs, "
           f"or results copied in); its committed results say what it holds:", file=warn)
     for line in holding_lines(held):
@@ -73,8 +75,8 @@ def unrecorded_profile(layout, warn) -> str | None:
     if profile is None:
         print(f"asyncwm: note: no built-in profile computed them ({others}): pass --profile FILE.yaml (and the "
               "--set values of their run)", file=warn)
-        return None
-    print(f"asyncwm: note: planning with --profile {profile}, the profile of {named[profile]} of its committed jobs"
-          + (f" (the others: {others})" if others else "")
-          + "; pass --profile (and --set) to plan another", file=warn)
-    return profile
+        return None, study
+    print(f"asyncwm: note: planning with --profile {profile}{f' --study {study}' if study else ''}, the profile of "
+          f"{named[profile]} of its committed jobs" + (f" (the others: {others})" if others else "")
+          + "; pass --profile (and --set, --study) to plan another", file=warn)
+    return profile, study

@@ -199,10 +199,10 @@ def select(args, command: str, layout, warn=None) -> Selection:
                       file=warn)
             return Selection(layout, cfg, list(jobs.values()), runs, recorded)
     # a root with no manifest: the profile its results name (saying what it holds), else its folder's name
-    legacy = None if recorded or args.profile else unrecorded_profile(layout, warn)
+    legacy, held_study = (None, None) if recorded or args.profile else unrecorded_profile(layout, warn)
     legacy = legacy or (layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE)
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
-    sets, study = list(args.sets or []), args.study or "all"
+    sets, study = list(args.sets or []), args.study or held_study or "all"
     if command == "run" and recorded and not args.profile:
         # `run` without --profile changes the last recorded run: its study (unless --study is given) and
         # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans

@@ -49,13 +49,13 @@ def test_status_on_a_root_of_the_older_layout_names_what_it_holds(tmp_path):
         in p.stderr
     assert f"act3      train                 36 committed  profile smoke  config {digest} (= --profile smoke)" \
         in p.stderr
-    assert "planning with --profile smoke, the profile of 48 of its committed jobs" in p.stderr
+    assert "planning with --profile smoke --study act3, the profile of 48 of its committed jobs" in p.stderr
     out = json.loads(p.stdout)
     assert out["profile"] == "smoke"
     cov = {(c["study"], c["stage"]): (c["done"], c["pending"], c["total"]) for c in out["coverage"]}
     assert cov[("act3", "toy_data")] == (12, 0, 12) and cov[("act3", "train")] == (36, 0, 36)
     assert cov[("act3", "probe")] == (0, 36, 36)       # not blocked: their inputs are committed
-    assert cov[("act1", "collect")] == (0, 3, 3)       # the smoke plan of the other studies, none run
+    assert {study for study, _ in cov} == {"act3"}      # the one study it holds
     assert {(h["study"], h["stage"]): (h["results"], h["profiles"], h["config_hashes"]) for h in out["holdings"]} == \
         {("act3", "toy_data"): (12, {"smoke": 12}, {digest: 12}), ("act3", "train"): (36, {"smoke": 36}, {digest: 36})}
     p = cli("status", "--root", str(root), "--profile", "local")   # an explicit profile is the user's choice

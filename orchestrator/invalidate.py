@@ -19,7 +19,7 @@ from pathlib import Path
 
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
 from orchestrator.schedule import dependents
-from store.integrity import artifact_folder, remove_job
+from store.integrity import has_artifacts, remove_job
 from store.lock import DriverLock, LockHeld, command_info, holder, lock_path
 from store.results import committed_keys, read_results
 from workers.job import Job
@@ -90,7 +90,7 @@ def cmd_invalidate(args) -> int:
     downstream = dependents(jobs, {j.key for j in targets})
     committed = committed_keys(layout)
     chosen = [j for j in targets + downstream
-              if j.key in committed or artifact_folder(layout, j.stage, j.key).exists()]
+              if j.key in committed or has_artifacts(layout, j.stage, j.key)]
     if not targets:   # a filter or stage no planned job has: a typo, not "nothing to do" (`… && asyncwm run`)
         planned = sum(1 for j in jobs if j.study == args.target_study and j.stage == args.stage)
         what = (f"of the {planned} planned {args.target_study}/{args.stage} jobs none matches "

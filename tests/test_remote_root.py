@@ -237,3 +237,31 @@ def test_damage_on_s3_root_is_found_set_aside_in_the_bucket_and_recomputed(bucke
     pd.testing.assert_frame_equal(rows(), before)                        # recomputed: the same numbers
     p = cli("verify", "--root", uri, env=env)
     assert p.returncode == 0 and p.stdout.strip().endswith("all intact"), p.stdout + p.stderr
+
+
+def test_check_quarantine_and_remove_act_on_the_bucket_not_the_cache(bucket):
+    """The checks read the stored objects, quarantine moves them within the bucket, `remove_job` (invalidate)
+    deletes them there; this node's cached copy of the artifacts goes with them."""
+    from store.integrity import check_job, checksum_folder, has_artifacts, quarantine, remove_job
+    uri, fs, name = bucket
+    layout = Layout(uri).ensure()
+    for key in ("k1", "k2"):
+        own = layout.artifacts_dir("train", key)
+        (own / "best.safetensors").write_bytes(b"w" * 64)
+        layout.push_artifacts("train", key)
+        write_result(layout, "act3", "train", key, [{"metric": "loss", "value": 0.25}], artifacts=checksum_folder(own))
+    assert check_job(layout, "act3", "train", "k1", full=True) is None
+    with fs.open_output_stream(f"{name}/runs/artifacts/train/k1/best.safetensors") as f:
+        f.write(b"w" * 63)                                               # the cache still holds 64 good bytes
+    (damage,) = [check_job(layout, "act3", "train", "k1")]
+    assert damage.problems == (f"artifact s3://{name}/runs/artifacts/train/k1/best.safetensors: 63 bytes, 64 recorded",)
+    target = quarantine(layout, [damage])
+    assert target.startswith(f"s3://{name}/runs/quarantine/")
+    moved = sorted(json.loads(layout.fs.read_bytes(target.split("/runs/", 1)[1] + "/reasons.json"))[0]["moved"])
+    assert [m.rsplit("/quarantine/", 1)[1].split("/", 1)[1] for m in moved] == \
+        ["artifacts/train/k1/best.safetensors", "results/study=act3/stage=train/k1.parquet"]
+    assert committed_keys(layout) == {"k2"} and not has_artifacts(layout, "train", "k1")
+    assert not (layout.root / "artifacts" / "train" / "k1").exists()    # the cached copy went too
+    remove_job(layout, "act3", "train", "k2")
+    assert committed_keys(layout) == set() and not has_artifacts(layout, "train", "k2")
+    assert not (layout.root / "artifacts" / "train" / "k2").exists()

@@ -46,7 +46,7 @@ def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
     todo_keys = {t.key for t in todo}
     need = estimate_bytes(layout, todo, {j.key: (j.study, j.stage) for j in jobs if j.key not in todo_keys})
     if free is not None and free < need:
-        print(f"asyncwm: warning: {free / 1e6:.1f} MB free at {layout.display}, and the {len(todo)} jobs to run "
+        print(f"asyncwm: warning: {free / 1e6:.1f} MB free at {layout.root}, and the {len(todo)} jobs to run "
               f"are estimated to write about {need / 1e6:.1f} MB; the run stops cleanly (and resumes) if the disk "
               "fills", file=out, flush=True)
 

@@ -30,6 +30,7 @@ from configs import PROFILES
 from jobs.config import Profile
 from orchestrator.config import ConfigError, is_profile_file, load_profile, profile_label, validate
 from orchestrator.grid import STUDY_CHOICES, plan
+from orchestrator.holdings import unrecorded_profile
 from orchestrator.schedule import dependents
 from workers.job import Job
 
@@ -100,14 +101,10 @@ def describe(profile: str, sets: list[str], study: str) -> str:
 
 def root_arg(args) -> str | Path:
     """The root the flags name (a URI kept as given, credentials refused), absolute."""
-    from store.layout import local_path
-    from store.redact import check_uri
-    from store.remote import is_remote_uri
+    from store.fs import root_location
     given = getattr(args, "root", None) or os.environ.get(ROOT_ENV) or None
-    if given and is_remote_uri(given):
-        return check_uri(given, "--root")
-    if given:   # a path, or a file:// URI (a local root too)
-        return Path(local_path(given)).expanduser().resolve()
+    if given:   # a URI, a path, or a file:// URI (a local root too)
+        return root_location(given)
     if getattr(args, "profile", None):
         return Path(RUNS_DIR, profile_label(args.profile)).resolve()
     from store.manifest import latest_root
@@ -163,9 +160,11 @@ def select(args, command: str, layout, warn=None) -> Selection:
                 print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",
                       file=warn)
             return Selection(layout, cfg, jobs, runs, recorded)
-    legacy = layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE   # a root with no manifest
+    # a root with no manifest: the profile its results name (saying what it holds), else its folder's name
+    legacy, held_study = (None, None) if recorded or args.profile else unrecorded_profile(layout, warn)
+    legacy = legacy or (layout.root.name if layout.root.name in PROFILES else DEFAULT_PROFILE)
     profile = args.profile or (str(recorded[-1].get("profile")) if recorded else legacy)
-    sets, study = list(args.sets or []), args.study or "all"
+    sets, study = list(args.sets or []), args.study or held_study or "all"
     if command == "run" and recorded and not args.profile:
         # `run` without --profile changes the last recorded run: its study (unless --study is given) and
         # its --set list with the given ones applied after, so the `--set …` a failure suggests re-plans
@@ -259,11 +258,10 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
     except ValueError as exc:   # credentials in a URI, an unreadable filesystem URI, a bad umask
         print(f"asyncwm: error: {redact(str(exc))}", file=err)
         return None, 2
-    if layout.remote is None:
-        from store.layout import root_problem
-        if (problem := root_problem(layout.root, must_exist, writes=command == "run")) is not None:
-            print(f"asyncwm: error: {problem[1]}", file=err)
-            return None, problem[0]
+    from store.layout import root_problem
+    if (problem := root_problem(layout, must_exist, writes=command == "run")) is not None:
+        print(f"asyncwm: error: {problem[1]}", file=err)
+        return None, problem[0]
     if command != "run":   # `run` logs where its own --tracking-uri says; the others read where its runs logged
         from store.manifest import with_recorded_server
         layout = with_recorded_server(layout)

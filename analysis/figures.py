@@ -275,6 +275,75 @@ def gate_forest_figure(table: pd.DataFrame, path: Path) -> Path:
     return path
 
 
-__all__ = ["TRAJECTORIES", "control_figure", "dose_response_figure", "gate_forest_figure",
+# -- Verdicts ---------------------------------------------------------------------------------------------------
+VERDICT_COLORS = {"holds": "#009E73", "fails": "#D55E00", "undecided": "#E69F00", "not run": "#999999"}
+VERDICT_CLIP = 8.0    # |x| beyond this many bounds is drawn at the edge with an arrow (the table has the value)
+LABEL_CHARS = 74
+
+
+def _short(text: str, n: int = LABEL_CHARS) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
+def forest_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """What `verdicts_figure` draws, one row per verdict in table order: ``label`` (prediction · setting, shortened;
+    "[own units]" where the bound is not a finite positive number), ``verdict``, ``color``, and ``x``, ``low``,
+    ``high``: the estimate and interval divided by the bound (in the row's own units without one; NaN where the
+    table has none). Columns other than prediction, setting, verdict, estimate, low, high and bound are ignored."""
+    out = []
+    for _, row in table.iterrows():
+        bound = pd.to_numeric(row.get("bound"), errors="coerce")
+        scaled = bool(pd.notna(bound) and math.isfinite(bound) and bound > 0)
+        setting = row.get("setting")
+        label = str(row["prediction"]) + (f" · {setting}" if isinstance(setting, str) and setting else "")
+        values = {c: float(v) / (bound if scaled else 1.0) if pd.notna(v := pd.to_numeric(row.get(c), errors="coerce"))
+                  else math.nan for c in ("estimate", "low", "high")}
+        verdict = str(row["verdict"])
+        out.append({"label": _short(label) + ("" if scaled else " [own units]"), "verdict": verdict,
+                    "color": VERDICT_COLORS.get(verdict, "#333333"), "x": values["estimate"], "low": values["low"],
+                    "high": values["high"], "scaled": scaled})
+    return pd.DataFrame(out, columns=["label", "verdict", "color", "x", "low", "high", "scaled"])
+
+
+def verdicts_figure(table: pd.DataFrame, path: Path) -> Path:
+    """Forest plot of every verdict (`forest_rows`), one line per prediction in table order: its estimate (dot) and
+    interval (line) in units of its own bound, so every row's ±bound band is the shaded −1..1; coloured by verdict,
+    the verdict word at the right; an interval past ±`VERDICT_CLIP` bounds ends in an arrow at the edge."""
+    if table is None or table.empty:
+        raise FigureSkipped("no verdicts")
+    if (table["verdict"] == "not run").all():
+        raise FigureSkipped("no verdict has a result yet")
+    rows = forest_rows(table)
+    n = len(rows)
+    with panels(path, 1, 1, size=(11.5, 0.9 + 0.3 * n)) as axes:
+        ax = axes[0, 0]
+        ax.axvspan(-1, 1, color="#0072B2", alpha=0.10, lw=0, label="±bound")
+        ax.axvline(0, color="grey", lw=0.8)
+        for i, r in rows.iterrows():
+            if math.isfinite(r["low"]) and math.isfinite(r["high"]):
+                a, b = max(r["low"], -VERDICT_CLIP), min(r["high"], VERDICT_CLIP)
+                if a <= b:
+                    ax.plot([a, b], [i, i], color=r["color"], lw=2.2, solid_capstyle="butt")
+                if r["low"] < -VERDICT_CLIP:
+                    ax.plot([-VERDICT_CLIP], [i], marker="<", color=r["color"], ms=6)
+                if r["high"] > VERDICT_CLIP:
+                    ax.plot([VERDICT_CLIP], [i], marker=">", color=r["color"], ms=6)
+            if math.isfinite(r["x"]):
+                ax.plot([min(max(r["x"], -VERDICT_CLIP), VERDICT_CLIP)], [i], "o", color=r["color"], ms=6,
+                        markeredgecolor="white", markeredgewidth=0.6)
+            ax.annotate(r["verdict"], xy=(1.0, i), xycoords=("axes fraction", "data"), xytext=(6, 0),
+                        textcoords="offset points", va="center", color=r["color"], fontweight="bold")
+        for verdict, color in VERDICT_COLORS.items():
+            ax.plot([], [], "o", color=color, label=verdict)
+        ax.set_yticks(range(n), rows["label"].tolist())
+        ax.set_ylim(n - 0.5, -0.5)
+        ax.set_xlim(-VERDICT_CLIP - 0.3, VERDICT_CLIP + 0.3)
+        ax.grid(axis="y", alpha=0.0)
+        ax.set_xlabel("estimate and interval, in units of each prediction's bound (shaded: within ±bound)")
+        ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=5)
+    return path
+
+__all__ = ["TRAJECTORIES", "VERDICT_COLORS", "control_figure", "dose_response_figure", "gate_forest_figure",
            "model_loss_figure", "sac_returns_figure", "separation_figure", "skill_horizon_figure",
-           "trajectories_figure"]
+           "trajectories_figure", "forest_rows", "verdicts_figure"]

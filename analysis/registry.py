@@ -326,9 +326,21 @@ def _verdicts_section(report_dir: Path, inputs: Inputs, out: dict, bounds: Verdi
     written.update(write_table(table, report_dir / "tables", "verdicts", VERDICTS_CAPTION + VIEW_NOTE,
                                shown=verdict_view(table)).values())
     out["verdicts"] = (table, pd.DataFrame())
-    top = "\n\n".join(part for part in (note, verdict_tally(table), verdict_reading(table)) if part)
-    return table_section(VERDICTS_TITLE, verdict_view(table), None,
-                         "\n\n".join(part for part in (top, VERDICTS_CAPTION + VIEW_NOTE) if part))
+    top = "\n\n".join(part for part in (note, verdict_tally(table)) if part)
+    below = "\n\n".join(part for part in (verdict_reading(table), VERDICTS_CAPTION + VIEW_NOTE) if part)
+    listed = table_section(VERDICTS_TITLE, verdict_view(table), None, below)
+    try:   # the section leads with the picture of every verdict, the table below it
+        drawn = [figures.verdicts_figure(table, report_dir / "figures" / f"{VERDICTS_FIGURE}.png")]
+    except FigureSkipped:
+        return replace(listed, body="\n\n".join(part for part in (top, listed.body) if part))
+    written.update(drawn)
+    return Section(VERDICTS_TITLE, top, drawn, after=listed.body, captions={VERDICTS_FIGURE: VERDICTS_FIGURE_CAPTION})
+
+
+VERDICTS_FIGURE = "verdicts"
+VERDICTS_FIGURE_CAPTION = ("every prediction's estimate (dot) and two-sided interval (line) in units of its own bound, "
+                           "so the shaded band is each prediction's ±bound; colour and the word at the right give "
+                           "the verdict (an arrow: the interval runs past the edge; the table below has the numbers)")
 
 
 VIEW_NOTE = (" Shown with the interval as low..high and without the statistic and bound_rule columns, which "

@@ -3,7 +3,9 @@
 A :class:`Section` holds Markdown (CommonMark + pipe tables); the HTML page renders it with markdown-it-py (raw
 HTML in the Markdown is escaped, never passed through) into the jinja2 template ``templates/report.html.j2``.
 Figures are embedded as data URIs, and only files inside the report folder are ever read; a figure or
-Markdown image outside it is replaced by a note. Folds (``<details>``) hold long parts: missing cells, budgets.
+Markdown image outside it is replaced by a note. Folds (``<details>``) hold long parts: missing cells, budgets,
+and in the HTML each long cell of a table column named in ``FOLDED_COLUMNS`` (a verdict's reason: its first clause
+shows, the whole text opens below it; ``report.md`` and the CSV keep the text whole).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +49,7 @@ class Section:
     notes: Sequence[str] = field(default_factory=tuple)     # one-line Markdown notes (e.g. a skipped figure)
     folds: Sequence[Fold] = field(default_factory=tuple)
     captions: Mapping[str, str] = field(default_factory=dict)   # figure file stem -> caption (else the stem)
+    after: str = ""   # Markdown shown after the figures (a section that leads with its figure: the table below it)
 
 
 def missing_fold(missing: pd.DataFrame, shown: int = MISSING_SHOWN, where: str = "") -> Fold | None:
@@ -141,6 +145,8 @@ def render_markdown(sections: Sequence[Section], report_dir: Path, title: str) -
             out += [f"![{stem}]({_rel(Path(fig), report_dir)})", ""]
             if stem in s.captions:
                 out += [f"*Figure {md_text(stem)}: {md_text(s.captions[stem])}*", ""]
+        if s.after.strip():
+            out += [s.after.strip(), ""]
         out += [f"*{note}*\n" for note in s.notes]
         for fold in s.folds:
             out += [f"<details><summary>{fold.summary}</summary>", "", fold.body.strip(), "", "</details>", ""]
@@ -162,9 +168,52 @@ def embedded(alt: str, src: str | Path, report_dir: Path) -> dict[str, str]:
 VERDICT_CLASSES = {"holds": "v-holds", "fails": "v-fails", "undecided": "v-undecided", "not run": "v-not-run"}
 
 
+FOLDED_COLUMNS = ("reason",)   # in the HTML, a longer cell of these columns opens from its first clause
+FOLD_AT = 90                   # characters: a cell this long or shorter is shown whole
+_UNESCAPE = re.compile(r"\\([\\`*_{}\[\]()#+\-.!|<>])")
+
+
+def fold_summary(text: str, limit: int = FOLD_AT) -> str:
+    """The plain-text first clause of a Markdown cell (up to the first ``;`` or ``:``), at most ``limit``
+    characters, ending in an ellipsis."""
+    plain = _UNESCAPE.sub(r"\1", text).replace("`", "").replace("**", "")
+    plain = " ".join(plain.split())
+    head = re.split(r"[;:] ", plain, maxsplit=1)[0]
+    head = head if len(head) <= limit else head[:limit].rstrip()
+    return head + " …"
+
+
+def _mark_folds(state) -> None:
+    """A core rule: flags the cells (``td_open`` / ``td_close``) of the columns in ``FOLDED_COLUMNS`` whose text is
+    longer than ``FOLD_AT``, with the summary shown when folded."""
+    header: list[str] = []
+    col, fold, in_head = 0, False, False
+    tokens = state.tokens
+    for i, token in enumerate(tokens):
+        nxt = tokens[i + 1] if i + 1 < len(tokens) else None
+        text = nxt.content.strip() if nxt is not None and nxt.type == "inline" else ""
+        if token.type == "thead_open":
+            header, in_head = [], True
+        elif token.type == "thead_close":
+            in_head = False
+        elif token.type == "th_open" and in_head:
+            header.append(text)
+        elif token.type == "tr_open":
+            col = 0
+        elif token.type == "td_open":
+            fold = col < len(header) and header[col] in FOLDED_COLUMNS and len(text) > FOLD_AT
+            if fold:
+                token.meta = {**(token.meta or {}), "fold": fold_summary(text)}
+            col += 1
+        elif token.type == "td_close" and fold:
+            token.meta = {**(token.meta or {}), "fold": True}
+            fold = False
+
+
 def _cell_open(self, tokens, idx, options, env) -> str:
     """Table cells: right-aligned columns become ``class="num"`` (data) or plain (headers); a data cell
-    that is a verdict word alone (holds, fails, undecided, not run) gets that verdict's class (colour)."""
+    that is a verdict word alone (holds, fails, undecided, not run) gets that verdict's class (colour); a
+    folded cell (`_mark_folds`) opens a ``<details>`` whose summary is its first clause."""
     token = tokens[idx]
     right = (token.attrs or {}).pop("style", None) == "text-align:right"
     if right and token.type == "td_open":
@@ -172,7 +221,15 @@ def _cell_open(self, tokens, idx, options, env) -> str:
     content = tokens[idx + 1].content.strip() if idx + 1 < len(tokens) and tokens[idx + 1].type == "inline" else ""
     if token.type == "td_open" and content in VERDICT_CLASSES:
         token.attrSet("class", f"verdict {VERDICT_CLASSES[content]}")
+    summary = (token.meta or {}).get("fold")
+    if summary:
+        token.attrSet("class", "folded")
+        return self.renderToken(tokens, idx, options, env) + f"<details><summary>{escape(summary)}</summary>"
     return self.renderToken(tokens, idx, options, env)
+
+
+def _cell_close(self, tokens, idx, options, env) -> str:
+    return ("</details>" if (tokens[idx].meta or {}).get("fold") else "") + self.renderToken(tokens, idx, options, env)
 
 
 def _image(self, tokens, idx, options, env) -> str:
@@ -188,6 +245,8 @@ def _markdown() -> MarkdownIt:
     md = MarkdownIt("commonmark", {"html": False}).enable("table")
     for rule in ("th_open", "td_open"):
         md.add_render_rule(rule, _cell_open)
+    md.add_render_rule("td_close", _cell_close)
+    md.core.ruler.push("fold_cells", _mark_folds)
     md.add_render_rule("image", _image)
     return md
 
@@ -198,6 +257,7 @@ def render_html(sections: Sequence[Section], report_dir: Path, title: str) -> st
     jinja = Environment(loader=FileSystemLoader(Path(__file__).parent / "templates"),
                         autoescape=select_autoescape(default=True, default_for_string=True))
     view = [{"id": f"s{i}", "title": s.title, "body": Markup(md.render(s.body, env)),
+             "after": Markup(md.render(s.after, env)) if s.after.strip() else "",
              "figures": [{**embedded(Path(f).stem, _rel(Path(f), report_dir), report_dir),
                           "caption": s.captions.get(Path(f).stem, "")} for f in s.figures],
              "notes": [Markup(md.renderInline(n, env)) for n in s.notes],
@@ -216,6 +276,7 @@ def write_report(report_dir: Path | str, sections: Sequence[Section],
             "html": atomic_write_text(rd / "report.html", render_html(sections, rd, title))}
 
 
-__all__ = ["Fold", "Section", "budget_diff", "budget_section", "embedded", "missing_fold", "pending_section",
+__all__ = ["FOLDED_COLUMNS", "Fold", "Section", "budget_diff", "budget_section", "embedded", "fold_summary",
+           "missing_fold", "pending_section",
            "profile_note",
            "render_html", "render_markdown", "table_section", "write_report"]

@@ -232,6 +232,7 @@ def test_empty_root_report_is_short(tmp_path: Path) -> None:
     page = check_page(html)
     assert html.stat().st_size < 40_000, html.stat().st_size
     assert page.details == 0   # paper budgets, and nothing to list
+    assert not page.images   # no verdict has a result: no verdicts figure either
     text = page.words
     assert f"0 of {len(jobs)} planned jobs done" in text and "No results yet" in text
     assert not (tmp_path / "root" / "mlflow.db").exists()
@@ -308,3 +309,144 @@ def test_verdict_bounds_alone_are_not_another_config(tmp_path: Path) -> None:
     only = provenance_section(Provenance("smoke", config_hash(judged), [], [], committed[:1],
                                          bounds_only=bounds_only)).body
     assert "carry another hash" not in only and "1 committed jobs were run with other verdict bounds" in only
+
+
+# -- the verdicts: the report's first screen is one picture of every verdict, then the table, reasons folded --------
+def _bounds():
+    from jobs.config import VerdictSpec
+    return VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10)
+
+
+class Order(HTMLParser):
+    """The tags of a page in order (tag, attrs), and the text inside each folded cell's summary and body."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tags: list[tuple[str, dict]] = []
+        self.cells: list[dict[str, str]] = []
+        self._where: str | None = None
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        a = dict(attrs)
+        self.tags.append((tag, a))
+        if tag == "td" and a.get("class") == "folded":
+            self.cells.append({"summary": "", "body": ""})
+            self._where = "body"
+        elif tag == "summary" and self._where:
+            self._where = "summary"
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "summary" and self._where:
+            self._where = "body"
+        elif tag == "td":
+            self._where = None
+
+    def handle_data(self, data: str) -> None:
+        if self._where:
+            self.cells[-1][self._where] += data
+
+
+def test_the_report_leads_with_a_forest_plot_of_every_verdict_then_the_table_with_reasons_folded(tmp_path) -> None:
+    from PIL import Image
+
+    from analysis.report import FOLD_AT
+
+    out = write_study_reports(tmp_path, REPORTS, study_inputs(), [provenance_section(_provenance())],
+                              bounds=_bounds())
+    page = check_page(out["paths"]["html"])
+    assert page.h2[0].startswith("Verdicts")
+    order = Order()
+    order.feed(out["paths"]["html"].read_text(encoding="utf-8"))
+    tags = [t for t, _ in order.tags]
+    first_img, first_table = tags.index("img"), tags.index("table")
+    assert first_img < first_table, "the verdicts figure comes before any table"
+    assert order.tags[first_img][1]["alt"] == "verdicts"
+    with Image.open(tmp_path / "figures" / "verdicts.png") as im:   # one row per verdict: the figure grows with them
+        assert im.size[0] > 1000 and im.size[1] > 0.3 * 100 * len(out["verdicts"][0])
+    verdicts = pd.read_csv(tmp_path / "tables" / "verdicts.csv")
+    long = [r for r in verdicts["reason"].astype(str) if len(r) > FOLD_AT]
+    assert long, "the synthetic verdicts have long reasons to fold"
+    assert len(order.cells) == len(long)
+    for cell, reason in zip(order.cells, long, strict=True):
+        body = " ".join(cell["body"].split())
+        assert body == " ".join(reason.split()), "the fold holds the whole reason"
+        assert cell["summary"].endswith(" …") and len(cell["summary"]) <= FOLD_AT + 2
+        assert " ".join(reason.split()).startswith(cell["summary"][:-2])
+    # report.md keeps the reasons whole, in the table, and names the figure first
+    md = out["paths"]["md"].read_text(encoding="utf-8")
+    verdicts_md = md.split("## ")[1]
+    assert verdicts_md.index("figures/verdicts.png") < verdicts_md.index("| prediction")
+    assert "<details>" not in verdicts_md
+
+
+def test_forest_rows_scale_by_the_bound_and_tolerate_other_columns(tmp_path) -> None:
+    from analysis.figures import VERDICT_COLORS, forest_rows, verdicts_figure
+    from analysis.style import FigureSkipped
+
+    table = pd.DataFrame({"prediction": ["Act 3 P1: x", "Act 2: y", "Act 1: z", "fine-tuning: w"],
+                          "setting": ["cutoff / causal", "", None, "s"],
+                          "verdict": ["holds", "not run", "fails", "undecided"],
+                          "estimate": [3.0, np.nan, 0.5, -0.02], "low": [2.0, np.nan, 0.25, -0.2],
+                          "high": [4.0, np.nan, 0.75, 0.16], "bound": [1.0, 0.5, np.nan, 0.01],
+                          "mde": [0.4, np.nan, 1.0, 0.3], "n_needed": [3, 0, 9, 120]})   # columns still to come
+    rows = forest_rows(table)
+    assert rows["label"].tolist() == ["Act 3 P1: x · cutoff / causal", "Act 2: y", "Act 1: z [own units]",
+                                      "fine-tuning: w · s"]
+    assert rows["color"].tolist() == [VERDICT_COLORS[v] for v in table["verdict"]]
+    assert rows.loc[0, ["x", "low", "high"]].tolist() == [3.0, 2.0, 4.0]
+    assert rows.loc[2, ["x", "low", "high"]].tolist() == [0.5, 0.25, 0.75]   # no bound: its own units
+    assert np.allclose(rows.loc[3, ["x", "low", "high"]].astype(float), [-2.0, -20.0, 16.0])
+    assert rows.loc[1, ["x", "low", "high"]].isna().all()
+    path = verdicts_figure(table, tmp_path / "v.png")
+    from PIL import Image
+    with Image.open(path) as im:
+        pixels = {tuple(p[:3]) for p in im.convert("RGB").getdata()}
+    for verdict in table["verdict"]:
+        rgb = tuple(int(VERDICT_COLORS[verdict][i:i + 2], 16) for i in (1, 3, 5))
+        assert rgb in pixels, verdict
+    with pytest.raises(FigureSkipped):
+        verdicts_figure(table.iloc[:0], tmp_path / "none.png")
+    with pytest.raises(FigureSkipped, match="no verdict has a result yet"):   # an empty root: no picture of nothing
+        verdicts_figure(table.assign(verdict="not run"), tmp_path / "none.png")
+
+
+def test_only_long_cells_of_a_reason_column_are_folded(tmp_path) -> None:
+    from analysis.report import FOLD_AT, Section, fold_summary, render_html
+
+    long = "not judged: the sensitivity check is undecided; " + "the data alone say more " * 6
+    body = ("| prediction | reason | note |\n|---|---|---|\n"
+            f"| a | short | {long} |\n| b | {long} | x |\n| c | `code` and **bold**: then more {'words ' * 20} | y |")
+    html = render_html([Section("T", body)], tmp_path, "t")
+    order = Order()
+    order.feed(html)
+    assert len(order.cells) == 2   # the long reasons; a long cell of another column is not folded
+    assert [c["summary"] for c in order.cells] == ["not judged …", "code and bold …"]
+    assert fold_summary("x" * 200).endswith(" …") and len(fold_summary("x" * 200)) == FOLD_AT + 2
+    assert html.count("<details>") == 2 and "short</td>" in html
+
+
+@pytest.mark.skipif(not os.environ.get("ASYNCWM_REPORT_ROOT"),
+                    reason="set ASYNCWM_REPORT_ROOT to a finished root (any profile and study)")
+def test_a_real_root_report_leads_with_its_verdicts(tmp_path: Path) -> None:
+    """`asyncwm report` on a copy of a real root: the first image is the verdicts figure, every verdict row of
+    verdicts.csv is a row of the page's first table, and each long reason is folded there and whole in the CSV."""
+    import subprocess
+    import sys
+
+    from analysis.report import FOLD_AT
+
+    root = tmp_path / "root"
+    shutil.copytree(os.environ["ASYNCWM_REPORT_ROOT"], root, symlinks=True,
+                    ignore=shutil.ignore_patterns("report", "driver.lock"))
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", "report", "--root", str(root)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    html = root / "report" / "report.html"
+    page = check_page(html)
+    order = Order()
+    order.feed(html.read_text(encoding="utf-8"))
+    imgs = [a for t, a in order.tags if t == "img"]
+    assert imgs[0]["alt"] == "verdicts" and page.h2[0].startswith("Verdicts")
+    verdicts = pd.read_csv(root / "report" / "tables" / "verdicts.csv")
+    assert page.table_rows[0] == len(verdicts)
+    assert len(order.cells) == sum(len(str(r)) > FOLD_AT for r in verdicts["reason"])

@@ -135,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("root", type=Path, help="a store root on which `asyncwm report` has run")
     ap.add_argument("--results", type=Path, default=REPO / "docs" / "RESULTS.md")
     ap.add_argument("--readme", type=Path, default=REPO / "README.md")
+    ap.add_argument("--picture", type=Path, default=REPO / PICTURE[1], help="where the README's picture goes")
     ap.add_argument("--machine", default=None,
                     help="the machine the run ran on, in words (default: this host's CPU when the rows name it)")
     args = ap.parse_args(argv)
@@ -162,14 +163,14 @@ def main(argv: list[str] | None = None) -> int:
                                    encoding="utf-8")
             fig = root / "report" / "figures" / f"{PICTURE[0]}.png"
             if fig.is_file():
-                (REPO / PICTURE[1]).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(fig, REPO / PICTURE[1])
+                args.picture.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(fig, args.picture)
     if not done:
         print(f"results_doc: {root} has no results", file=sys.stderr)
         return 1
     args.results.write_text(text, encoding="utf-8")
     print(f"results_doc: {', '.join(done)} written to {args.results}"
-          + (f"; headline and {PICTURE[1]} from act3" if "act3" in done else ""))
+          + (f"; the headline of {args.readme} and {args.picture} from act3" if "act3" in done else ""))
     return 0
 
 

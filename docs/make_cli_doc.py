@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     PAGE.write_text(text, encoding="utf-8")
-    print(f"wrote {PAGE.relative_to(REPO)} ({len(text.splitlines())} lines)")
+    print(f"wrote {PAGE} ({len(text.splitlines())} lines)")
     return 0
 
 

@@ -288,7 +288,7 @@ def _short(text: str, n: int = LABEL_CHARS) -> str:
 
 def forest_rows(table: pd.DataFrame) -> pd.DataFrame:
     """What `verdicts_figure` draws, one row per verdict in table order: ``label`` (prediction · setting, shortened;
-    "[own units]" where the bound is not a finite positive number), ``verdict``, ``color``, and ``x``, ``low``,
+    "[own units]" where a row has numbers but its bound is not a finite positive number), ``verdict``, ``color``, and ``x``, ``low``,
     ``high``: the estimate and interval divided by the bound (in the row's own units without one; NaN where the
     table has none). Columns other than prediction, setting, verdict, estimate, low, high and bound are ignored."""
     out = []
@@ -300,7 +300,8 @@ def forest_rows(table: pd.DataFrame) -> pd.DataFrame:
         values = {c: float(v) / (bound if scaled else 1.0) if pd.notna(v := pd.to_numeric(row.get(c), errors="coerce"))
                   else math.nan for c in ("estimate", "low", "high")}
         verdict = str(row["verdict"])
-        out.append({"label": _short(label) + ("" if scaled else " [own units]"), "verdict": verdict,
+        unscaled = not scaled and any(math.isfinite(v) for v in values.values())   # a number, but not in bounds
+        out.append({"label": _short(label) + (" [own units]" if unscaled else ""), "verdict": verdict,
                     "color": VERDICT_COLORS.get(verdict, "#333333"), "x": values["estimate"], "low": values["low"],
                     "high": values["high"], "scaled": scaled})
     return pd.DataFrame(out, columns=["label", "verdict", "color", "x", "low", "high", "scaled"])

@@ -68,7 +68,14 @@ def _minutes(seconds: float) -> str:
     return f"{h} h {m:02d} m {s:02d} s" if h else f"{m} m {s:02d} s"
 
 
-def run_line(rows: pd.DataFrame, machine: str) -> str:
+def completeness(root: Path) -> str:
+    """The report's own count of planned and done jobs ("84 of 84 planned jobs done, 0 failed, ..."), or ""."""
+    md = root / "report" / "report.md"
+    found = re.search(r"\d+ of \d+ planned jobs done[^.;\n]*", md.read_text(encoding="utf-8")) if md.is_file() else None
+    return found.group(0).replace("\\", "") if found else ""
+
+
+def run_line(rows: pd.DataFrame, machine: str, complete: str = "") -> str:
     """Which run the block comes from: profile, code version, jobs, dates, wall, machine."""
     start, end = pd.to_datetime(rows["started_at"], utc=True), pd.to_datetime(rows["finished_at"], utc=True)
     kinds = rows.groupby(["hardware", "device", "precision"], dropna=False).size()
@@ -77,7 +84,8 @@ def run_line(rows: pd.DataFrame, machine: str) -> str:
     profiles = ", ".join(f"`{p}`" for p in sorted(rows["profile"].astype(str).unique()))
     return (f"- Run: profile {profiles}, code version {codes}, {len(rows)} jobs, first started "
             f"{start.min():%Y-%m-%d %H:%M} UTC, last finished {end.max():%Y-%m-%d %H:%M} UTC "
-            f"({_minutes((end.max() - start.min()).total_seconds())} from first start to last finish)\n"
+            f"({_minutes((end.max() - start.min()).total_seconds())} from first start to last finish)"
+            f"{f'; the report: {complete}' if complete else ''}\n"
             f"- Machine: {machine}\n- Computed on: {ran}")
 
 
@@ -97,7 +105,7 @@ def verdict_rows(verdicts: pd.DataFrame, study: str) -> pd.DataFrame:
 
 def study_block(root: Path, study, rows: pd.DataFrame, verdicts: pd.DataFrame | None, machine: str) -> str:
     tables = root / "report" / "tables"
-    parts = [run_line(rows, machine), "Job times (`asyncwm status` reads the same rows):", stage_table(rows)]
+    parts = [run_line(rows, machine, completeness(root)), "Job times (`asyncwm status` reads the same rows):", stage_table(rows)]
     for spec in study.tables:
         md = tables / f"{spec.name}.md"
         if md.is_file():
@@ -119,6 +127,7 @@ def replace_block(text: str, name: str, body: str) -> str:
 
 def headline(root: Path, verdicts: pd.DataFrame | None, rows: pd.DataFrame) -> str:
     probe = pd.read_csv(root / "report" / "tables" / "act3_probe.csv")
+    probe = probe[probe["delta"].notna()]   # a cell with no complete pair yet has no Δ to show
     t = pd.DataFrame({"protocol": probe["protocol"], "world": probe["world"], "schedule": probe["schedule"],
                       "Δ(ttr) = F − F-blind": probe["delta"], "± 95 % half-width": probe["half_width"],
                       "n seeds": probe["n"], "true separation": probe["target"]})
@@ -127,7 +136,9 @@ def headline(root: Path, verdicts: pd.DataFrame | None, rows: pd.DataFrame) -> s
     when = pd.to_datetime(rows["finished_at"], utc=True).max()
     tally = verdict_tally(verdicts[verdicts["prediction"].astype(str).str.startswith("Act 3")]) \
         if verdicts is not None else ""
-    return (to_markdown(t) + f"\n\nAct 3 at the `local` budgets, code `{code}`, {hw}, {when:%Y-%m-%d}. {tally}")
+    complete = completeness(root)
+    return (to_markdown(t) + f"\n\nAct 3 at the `{'`, `'.join(sorted(rows['profile'].astype(str).unique()))}` "
+            f"budgets, code `{code}`, {hw}, {when:%Y-%m-%d}" + (f" ({complete})" if complete else "") + f". {tally}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -387,9 +387,10 @@ def test_forest_rows_scale_by_the_bound_and_tolerate_other_columns(tmp_path) -> 
                           "setting": ["cutoff / causal", "", None, "s"],
                           "verdict": ["holds", "not run", "fails", "undecided"],
                           "estimate": [3.0, np.nan, 0.5, -0.02], "low": [2.0, np.nan, 0.25, -0.2],
-                          "high": [4.0, np.nan, 0.75, 0.16], "bound": [1.0, 0.5, np.nan, 0.01],
+                          "high": [4.0, np.nan, 0.75, 0.16], "bound": [1.0, np.nan, np.nan, 0.01],
                           "mde": [0.4, np.nan, 1.0, 0.3], "n_needed": [3, 0, 9, 120]})   # columns still to come
     rows = forest_rows(table)
+    # no bound: drawn in its own units, and said so; a row with no number (not run) says nothing of units
     assert rows["label"].tolist() == ["Act 3 P1: x · cutoff / causal", "Act 2: y", "Act 1: z [own units]",
                                       "fine-tuning: w · s"]
     assert rows["color"].tolist() == [VERDICT_COLORS[v] for v in table["verdict"]]

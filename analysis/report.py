@@ -174,11 +174,11 @@ _UNESCAPE = re.compile(r"\\([\\`*_{}\[\]()#+\-.!|<>])")
 
 
 def fold_summary(text: str, limit: int = FOLD_AT) -> str:
-    """The plain-text first clause of a Markdown cell (up to the first ``;`` or ``:``), at most ``limit``
-    characters, ending in an ellipsis."""
+    """The plain-text first clause of a Markdown cell (up to the first ``;``), at most ``limit`` characters,
+    ending in an ellipsis."""
     plain = _UNESCAPE.sub(r"\1", text).replace("`", "").replace("**", "")
     plain = " ".join(plain.split())
-    head = re.split(r"[;:] ", plain, maxsplit=1)[0]
+    head = plain.split("; ", 1)[0]
     head = head if len(head) <= limit else head[:limit].rstrip()
     return head + " …"
 

@@ -421,7 +421,9 @@ def test_only_long_cells_of_a_reason_column_are_folded(tmp_path) -> None:
     order = Order()
     order.feed(html)
     assert len(order.cells) == 2   # the long reasons; a long cell of another column is not folded
-    assert [c["summary"] for c in order.cells] == ["not judged …", "code and bold …"]
+    assert order.cells[0]["summary"] == "not judged: the sensitivity check is undecided …"
+    assert order.cells[1]["summary"].startswith("code and bold: then more words") and \
+        len(order.cells[1]["summary"]) == FOLD_AT + 2   # no clause ends before the limit: cut there
     assert fold_summary("x" * 200).endswith(" …") and len(fold_summary("x" * 200)) == FOLD_AT + 2
     assert html.count("<details>") == 2 and "short</td>" in html
 

@@ -310,28 +310,32 @@ def forest_rows(table: pd.DataFrame) -> pd.DataFrame:
 def verdicts_figure(table: pd.DataFrame, path: Path) -> Path:
     """Forest plot of every verdict (`forest_rows`), one line per prediction in table order: its estimate (dot) and
     interval (line) in units of its own bound, so every row's ±bound band is the shaded −1..1; coloured by verdict,
-    the verdict word at the right; an interval past ±`VERDICT_CLIP` bounds ends in an arrow at the edge."""
+    the verdict word at the right. The axis spans the widest interval (at least ±2, at most ±`VERDICT_CLIP` bounds);
+    an interval past it ends in an arrow at the edge."""
     if table is None or table.empty:
         raise FigureSkipped("no verdicts")
     if (table["verdict"] == "not run").all():
         raise FigureSkipped("no verdict has a result yet")
     rows = forest_rows(table)
     n = len(rows)
+    spread = rows[["x", "low", "high"]].abs().to_numpy(float)
+    spread = spread[np.isfinite(spread)]
+    edge = min(VERDICT_CLIP, max(2.0, 1.1 * float(spread.max()) if len(spread) else 2.0))   # ±bound always wide
     with panels(path, 1, 1, size=(11.5, 0.9 + 0.3 * n)) as axes:
         ax = axes[0, 0]
         ax.axvspan(-1, 1, color="#0072B2", alpha=0.10, lw=0, label="±bound")
         ax.axvline(0, color="grey", lw=0.8)
         for i, r in rows.iterrows():
             if math.isfinite(r["low"]) and math.isfinite(r["high"]):
-                a, b = max(r["low"], -VERDICT_CLIP), min(r["high"], VERDICT_CLIP)
+                a, b = max(r["low"], -edge), min(r["high"], edge)
                 if a <= b:
                     ax.plot([a, b], [i, i], color=r["color"], lw=2.2, solid_capstyle="butt")
-                if r["low"] < -VERDICT_CLIP:
-                    ax.plot([-VERDICT_CLIP], [i], marker="<", color=r["color"], ms=6)
-                if r["high"] > VERDICT_CLIP:
-                    ax.plot([VERDICT_CLIP], [i], marker=">", color=r["color"], ms=6)
+                if r["low"] < -edge:
+                    ax.plot([-edge], [i], marker="<", color=r["color"], ms=6)
+                if r["high"] > edge:
+                    ax.plot([edge], [i], marker=">", color=r["color"], ms=6)
             if math.isfinite(r["x"]):
-                ax.plot([min(max(r["x"], -VERDICT_CLIP), VERDICT_CLIP)], [i], "o", color=r["color"], ms=6,
+                ax.plot([min(max(r["x"], -edge), edge)], [i], "o", color=r["color"], ms=6,
                         markeredgecolor="white", markeredgewidth=0.6)
             ax.annotate(r["verdict"], xy=(1.0, i), xycoords=("axes fraction", "data"), xytext=(6, 0),
                         textcoords="offset points", va="center", color=r["color"], fontweight="bold")
@@ -339,7 +343,7 @@ def verdicts_figure(table: pd.DataFrame, path: Path) -> Path:
             ax.plot([], [], "o", color=color, label=verdict)
         ax.set_yticks(range(n), rows["label"].tolist())
         ax.set_ylim(n - 0.5, -0.5)
-        ax.set_xlim(-VERDICT_CLIP - 0.3, VERDICT_CLIP + 0.3)
+        ax.set_xlim(-edge - 0.3, edge + 0.3)
         ax.grid(axis="y", alpha=0.0)
         ax.set_xlabel("estimate and interval, in units of each prediction's bound (shaded: within ±bound)")
         ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=5)

@@ -67,8 +67,10 @@ def test_the_check_notices_a_stale_cli_doc(tmp_path, monkeypatch) -> None:
 
 
 def test_no_diary_words_in_readme_or_docs() -> None:
+    """What `grep -rniE 'issue [0-9]+|session' README.md docs/` checks: the docs describe the current state."""
     pattern = re.compile(r"issue [0-9]+|session", re.I)
-    hits = [f"{p.name}:{i}: {line}" for p in [README, *DOCS]
+    pages = [README, *(p for p in sorted((REPO / "docs").rglob("*")) if p.suffix in (".md", ".py", ".txt"))]
+    hits = [f"{p.name}:{i}: {line}" for p in pages
             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if pattern.search(line)]
     assert not hits, hits
 

@@ -9,7 +9,7 @@ Each study the root has results for replaces its own block of docs/RESULTS.md (b
 the per-stage job times, the report's tables for that study and its verdict rows. Blocks of studies the root has no
 results for are left as they are (they say which run they came from). With Act 3 in the root, the README's headline
 block (``<!-- headline begin -->``) gets the Act 3 probe's Δ(ttr) rows and the verdict tally, and
-``docs/img/act3_separation.png`` is copied from the report. Nothing here is typed in: every number is read from ROOT.
+``docs/img/act3_trajectories.png`` (the probe's first pair) is copied from the report. Nothing here is typed in: every number is read from ROOT.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from analysis.render import format_value, to_markdown  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 PREFIX = {"act1": "Act 1", "act2": "Act 2", "act3": "Act 3", "finetune": "fine-tuning"}
-PICTURE = ("act3_separation", "docs/img/act3_separation.png")
+PICTURE = ("act3_trajectories", "docs/img/act3_trajectories.png")
 ROW_COLUMNS = ["key", "study", "stage", "code_version", "profile", "started_at", "finished_at", "wall_s", "host",
                "device", "precision", "hardware"]
 

@@ -132,7 +132,10 @@ class StoreFS:
         try:
             stream = self.fs.open_output_stream(rel)
         except FileNotFoundError:   # a local folder not there yet (an object store has none to make)
-            self.fs.create_dir(_parent(rel), recursive=True)
+            if _parent(rel):
+                self.fs.create_dir(_parent(rel), recursive=True)
+            else:                     # the root's own folder ('' cannot be made through the subtree)
+                self.fs.base_fs.create_dir(self.fs.base_path.rstrip("/"), recursive=True)
             stream = self.fs.open_output_stream(rel)
         with stream:
             stream.write(data)

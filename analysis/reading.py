@@ -1,6 +1,6 @@
 """The report's reading line: what the verdicts let one claim, in one paragraph above the verdicts table.
 
-A "no ttr effect" is claimed as a validated null only where that study's own instrument check holds (SPEC §9; the
+A "no ttr effect" is claimed as a validated null only where that study's own instrument check holds (docs/METHOD.md; the
 method: without a positive control "no effect found" cannot be told from an insensitive model or metric): Act 1 by
 its latched control, per protocol; Act 2 by its planner check, per env; fine-tuning by its gate and Act 1's check;
 Act 3 by its sensitivity check. Act 3's toy detecting the effect (P1) is a different model and budget and

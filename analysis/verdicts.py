@@ -23,7 +23,7 @@ excludes 0 says so in ``reason``: a small effect inside the bound, not a null; a
 its interval shows. A TOST decision names the ``1 - 2 alpha`` interval it decided on (narrower than low..high).
 
 Rules on top of the table. Each study's "no effect" rows are judged only where its own instrument check holds,
-else ``undecided`` with the check's state, the estimate and the data's own verdict kept in the reason (SPEC §9):
+else ``undecided`` with the check's state, the estimate and the data's own verdict kept in the reason (docs/METHOD.md):
 Act 3's rows on its sensitivity check (`analysis.verdicts_act3`: every rung within the target +- a share of it,
 two-sided, off P4's cell); Act 1's pooled and dose-response rows on the latched HalfCheetah control of the same
 protocol (`analysis.verdicts_act1`); Act 2's rows on the planner check of their envs (`analysis.verdicts_act2`);

@@ -63,16 +63,15 @@ def _planner(act: Act, env: str, cells: pd.DataFrame, seeds: pd.DataFrame | None
                    f"act2_planner_frac={frac:g} x reference return")
     if act.table is None:
         return not_run(base, act.absent)
+    mine = seeds[(seeds["env"] == env) & seeds["rung"].isin(["F-blind", "F"])] if seeds is not None else seeds
+    if mine is None or mine.empty or not mine["value"].notna().any():   # no learned planner has run here
+        return not_run(base, NOT_DONE)
     ref = float(cells["reference"].iloc[0]) if len(cells) else math.nan
     if not math.isfinite(ref):
-        return Verdict(**{**asdict(base), "verdict": NOT_RUN if not len(cells) else UNDECIDED,
-                          "reason": "no reference return for this env"})
+        return Verdict(**{**asdict(base), "verdict": UNDECIDED, "reason": "no reference return for this env"})
     if ref <= 0:
         return Verdict(**{**asdict(base), "verdict": UNDECIDED,
                           "reason": f"reference return {ref:.4g} is not positive: no share can be stated"})
-    mine = seeds[(seeds["env"] == env) & seeds["rung"].isin(["F-blind", "F"])] if seeds is not None else seeds
-    if mine is None or mine.empty:
-        return not_run(base, NOT_DONE)
     ivs = {}
     for (schedule, rung), g in mine.dropna(subset=["value"]).groupby(["schedule", "rung"], sort=False):
         v = g["value"].to_numpy(float) / ref

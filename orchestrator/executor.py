@@ -13,8 +13,8 @@ The driver (`orchestrator.driver`) decides what runs when; an executor only runs
 - ``cancel(handles)`` ends what was submitted (Ray: by shutting down, see `RayExecutor.cancel`);
 - ``restart()`` a fresh local cluster after the old one died; ``stop()`` leaves the cluster.
 
-Every way a task can end is one :class:`Outcome`, classified by :func:`classify` (the rule of
-DESIGN §4: only the job's own exception is the job's failure):
+Every way a task can end is one :class:`Outcome`, classified by :func:`classify` (the project's rule:
+only the job's own exception is the job's failure):
 
 - ``result``: the worker returned its dict (done; failed with the job's own reason, recorded by
   the worker; or a store / tracking-server error, after which the driver stops);

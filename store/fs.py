@@ -2,7 +2,7 @@
 
 A root is a local folder or a pyarrow filesystem URI (``s3://bucket/prefix?…``, see
 :mod:`store.remote`). :func:`root_location` is the one place in the store that tells them apart;
-:func:`open_root` then builds a ``pyarrow.fs.SubTreeFileSystem`` over ``LocalFileSystem`` or over
+:func:`store.roots.open_root` then builds a ``pyarrow.fs.SubTreeFileSystem`` over ``LocalFileSystem`` or over
 the URI's filesystem, and says which local folder this process works in (the root itself, or the
 node's cache of a URI root) and what the backend offers: an exclusive ``flock`` and a sqlite
 database in the root on a folder of this host, neither on an object store.
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import os
 import secrets
-from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow.fs as pafs
@@ -74,6 +73,11 @@ class StoreFS:
     # -- reading -----------------------------------------------------------------------------
     def info(self, rel: str) -> pafs.FileInfo:
         return self.fs.get_file_info(rel)
+
+    def root_kind(self) -> pafs.FileType:
+        """What the root's own path is (File, Directory, NotFound): asked of the base filesystem, since the
+        subtree sees its base only as a folder (a file there reads as NotFound)."""
+        return self.fs.base_fs.get_file_info(self.fs.base_path.rstrip("/") or "/").type
 
     def is_file(self, rel: str) -> bool:
         return self.info(rel).type == pafs.FileType.File
@@ -206,18 +210,6 @@ class SameFolder:
 SAME_FOLDER = SameFolder()
 
 
-@dataclass(frozen=True)
-class Opened:
-    """What :func:`open_root` found: the store's filesystem, the local folder this process works in
-    (artifacts as the job code sees them, the report, the driver lock), and a URI root's mirror."""
-
-    fs: StoreFS
-    workdir: Path
-    remote: object | None   # a store.remote.RemoteRoot
-    location: str           # what names the root to other processes and nodes: the URI, or the absolute path
-    on_this_host: bool      # the root is a folder of this host's filesystem (flock, sqlite work there)
-
-
 def local_path(root: str | os.PathLike) -> str:
     """A local root as a path: ``file:///x/y`` -> ``/x/y`` (percent-escapes decoded); a path as it is."""
     root = str(root)
@@ -227,21 +219,16 @@ def local_path(root: str | os.PathLike) -> str:
     return root
 
 
+def is_remote_uri(root: str | os.PathLike) -> bool:
+    """True for a filesystem URI other than a plain path or ``file://``."""
+    s = str(root)
+    return "://" in s and not s.startswith("file://")
+
+
 def root_location(root: str | os.PathLike) -> str | Path:
     """The one place that asks whether a root is a filesystem URI: a URI is kept as given (credentials
     refused), a path or ``file://`` URI becomes an absolute Path (sqlite and file URIs hold from any cwd)."""
     from store.redact import check_uri
-    from store.remote import is_remote_uri
     if is_remote_uri(root):
         return check_uri(str(root), "--root")
     return Path(local_path(root)).expanduser().resolve()
-
-
-def open_root(root: str | os.PathLike) -> Opened:
-    """The root's :class:`StoreFS`, the local folder this process works in, and a URI root's mirror."""
-    where = root_location(root)
-    if isinstance(where, Path):
-        return Opened(StoreFS(pafs.LocalFileSystem(), str(where), sync=LocalSync(where)), where, None, str(where), True)
-    from store.remote import RemoteRoot
-    remote = RemoteRoot(where)
-    return Opened(remote.store, remote.cache, remote, remote.uri, False)

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from store.fs import SAME_FOLDER, StoreFS, local_path, open_root  # noqa: F401  (local_path: re-exported)
+from store.fs import SAME_FOLDER, StoreFS, local_path  # noqa: F401  (local_path: re-exported)
 from store.redact import check_uri, display_uri
 from store.remote import RemoteRoot
+from store.roots import open_root
 
 UMASK_ENV = "ASYNCWM_UMASK"
 DEFAULT_UMASK = 0o077   # owner-only: files 0600, folders 0700
@@ -50,7 +51,7 @@ class Layout:
     Properties only compute paths; :meth:`artifacts_dir` and :meth:`ensure` create folders.
 
     :attr:`fs` (a :class:`store.fs.StoreFS`) is how the store is read and written, whatever the root
-    is: :func:`store.fs.open_root` opens it. ``root`` is the local folder this process works in: the
+    is: :func:`store.roots.open_root` opens it. ``root`` is the local folder this process works in: the
     root itself, or for a pyarrow filesystem URI root (``s3://bucket/prefix?…``) this node's cache
     folder for artifacts and the report, with :attr:`remote` its mirror (see :mod:`store.remote`).
     """
@@ -216,7 +217,7 @@ def root_problem(root: str | os.PathLike | Layout, must_exist: bool, writes: boo
     profile files, a lock or a quarantine, is a new store. A command that neither needs a store nor
     writes (``plan``) is refused only a file. Asked through the root's filesystem (a URI prefix alike)."""
     layout = root if isinstance(root, Layout) else Layout(root)
-    kind, shown = layout.fs.info("").type, layout.display
+    kind, shown = layout.fs.root_kind(), layout.display
     if kind == pafs.FileType.File:
         return 2, f"--root {shown} is a file, not a store folder"
     if kind == pafs.FileType.Directory and _is_store(layout.fs):

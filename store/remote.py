@@ -34,16 +34,10 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from store.fs import StoreFS
+from store.fs import StoreFS, is_remote_uri  # noqa: F401  (is_remote_uri: re-exported)
 from store.redact import MASK, check_uri, display_uri, redact
 
 COMPLETE = ".asyncwm-complete"   # marker: this cached folder is a full copy of the remote one
-
-
-def is_remote_uri(root: str | os.PathLike) -> bool:
-    """True for a filesystem URI other than a plain path or ``file://``."""
-    s = str(root)
-    return "://" in s and not s.startswith("file://")
 
 
 def _skip(name: str) -> bool:

@@ -105,14 +105,14 @@ def test_results_doc_writes_each_study_block_from_the_root(tmp_path) -> None:
     import pyarrow.parquet as pq
 
     from analysis.registry import REPORTS, write_study_reports
-    from jobs.config import VerdictSpec
+    from orchestrator.config import load_profile
     sys.path.insert(0, str(Path(__file__).parent))
     from test_report_html import study_inputs
 
     root = tmp_path / "root"
     inputs = study_inputs()
     write_study_reports(root / "report", [s for s in REPORTS if s.study == "act3"], inputs,
-                        bounds=VerdictSpec(alpha=0.05, act3_bound_frac=0.1, act1_bound=0.01, act2_bound_frac=0.1))
+                        bounds=load_profile("local").verdicts)
     for i, stage in enumerate(("toy_data", "train", "probe")):
         f = root / "results" / "study=act3" / f"stage={stage}" / f"k{i}.parquet"
         f.parent.mkdir(parents=True)

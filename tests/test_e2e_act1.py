@@ -74,14 +74,14 @@ def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
     assert f"resumed at step {int(fin.data.metrics['resumed_from_step'])}/300" in second
     assert "step 300/300: eval return " in second
     va, vall = values(one), values(smoke_act1[0])
-    assert len(va) == 4                                    # train_policy, collect, train, evaluate
+    assert len(va) == 7        # train_policy, collect, train, evaluate; the latched control's collect, train, evaluate
     assert set(va) <= set(vall)                            # the same job keys ...
     assert va == {name: vall[name] for name in va}         # ... and bit-identical values
 
 
 def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
     src, stderr = smoke_act1
-    assert "168 ran" in stderr
+    assert "189 ran" in stderr     # 168 of Act 1's own grid + 21 of its latched control (3 collect, 9 train, 9 evaluate)
     root = copy_root(src, tmp_path / "s")
     cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
     t = pd.read_csv(root / "report" / "tables" / "act1_prediction.csv")

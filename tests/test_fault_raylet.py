@@ -1,6 +1,6 @@
 """Fault injection with real processes: the local Ray cluster's raylet SIGKILLed mid-run.
 
-A dead cluster is no job's failure (DESIGN §4): the driver starts a new local cluster, submits
+A dead cluster is no job's failure (docs/OPERATING.md): the driver starts a new local cluster, submits
 what the old one held again, and the grid completes with no failure recorded; `status` shows none.
 
 This is the real-Ray test of the driver's restart path. The driver's other decisions are tested

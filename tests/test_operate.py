@@ -624,14 +624,15 @@ def test_a_manifest_that_cannot_be_read_at_all_stops_a_run_before_it_writes(tmp_
     layout = Layout(tmp_path / "root").ensure()
     path = manifest.manifest_path(layout.root)
     path.write_text('{"runs": []}')
-    real = Path.read_bytes
+    from store.fs import StoreFS
+    real = StoreFS.read_bytes
 
-    def failing(self):
-        if self == path:
+    def failing(self, rel):   # the store reads through its filesystem (root may read any file, so no chmod)
+        if rel == manifest.MANIFEST_NAME:
             raise PermissionError(13, "Permission denied")
-        return real(self)
+        return real(self, rel)
 
-    monkeypatch.setattr(Path, "read_bytes", failing)
+    monkeypatch.setattr(StoreFS, "read_bytes", failing)
     assert manifest.problem(layout) == "cannot be read: Permission denied"
     with pytest.raises(manifest.ManifestUnreadable, match="not starting a run over it"):
         manifest.start_run(layout, "smoke", [], "act3", {}, "test")

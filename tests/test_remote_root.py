@@ -163,7 +163,7 @@ def test_pull_refuses_a_key_through_a_symlink_out_of_the_destination(tmp_path):
 @pytest.fixture(params=["local", "s3"])
 def store_fs(request, tmp_path):
     """The same StoreFS calls on both backends: a local folder and a moto bucket."""
-    from store.fs import open_root
+    from store.roots import open_root
     if request.param == "local":
         return open_root(tmp_path / "root").fs
     bucket = request.getfixturevalue("bucket")

@@ -104,9 +104,15 @@ def test_priorities_cover_the_whole_local_grid():
         for d in j.dep_keys():
             assert prio[d] > prio[j.key]
     first = lambda stage, study=None: [prio[j.key] for j in jobs if j.stage == stage and study in (None, j.study)]  # noqa: E731
-    # SAC policies and collections before any Act 3 job; an Act 3 training after every collection
-    assert min(first("train_policy")) > max(first("toy_data")) and min(first("collect")) > max(first("toy_data"))
-    assert min(first("collect")) > max(first("train", "act3"))
+    # SAC policies and collections before any Act 3 job; an Act 3 training after every collection. The latched
+    # control's collections are the exception: each feeds only 9 short Act 1 trainings and their evaluations
+    # (no control or fine-tuning), so they rank by that small downstream, below Act 3's long trainings
+    latched = {j.key for j in jobs if j.stage == "collect" and j.cell.get("world") == "latched"}
+    collect = [prio[j.key] for j in jobs if j.stage == "collect" and j.key not in latched]
+    assert len(latched) == 3 and len(collect) == 3
+    assert min(first("train_policy")) > max(first("toy_data")) and min(collect) > max(first("toy_data"))
+    assert min(collect) > max(first("train", "act3"))
+    assert all(prio[k] < min(collect) for k in latched)
 
 
 def test_blocked_by_follows_dependencies_transitively():

@@ -63,3 +63,20 @@ def copy_root(src, dst):
     import shutil
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("report", "driver.lock"))
     return dst
+
+
+def nulls_of(root, prefix: str):
+    """The "no effect" rows of one study in a root's report/tables/verdicts.csv (prediction starts with
+    `prefix`, and says "no ..." or "does not help"), as (prediction, setting, verdict, reason) tuples."""
+    import pandas as pd
+    t = pd.read_csv(root / "report" / "tables" / "verdicts.csv")
+    mine = t[t["prediction"].str.startswith(prefix) & t["prediction"].str.contains(r": no |does not help", regex=True)]
+    return list(mine[["prediction", "setting", "verdict", "reason"]].itertuples(index=False, name=None))
+
+
+def assert_no_null_holds(root, prefix: str) -> None:
+    """At smoke budgets the models see nothing: no null of the study may be `holds` (its instrument check
+    fails or cannot be shown), and there are such rows to check."""
+    rows = nulls_of(root, prefix)
+    assert rows, f"no null rows of {prefix!r} in the report"
+    assert all(v != "holds" for _, _, v, _ in rows), [r for r in rows if r[2] == "holds"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from conftest import copy_root
+from conftest import assert_no_null_holds, copy_root
 from mlflow import MlflowClient
 
 from store.joblog import read_log
@@ -99,6 +99,7 @@ def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
         assert (root / "report" / "figures" / name).stat().st_size > 1000
     md = (root / "report" / "report.md").read_text()
     assert "Act 1" in md and "act1_dose_response.png" in md
+    assert_no_null_holds(root, "Act 1")   # smoke models see nothing: the latched control does not validate a null
 
 
 def _record_server(root: Path, uri: str) -> None:

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pandas as pd
-from conftest import copy_root
+from conftest import assert_no_null_holds, copy_root
 from mlflow import MlflowClient
 
 from orchestrator.config import load_profile
@@ -72,6 +72,7 @@ def test_smoke_act2_to_control_table_and_episode_resume(tmp_path, smoke_act1):
     for name in ("act2_control.md", "act2_control.tex"):
         assert (root / "report" / "tables" / name).exists()
     assert "Act 2 — closed-loop CEM control" in (root / "report" / "report.md").read_text()
+    assert_no_null_holds(root, "Act 2")   # at smoke budgets no Act 2 null holds
 
     # the table recomputed by hand from the committed Parquet rows
     layout = Layout(root)

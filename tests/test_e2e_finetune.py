@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 import pandas as pd
-from conftest import copy_root
+from conftest import assert_no_null_holds, copy_root
 
 from orchestrator.config import load_profile
 from orchestrator.grid import plan
@@ -52,3 +52,4 @@ def test_smoke_finetune_to_table(tmp_path, smoke_act1):
     assert (t["dttr_jitter50_n"] == 2).all() and (t["dttr_before_n"] == 4).all()
     assert (t["dttr_after_n"] == 4).all()                       # both schedules x 2 seeds
     assert "Fine-tuning appendix" in (root / "report" / "report.md").read_text()
+    assert_no_null_holds(root, "fine-tuning")   # at smoke budgets no fine-tuning null holds

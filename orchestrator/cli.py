@@ -16,7 +16,19 @@ import sys
 from collections import Counter
 
 from orchestrator.config import PROFILES, is_profile_file
-from orchestrator.selection import Selection, add_selection_args, manifest_profile, open_selection, subcommand
+from orchestrator.log import get
+from orchestrator.selection import (
+    Selection,
+    add_format_args,
+    add_selection_args,
+    add_verbosity_args,
+    manifest_profile,
+    open_selection,
+    subcommand,
+    write_csv,
+)
+
+_log = get("cli")
 
 EXAMPLES = argparse.RawDescriptionHelpFormatter
 
@@ -39,10 +51,12 @@ class VersionAction(argparse.Action):
 CORE_COMMANDS: dict[str, tuple[str, list[str]]] = {
     "plan": ("expand the grid: jobs, keys, dependencies, state; runs nothing",
              ["asyncwm plan --profile paper --study act3 --json", "asyncwm plan --profile smoke --set train.epochs=3",
-              "asyncwm plan                      # what the last root recorded"]),
+              "asyncwm plan                      # what the last root recorded",
+              "asyncwm plan --profile smoke --format csv > jobs.csv"]),
     "run": ("run every job that is not committed yet (re-running resumes)",
             ["asyncwm run --profile smoke --study act3", "asyncwm run --profile smoke --set train.epochs=3",
-             "asyncwm run --retry-failed        # resume the root's last run, re-running failed jobs"]),
+             "asyncwm run --retry-failed        # resume the root's last run, re-running failed jobs",
+             "asyncwm run --profile smoke -q    # only the closing summary (-v: also a line per job)"]),
     "status": ("coverage per study/stage, durations, running and interrupted jobs, failures",
                ["asyncwm status", "asyncwm status --root asyncwm-runs/smoke --json",
                 "asyncwm status --profile smoke --study act3"]),
@@ -91,16 +105,16 @@ def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
                                  epilog="examples:\n  asyncwm run --profile smoke --study act3\n  asyncwm status\n"
                                         "  asyncwm report")
     ap.add_argument("--version", action=VersionAction, help="print the version and exit")
+    add_verbosity_args(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    json_flag = (("--json",), {"action": "store_true", "help": "machine-readable output"})
     options = {
-        "plan": [json_flag],
+        "plan": [],
         "run": [(("--address",), {"default": None, "help": "address of an existing Ray cluster (default: start a "
                                   "local one)"}),
                 (("--tracking-uri",), {"default": None, "help": "MLflow tracking URI (default "
                                        "sqlite:///<root>/mlflow.db)"}),
                 (("--retry-failed",), {"action": "store_true", "help": "re-run jobs recorded as failed"})],
-        "status": [json_flag],
+        "status": [],
         "report": [(("--reference",), {"action": "append", "default": [], "metavar": "FILE.csv",
                                        "help": "published numbers to show beside the report table keyed like it "
                                                "(repeatable)"})],
@@ -110,6 +124,8 @@ def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
         add_selection_args(p)
         for flags, kwargs in options[name]:
             p.add_argument(*flags, **kwargs)
+        if name in ("plan", "status"):
+            add_format_args(p)
     # subcommands in their own modules, imported only when chosen (they may import pandas/pyarrow)
     for name, (module, summary) in MODULE_COMMANDS.items():
         if chosen is None or name == chosen:
@@ -138,28 +154,47 @@ def _plain_warnings() -> None:
             return default(message, category, filename, lineno, file, line)
         if str(message) not in shown:
             shown.add(str(message))
-            print(f"asyncwm: warning: {message}", file=sys.stderr)
+            _log.warning(str(message))
         return None
 
     show.asyncwm = True
     warnings.showwarning = show
 
 
+#: the options that may come before the command (all of them may come after it)
+TOP_LEVEL = ("-h", "--help", "--version", "-q", "--quiet", "-v", "--verbose")
+
+
+def _parse(argv: list[str]):
+    """(parsed args, None), or (None, exit status) after saying why. Shell completion (argcomplete) answers
+    here when the shell asks (it exits)."""
+    first = next((a for a in argv if a not in TOP_LEVEL[3:]), None)
+    if first is not None and first.startswith("-") and first not in TOP_LEVEL:
+        # argparse would only say that a command is missing; say where the option goes
+        commands = ", ".join([*CORE_COMMANDS, *MODULE_COMMANDS])
+        print(f"usage: asyncwm COMMAND [options]\nasyncwm: error: {first!r} before a command: options come after "
+              f"the command, one of {commands} (asyncwm --help)", file=sys.stderr)
+        return None, 2
+    if "_ARGCOMPLETE" in os.environ:   # the shell asks for completions: every command's real parser
+        import argcomplete
+        argcomplete.autocomplete(build_parser(None))
+    parser = build_parser(_subcommand(argv) or "")
+    args, extra = parser.parse_known_args(argv)
+    if extra:   # said by the command's own parser: its usage line lists the options it does take
+        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        commands.choices[args.cmd].error(f"unrecognized arguments: {' '.join(extra)}")
+    from orchestrator.log import setup
+    setup(args.verbosity)
+    return args, None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _plain_warnings()
-    if argv and argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version"):
-        # argparse would only say that a command is missing; say where the option goes
-        commands = ", ".join([*CORE_COMMANDS, *MODULE_COMMANDS])
-        print(f"usage: asyncwm COMMAND [options]\nasyncwm: error: {argv[0]!r} before a command: options come after "
-              f"the command, one of {commands} (asyncwm --help)", file=sys.stderr)
-        return 2
     try:
-        parser = build_parser(_subcommand(argv) or "")
-        args, extra = parser.parse_known_args(argv)
-        if extra:   # said by the command's own parser: its usage line lists the options it does take
-            commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-            commands.choices[args.cmd].error(f"unrecognized arguments: {' '.join(extra)}")
+        args, status = _parse(argv)
+        if args is None:
+            return status
         if args.cmd == "query":
             return cmd_query(args)
         if getattr(args, "func", None) is not None:
@@ -177,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "report":
             return cmd_report(args, sel)
     except KeyboardInterrupt:
-        print("\nasyncwm: interrupted", file=sys.stderr)
+        print(file=sys.stderr)
+        _log.warning("interrupted", extra={"tag": None})
         return 130
     except BrokenPipeError:   # `asyncwm logs KEY | head`: the reader left
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -194,7 +230,7 @@ def cmd_query(args) -> int:
         try:
             args.root = str(root_arg(args))
         except (CredentialError, ValueError) as exc:
-            print(f"asyncwm query: error: {exc}", file=sys.stderr)
+            get("cmd.query").error(str(exc))
             return 2
     if args.profile is None or is_profile_file(args.profile):
         args.profile = "local"     # the root is resolved: the profile only named the default root
@@ -207,7 +243,7 @@ def cmd_plan(args, sel: Selection) -> int:
     jobs, layout = sel.jobs, sel.layout
     states = mark_blocked(jobs, job_states(jobs, layout))
     counts = Counter((j.study, j.stage) for j in jobs)
-    if args.json:
+    if args.fmt == "json":
         by_study: dict = {}
         for (st, sg), n in counts.items():
             by_study.setdefault(st, {})[sg] = n
@@ -217,6 +253,10 @@ def cmd_plan(args, sel: Selection) -> int:
                    "jobs": [{**{k: v for k, v in j.to_json().items() if k != "spec"}, "state": states[j.key]}
                             for j in jobs]}, sys.stdout, indent=1)
         print()
+        return 0
+    if args.fmt == "csv":   # one row per job
+        write_csv([{"key": j.key, "study": j.study, "stage": j.stage, "name": j.name, "state": states[j.key],
+                    "deps": " ".join(f"{r}={d.key}" for r, d in j.deps.items())} for j in jobs])
         return 0
     for j in jobs:
         deps = ",".join(f"{r}={d.key[:8]}" for r, d in j.deps.items())
@@ -253,27 +293,27 @@ def _tracking_for_run(args, layout) -> int | None:
         recorded_server = server
         # a run that resumes a root whose last run logged to a server logs there too, not to a new sqlite file
         args.tracking_uri = server
-        print(f"asyncwm: logging to the MLflow server this root's last run used: {display_uri(server)} (pass "
-              "--tracking-uri to choose another)", file=sys.stderr)
+        _log.info(f"logging to the MLflow server this root's last run used: {display_uri(server)} (pass "
+              "--tracking-uri to choose another)")
     try:
         if args.tracking_uri:
             check_uri(args.tracking_uri, "--tracking-uri")
     except ValueError as exc:
-        print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
+        _log.error(f"{redact(str(exc))}")
         return 2
     if not layout.holds_database and not args.tracking_uri:
-        print("asyncwm: error: a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
-              "the default sqlite file lives under a local root)", file=sys.stderr)
+        _log.error("a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
+              "the default sqlite file lives under a local root)")
         return 2
     if args.address and (why := unreachable(ray_endpoint(args.address))):
-        print(f"asyncwm: error: no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
-              "--head`) or leave out --address to run on a local cluster", file=sys.stderr)
+        _log.error(f"no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
+              "--head`) or leave out --address to run on a local cluster")
         return 1
     if args.tracking_uri and (why := unreachable(http_endpoint(args.tracking_uri))):
         other = (f"pass --tracking-uri {layout.mlflow_uri} to use the root's own database instead" if recorded_server
                  else "leave out --tracking-uri to use the root's own database")
-        print(f"asyncwm: error: no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
-              f"(`mlflow server --host …`) or {other}", file=sys.stderr)
+        _log.error(f"no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
+              f"(`mlflow server --host …`) or {other}")
         return 1
     return None
 
@@ -293,8 +333,8 @@ def _begin_run(args, sel: Selection, lock, started: dict):
         lock.acquire(command_info())
         if lock.previous:   # its driver died holding the root (kill -9, a crash): say that it is taken over
             dead = lock.previous
-            print(f"asyncwm: took over {layout.display} from a holder that is gone (pid {dead.get('pid', '?')} on "
-                  f"{dead.get('host', '?')}, since {dead.get('since', '?')})", file=sys.stderr)
+            _log.warning(f"took over {layout.display} from a holder that is gone (pid {dead.get('pid', '?')} on "
+                  f"{dead.get('host', '?')}, since {dead.get('since', '?')})")
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.lock_covers_root or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])
@@ -321,14 +361,14 @@ def cmd_run(args, sel: Selection) -> int:
         outcome = ("cancelled" if summary.cancelled else "stopped" if summary.stopped else
                    "finished" if summary.ok else "failed")
     except (LockHeld, manifest.ManifestUnreadable) as exc:
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return 1
     except StoreUnavailable as exc:     # a root that cannot be created: bad input, like a bad flag
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return 2
     except TrackingUnavailable as exc:  # raised by the run's first task (workers.runner.open_tracking)
         outcome = "stopped"
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return 1
     except SystemExit as exc:           # orchestrator.resources.StoreUnwritable: a full or unwritable store
         outcome = "stopped" if type(exc).__name__ == "StoreUnwritable" else outcome
@@ -362,8 +402,8 @@ def _say_summary(args, sel: Selection, summary) -> int:
         print(f"cancelled by {summary.cancelled}: {done}; resume with: {resume_command(args, sel)}", file=sys.stderr)
         return 130
     if summary.stopped:   # the cluster's fault: no job is recorded failed, so a plain run finishes the grid
-        print(f"asyncwm: stopped: {summary.stopped}, not a failure of any job; {done}, committed results are intact; "
-              f"resume with: {resume_command(args, sel)}", file=sys.stderr)
+        _log.warning(f"stopped: {summary.stopped}, not a failure of any job; {done}, committed results are intact; "
+              f"resume with: {resume_command(args, sel)}", extra={"tag": None})
     if summary.failed:
         print("failed jobs (re-run them with --retry-failed; a job refused for its resources runs once the "
               "`--set` its reason names is given):", file=sys.stderr)
@@ -383,7 +423,7 @@ def cmd_report(args, sel: Selection) -> int:
     try:
         out = write_reports(sel.layout, sel.jobs, sel.cfg, references=args.reference, runs=sel.runs)
     except ReferenceError as exc:
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return 2
     for name, (table, missing) in ((k, v) for k, v in out.items() if k not in ("paths", "references", "uploaded")):
         if name == "verdicts":   # its rows read the other tables: say how many wait for missing cells

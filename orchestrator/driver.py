@@ -17,6 +17,7 @@ status 130. Workers' output goes to each job's log, not to this terminal.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import socket
@@ -32,6 +33,7 @@ from pathlib import Path
 from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.executor import ClusterDown, RayExecutor, local_cpus, start_ray  # noqa: F401 - re-exported
+from orchestrator.log import say as tell
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
 from orchestrator.schedule import Slots, dependents, measured_means, submission_order
@@ -280,7 +282,7 @@ class Run:
         if self.slots.resize(cpus, gpus):
             self.progress.slots = max(1.0, cpus // self.per_job)   # the ETA follows the cluster's size
             if say:
-                print(f"asyncwm: the Ray cluster now has {cpus:g} CPU and {gpus:g} GPU", file=self.ctx.out, flush=True)
+                tell(self.ctx.out, f"the Ray cluster now has {cpus:g} CPU and {gpus:g} GPU", logging.INFO)
 
     def resize(self) -> None:
         """A cluster joined with --address gains and loses nodes while the run goes on (its workers may
@@ -363,8 +365,8 @@ class Run:
             self.halt = f"{job.name} lost its task {self.lost[job.key]} times ({reason})"
             self.requeue([job])
             return
-        print(f"asyncwm: {job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
-              f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", file=self.ctx.out, flush=True)
+        tell(self.ctx.out, f"{job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
+              f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", logging.WARNING, tag=None)
         self.requeue([job])
 
     def recover(self, reason: str) -> bool:
@@ -380,9 +382,8 @@ class Run:
             self.halt = f"{where} failed ({reason})" + (f" {self.restarts + 1} times" if self.restarts else "")
             return False
         self.restarts += 1
-        print(f"asyncwm: {where} failed ({reason}), not a failure of any job: starting a new one (restart "
-              f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", file=self.ctx.out,
-              flush=True)
+        tell(self.ctx.out, f"{where} failed ({reason}), not a failure of any job: starting a new one (restart "
+              f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", logging.WARNING, tag=None)
         if self.exp_ids is None:   # it failed while starting: `start` starts it again
             self.executor.stop()
             return True

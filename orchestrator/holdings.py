@@ -11,11 +11,13 @@ cells would all show pending.
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from functools import lru_cache
 
 from configs import PROFILES
 from orchestrator.config import ConfigError, config_hash, load_profile
+from orchestrator.log import say
 
 
 @lru_cache(maxsize=16)
@@ -67,16 +69,16 @@ def unrecorded_profile(layout, warn) -> tuple[str | None, str | None]:
     profile, named = chosen_profile(held)
     studies = sorted({study for study, _ in held})
     study = studies[0] if len(studies) == 1 else None
-    print(f"asyncwm: note: {layout.display} has no manifest.json (a root written before roots recorded their runs, "
-          f"or results copied in); its committed results say what it holds:", file=warn)
+    say(warn, f"note: {layout.display} has no manifest.json (a root written before roots recorded their runs, "
+          f"or results copied in); its committed results say what it holds:", logging.INFO)
     for line in holding_lines(held):
         print(line, file=warn)
     others = ", ".join(f"{p} ({n} jobs)" for p, n in named.most_common() if p != profile)
     if profile is None:
-        print(f"asyncwm: note: no built-in profile computed them ({others}): pass --profile FILE.yaml (and the "
-              "--set values of their run)", file=warn)
+        say(warn, f"note: no built-in profile computed them ({others}): pass --profile FILE.yaml (and the "
+              "--set values of their run)", logging.INFO)
         return None, study
-    print(f"asyncwm: note: planning with --profile {profile}{f' --study {study}' if study else ''}, the profile of "
+    say(warn, f"note: planning with --profile {profile}{f' --study {study}' if study else ''}, the profile of "
           f"{named[profile]} of its committed jobs" + (f" (the others: {others})" if others else "")
-          + "; pass --profile (and --set, --study) to plan another", file=warn)
+          + "; pass --profile (and --set, --study) to plan another", logging.INFO)
     return profile, study

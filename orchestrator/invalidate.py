@@ -18,11 +18,14 @@ from collections import Counter
 from pathlib import Path
 
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
+from orchestrator.log import get
 from orchestrator.schedule import dependents
 from store.integrity import has_artifacts, remove_job
 from store.lock import DriverLock, LockHeld, command_info, holder, lock_path
 from store.results import committed_keys, read_results
 from workers.job import Job
+
+_log = get("invalidate")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -79,7 +82,7 @@ def cmd_invalidate(args) -> int:
     try:
         filters = parse_filters(args.filters)
     except ValueError as exc:
-        print(f"asyncwm: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return 2
     sel, status = open_selection(args, "invalidate", must_exist=True)
     if sel is None:
@@ -96,7 +99,7 @@ def cmd_invalidate(args) -> int:
         what = (f"of the {planned} planned {args.target_study}/{args.stage} jobs none matches "
                 f"{' '.join(args.filters)}" if planned else
                 f"the plan of {layout.display} has no {args.target_study}/{args.stage} jobs")
-        print(f"asyncwm: error: nothing to invalidate: {what}", file=sys.stderr)
+        _log.error(f"nothing to invalidate: {what}")
         return 2
     if not chosen:
         print(f"nothing to invalidate: no committed {args.target_study}/{args.stage} job matches "
@@ -110,8 +113,7 @@ def cmd_invalidate(args) -> int:
 
 
 def _refuse(exc: LockHeld) -> int:
-    print(f"asyncwm: error: {exc}; nothing removed (invalidate once that run has finished, or stop it first)",
-          file=sys.stderr)
+    _log.error(f"{exc}; nothing removed (invalidate once that run has finished, or stop it first)")
     return 1
 
 
@@ -129,8 +131,7 @@ def _remove(args, layout, targets: list[Job], chosen: list[Job], committed: set[
     if not args.yes:
         ok = _confirm(len(chosen))
         if ok is None:
-            print("asyncwm: error: not removing anything without confirmation: no terminal to ask (pass --yes)",
-                  file=sys.stderr)
+            _log.error("not removing anything without confirmation: no terminal to ask (pass --yes)")
             return 1
         if not ok:
             print("nothing removed")

@@ -22,6 +22,10 @@ import pandas as pd
 
 from configs import PROFILES
 from jobs.names import CELL_FIELDS, CELL_VALUES, INT_CELL_FIELDS, STAGES, STUDIES
+from orchestrator.log import get
+from orchestrator.selection import add_verbosity_args
+
+_log = get("cmd.query")
 
 DEFAULT_PROFILE = "local"
 #: Studies a query may name (``all``, the default, means every ``asyncwm-*`` experiment).
@@ -32,6 +36,12 @@ FILTER_FIELDS: tuple[str, ...] = (*CELL_FIELDS, "stage")
 FILTER_PREFIXES: tuple[str, ...] = ("params.", "metrics.", "tags.")
 STATUSES: tuple[str, ...] = ("FINISHED", "FAILED", "KILLED", "RUNNING", "any")
 FORMATS: tuple[str, ...] = ("table", "csv", "json")
+
+
+def offer(action: argparse.Action, values: Sequence[str]) -> argparse.Action:
+    """Shell completion (argcomplete) of an option checked after parsing: it offers `values`."""
+    action.completer = lambda **_: list(values)
+    return action
 INT_FIELDS = INT_CELL_FIELDS
 BASE_COLUMNS: tuple[str, ...] = ("run_name", "key", "study", "stage", *CELL_FIELDS, "status")
 
@@ -68,20 +78,27 @@ def add_query_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="store root (default ./asyncwm-runs/<profile>)")
     p.add_argument("--tracking-uri", default=None,
                    help="MLflow tracking URI (default sqlite:///<root>/mlflow.db; e.g. http://127.0.0.1:5000)")
-    p.add_argument("--study", default="all",
-                   help=f"one of {', '.join(QUERY_STUDIES)} or all (default all: every asyncwm-* experiment)")
-    p.add_argument("--stage", default=None, help=f"only runs of this stage: {', '.join(JOB_STAGES)}")
+    # the values are checked by cmd_query (exit 2 naming them), so argparse gets no `choices`: the same
+    # values as every other command's --study show in the usage line and complete in the shell
+    studies = (*QUERY_STUDIES, "all")
+    offer(p.add_argument("--study", default="all", metavar="{" + ",".join(studies) + "}",
+                         help="which study's runs (default all: every asyncwm-* experiment)"), studies)
+    offer(p.add_argument("--stage", default=None, metavar="STAGE",
+                         help=f"only runs of this stage: {', '.join(JOB_STAGES)}"), JOB_STAGES)
     p.add_argument("--filter", dest="filters", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                    help=f"keep runs whose tag KEY equals VALUE; KEY is one of {', '.join(FILTER_FIELDS)} "
-                   f"(or prefixed {', '.join(p + 'NAME' for p in FILTER_PREFIXES)}); repeatable, all must hold")
+                   f"(or prefixed {', '.join(p + 'NAME' for p in FILTER_PREFIXES)}); repeatable (--filter A=1 "
+                   "--filter B=2; --filter A=1 B=2 too), all must hold")
     p.add_argument("--metric", dest="metrics", action="extend", nargs="+", default=[], metavar="M",
                    help="metric column(s) to show; M also selects the dotted variants M.* "
                    "(peak_separation -> peak_separation.cutoff, ...); 'all' shows every metric; default none")
     p.add_argument("--status", default="FINISHED",
                    help=f"run status, one of {', '.join(STATUSES)} (case-insensitive; default FINISHED)")
-    p.add_argument("--format", dest="fmt", default="table",
-                   help=f"output format, one of {', '.join(FORMATS)} (default table; the table hides cell "
-                   "columns that are empty in every row, csv and json keep all columns)")
+    offer(p.add_argument("--format", dest="fmt", default="table", metavar="{" + ",".join(FORMATS) + "}",
+                         help="how the runs print on stdout (default table; the table hides cell columns that are "
+                         "empty in every row, csv and json keep all columns); messages go to stderr"), FORMATS)
+    p.add_argument("--json", dest="fmt", action="store_const", const="json", help="the same as --format json")
+    add_verbosity_args(p, default=argparse.SUPPRESS)
     p.set_defaults(func=cmd_query)
     return p
 
@@ -253,32 +270,32 @@ def cmd_query(args: argparse.Namespace) -> int:
         tracking_uri = tracking_uri_of(args)
         check_database(tracking_uri)
     except QueryError as exc:
-        print(f"asyncwm query: error: {exc}", file=sys.stderr)
+        _log.error(str(exc))
         return exc.status
     from store.endpoints import tracking_server_down
     from store.redact import display_uri, redact
     from store.tracking import TRACKING_ERRORS
 
     if why := tracking_server_down(tracking_uri):   # a dead server: MLflow's retries take minutes
-        print(f"asyncwm query: error: no MLflow server answers at {display_uri(tracking_uri)} ({why}); start it, "
-              "or pass --tracking-uri", file=sys.stderr)
+        _log.error(f"no MLflow server answers at {display_uri(tracking_uri)} ({why}); start it, "
+              "or pass --tracking-uri")
         return 1
     try:
         df = query_runs(tracking_uri, None if args.study == "all" else args.study, filters, args.metrics,
                         None if status == "any" else status)
     except (*TRACKING_ERRORS, OSError, ValueError) as exc:
-        print(f"asyncwm query: error: cannot query {display_uri(tracking_uri)}: {redact(str(exc))}", file=sys.stderr)
+        _log.error(f"cannot query {display_uri(tracking_uri)}: {redact(str(exc))}")
         return 1
     if not df.empty:
         blank = [m for m in df.columns[len(BASE_COLUMNS):] if df[m].isna().all()]
         present = df.attrs.get("metrics_present", [])
         if absent := [m for m in blank if m not in present]:
             # a misspelt name looks like missing data: say which columns no selected run has
-            print(f"asyncwm query: warning: no selected run has metric {', '.join(absent)}; "
-                  f"metrics of these runs: {', '.join(present) or 'none'}", file=sys.stderr)
+            _log.warning(f"no selected run has metric {', '.join(absent)}; "
+                  f"metrics of these runs: {', '.join(present) or 'none'}")
         if nan := [m for m in blank if m in present]:
-            print(f"asyncwm query: note: no selected run has a value for metric {', '.join(nan)}: where logged, it "
-                  "is NaN (an undefined value, e.g. a score with nothing to score)", file=sys.stderr)
+            _log.info(f"note: no selected run has a value for metric {', '.join(nan)}: where logged, it "
+                  "is NaN (an undefined value, e.g. a score with nothing to score)")
     if df.empty and fmt == "table":
         print("no runs match", file=sys.stderr)
         return 0

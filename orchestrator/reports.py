@@ -6,7 +6,6 @@ the provenance of the planned jobs, and the budgets; `analysis` turns them into 
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Sequence
 
 import pandas as pd
@@ -16,6 +15,7 @@ from analysis.registry import Inputs, StageResults, curves_of, reads_of, reporte
 from analysis.report import budget_section, profile_note
 from jobs.config import Profile
 from orchestrator.config import config_hash, hash_of, load_tree
+from orchestrator.log import get
 from orchestrator.selection import describe
 from orchestrator.states import job_states
 from store.endpoints import tracking_server_down
@@ -24,6 +24,8 @@ from store.layout import Layout
 from store.manifest import read_runs
 from store.results import read_results
 from workers.job import Job
+
+_log = get("reports")
 
 
 def planned_cells(jobs: list[Job], study: str, stage: str) -> pd.DataFrame:
@@ -90,8 +92,8 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
     down = tracking_server_down(layout.mlflow_uri) if curves else None
     if down:
         from store.redact import display_uri
-        print(f"asyncwm: warning: no MLflow server answers at {display_uri(layout.mlflow_uri)} ({down}), where "
-              f"this root's runs logged: the training-curve figures are left out", file=sys.stderr)
+        _log.warning(f"no MLflow server answers at {display_uri(layout.mlflow_uri)} ({down}), where "
+              f"this root's runs logged: the training-curve figures are left out")
     inputs = Inputs(
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},

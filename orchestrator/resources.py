@@ -8,8 +8,10 @@ smoke profile's sizes, rounded up: a floor for bigger profiles), plus :data:`JOB
 
 from __future__ import annotations
 
+import logging
 import sys
 
+from orchestrator.log import say
 from store.integrity import committed_sizes
 from store.space import free_bytes, store_error
 
@@ -46,9 +48,9 @@ def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
     todo_keys = {t.key for t in todo}
     need = estimate_bytes(layout, todo, {j.key: (j.study, j.stage) for j in jobs if j.key not in todo_keys})
     if free is not None and free < need:
-        print(f"asyncwm: warning: {free / 1e6:.1f} MB free at {layout.root}, and the {len(todo)} jobs to run "
+        say(out, f"{free / 1e6:.1f} MB free at {layout.root}, and the {len(todo)} jobs to run "
               f"are estimated to write about {need / 1e6:.1f} MB; the run stops cleanly (and resumes) if the disk "
-              "fills", file=out, flush=True)
+              "fills", logging.WARNING)
 
 
 def raise_store_error(result: dict) -> None:
@@ -69,6 +71,6 @@ def stop_if_store_error(exc: BaseException, layout, jobs, out=sys.stderr) -> Non
         done = "?"
     remedy = ("free space" if what.startswith(("no space", "disk quota")) else
               "start the server again" if what.startswith("the MLflow tracking server") else "make the store writable")
-    print(f"asyncwm: stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
-          f"{remedy}, then resume with: asyncwm run --root {layout.display}", file=out, flush=True)
+    say(out, f"stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
+          f"{remedy}, then resume with: asyncwm run --root {layout.display}", logging.WARNING, tag=None)
     raise StoreUnwritable(1) from None

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shlex
 import sys
@@ -31,8 +32,11 @@ from jobs.config import Profile
 from orchestrator.config import ConfigError, is_profile_file, load_profile, profile_label, validate
 from orchestrator.grid import STUDY_CHOICES, plan
 from orchestrator.holdings import unrecorded_profile
+from orchestrator.log import get, say
 from orchestrator.schedule import dependents
 from workers.job import Job
+
+_log = get("selection")
 
 DEFAULT_PROFILE = "local"
 RUNS_DIR = "asyncwm-runs"
@@ -61,17 +65,49 @@ class Selection:
 
 
 def subcommand(subparsers, name: str, help: str, examples: list[str], description: str | None = None):
-    """A subcommand parser whose --help ends with `examples` (one command line each)."""
-    return subparsers.add_parser(name, help=help, description=description or help,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="examples:\n" + "\n".join("  " + e for e in examples))
+    """A subcommand parser whose --help ends with `examples` (one command line each), with -q/-v."""
+    p = subparsers.add_parser(name, help=help, description=description or help,
+                              formatter_class=argparse.RawDescriptionHelpFormatter,
+                              epilog="examples:\n" + "\n".join("  " + e for e in examples))
+    add_verbosity_args(p, default=argparse.SUPPRESS)
+    return p
+
+
+FORMATS = ("table", "json", "csv")
+
+
+def add_verbosity_args(p, default=0) -> None:
+    """-q/--quiet and -v/--verbose (one of them). A subcommand's default is SUPPRESS, so that `asyncwm -q run`
+    (the top level's flag) is not undone by the subcommand's default."""
+    from orchestrator.log import QUIET, VERBOSE
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("-q", "--quiet", dest="verbosity", action="store_const", const=QUIET, default=default,
+                       help="only warnings, errors and results (`run`: only its closing summary)")
+    group.add_argument("-v", "--verbose", dest="verbosity", action="store_const", const=VERBOSE, default=default,
+                       help="also debug messages (`run`: also one line per finished job)")
+
+
+def add_format_args(p) -> None:
+    """--format table|json|csv (results on stdout) and --json, its alias for json."""
+    p.add_argument("--format", dest="fmt", default="table", choices=FORMATS, type=choice("format", FORMATS),
+                   help="how the results print on stdout (default table); messages go to stderr")
+    p.add_argument("--json", dest="fmt", action="store_const", const="json", help="the same as --format json")
+
+
+def write_csv(rows: list[dict], out=None, fields: list[str] | None = None) -> None:
+    """`rows` as CSV on `out` (stdout) with a header: `fields`, else the union of their keys in first-seen order."""
+    import csv
+    fields = fields or list(dict.fromkeys(k for row in rows for k in row))
+    writer = csv.DictWriter(out or sys.stdout, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: json.dumps(v) if isinstance(v, dict | list) else v for k, v in row.items()})
 
 
 def choice(kind: str, allowed: tuple[str, ...]):
     """An argparse `type` for an option that also has `choices=allowed`: the error names the allowed values."""
     def check(value: str) -> str:
         if value not in allowed:
-            import argparse
             raise argparse.ArgumentTypeError(f"unknown {kind} {value!r}; allowed: {', '.join(allowed)}")
         return value
     check.__name__ = kind
@@ -148,17 +184,16 @@ def select(args, command: str, layout, warn=None) -> Selection:
     from store.manifest import problem, read_runs
     recorded = read_runs(layout)
     if (why := problem(layout)) is not None:
-        print(f"asyncwm: warning: {layout.display}/manifest.json cannot be read ({why}): the runs it recorded are "
+        say(warn, f"{layout.display}/manifest.json cannot be read ({why}): the runs it recorded are "
               "not known here, so the flags (or the defaults) plan the jobs; a `run` keeps that file as "
-              "manifest.json.unreadable-<time> before recording itself", file=warn)
+              "manifest.json.unreadable-<time> before recording itself", logging.WARNING)
     explicit = any(getattr(args, name, None) is not None for name in ("profile", "sets", "study"))
     if recorded and not explicit:
         entries = recorded[-1:] if command == "run" else recorded
         cfg, jobs, runs = _recorded_union(entries, layout, warn)
         if cfg is not None:
             if command == "run":
-                print(f"asyncwm: resuming the last run recorded in {layout.display}: {describe(*runs[-1])}",
-                      file=warn)
+                say(warn, f"resuming the last run recorded in {layout.display}: {describe(*runs[-1])}", logging.INFO)
             return Selection(layout, cfg, jobs, runs, recorded)
     # a root with no manifest: the profile its results name (saying what it holds), else its folder's name
     legacy, held_study = (None, None) if recorded or args.profile else unrecorded_profile(layout, warn)
@@ -173,8 +208,8 @@ def select(args, command: str, layout, warn=None) -> Selection:
         same = [e for e in recorded if args.study is not None and _record_of(e)[2] == args.study]
         profile, last_sets, last_study = _record_of((same or recorded)[-1])
         sets, study = merge_sets(last_sets, sets), args.study or last_study
-        print(f"asyncwm: re-planning the last run recorded in {layout.display} with the flags given: "
-              f"{describe(profile, sets, study)}", file=warn)
+        say(warn, f"re-planning the last run recorded in {layout.display} with the flags given: "
+              f"{describe(profile, sets, study)}", logging.INFO)
     cfg = load_profile(profile, sets)
     jobs_list = plan(cfg, study)
     if recorded:
@@ -184,8 +219,8 @@ def select(args, command: str, layout, warn=None) -> Selection:
             (manifest_profile(profile), sets, study) not in records
         if differs:
             shown = "; ".join(dict.fromkeys(describe(*r) for r in records))
-            print(f"asyncwm: warning: {layout.display} records runs of [{shown}]; using the flags given "
-                  f"({describe(profile, sets, study)})", file=warn)
+            say(warn, f"{layout.display} records runs of [{shown}]; using the flags given "
+                  f"({describe(profile, sets, study)})", logging.WARNING)
     return Selection(layout, cfg, jobs_list, [(profile, sets, study)], recorded)
 
 
@@ -206,8 +241,7 @@ def _recorded_union(entries: list[dict], layout, warn) -> tuple[Profile | None, 
         try:
             cfg, planned = _entry_plan(entry)
         except ConfigError as exc:
-            print(f"asyncwm: warning: skipping a recorded run ({describe(*_record_of(entry))}): {exc}",
-                  file=warn)
+            say(warn, f"skipping a recorded run ({describe(*_record_of(entry))}): {exc}", logging.WARNING)
             continue
         keys = {j.key for j in planned}
         changed = {j.study for j in planned if (e := jobs.get(cell_id(j))) is not None and e.key != j.key}
@@ -228,9 +262,9 @@ def _recorded_union(entries: list[dict], layout, warn) -> tuple[Profile | None, 
             owner.pop(cid, None)
     runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose jobs all went: gone
     for latest, n in notes.items():
-        print(f"asyncwm: note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
+        say(warn, f"note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
               f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
-              "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", file=warn)
+              "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", logging.INFO)
     return cfg, list(jobs.values()), runs
 
 
@@ -249,18 +283,18 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
         try:
             load_profile(args.profile, args.sets or [])
         except ConfigError as exc:
-            print(f"asyncwm: error: {exc}", file=err)
+            say(err, f"{exc}", logging.ERROR)
             return None, 2
     from store.layout import Layout
     from store.redact import redact
     try:
         layout = Layout(root_arg(args))
     except ValueError as exc:   # credentials in a URI, an unreadable filesystem URI, a bad umask
-        print(f"asyncwm: error: {redact(str(exc))}", file=err)
+        say(err, f"{redact(str(exc))}", logging.ERROR)
         return None, 2
     from store.layout import root_problem
     if (problem := root_problem(layout, must_exist, writes=command == "run")) is not None:
-        print(f"asyncwm: error: {problem[1]}", file=err)
+        say(err, f"{problem[1]}", logging.ERROR)
         return None, problem[0]
     if command != "run":   # `run` logs where its own --tracking-uri says; the others read where its runs logged
         from store.manifest import with_recorded_server
@@ -268,5 +302,5 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
     try:
         return select(args, command, layout, warn=err), None
     except ConfigError as exc:
-        print(f"asyncwm: error: {exc}", file=err)
+        say(err, f"{exc}", logging.ERROR)
         return None, 2

@@ -27,8 +27,7 @@ def _holdings(layout) -> list[dict]:
 
 
 def cmd_status(args, sel) -> int:
-    from orchestrator.invalidate import stale_code_lines
-    from orchestrator.selection import describe
+    from orchestrator.selection import write_csv
     from orchestrator.verify import inspect_done, set_aside_if_free
     from store.lock import holder
     from store.results import committed_keys
@@ -46,18 +45,29 @@ def cmd_status(args, sel) -> int:
     runs = [r for r in live if r["key"] in names]
     interrupted = [r for r in gone if r["key"] in names and states[r["key"]] == "interrupted"]
     driver = holder(layout.root)
-    resume = f"asyncwm run --root {layout.display}"
-    if args.json:
+    coverage = [{"study": st, "stage": sg, **{k: c[k] for k in STATES}, "total": sum(c.values()),
+                 **dict(durations.get((st, sg), {}).items())} for (st, sg), c in sorted(cov.items())]
+    if args.fmt == "json":
         json.dump({"profile": cfg.name, "root": layout.display, "driver": driver,
                    "runs": [{"profile": p, "sets": s, "study": st} for p, s, st in sel.runs],
-                   "coverage": [{"study": st, "stage": sg, **{k: c[k] for k in STATES}, "total": sum(c.values()),
-                                 **{f"{k}": v for k, v in durations.get((st, sg), {}).items()}}
-                                for (st, sg), c in sorted(cov.items())],
-                   "running": runs, "interrupted": interrupted, "failures": fails,
+                   "coverage": coverage, "running": runs, "interrupted": interrupted, "failures": fails,
                    **({} if sel.recorded else {"holdings": _holdings(layout)})}, sys.stdout, indent=1,
                   default=str)
         print()
         return 0
+    if args.fmt == "csv":   # the coverage table, one row per study and stage
+        write_csv(coverage)
+        return 0
+    _table(sel, cov, durations, driver, runs, interrupted, fails, names)
+    return 0
+
+
+def _table(sel, cov: dict, durations: dict, driver, runs: list, interrupted: list, fails: list,
+           names: dict) -> None:
+    from orchestrator.invalidate import stale_code_lines
+    from orchestrator.selection import describe
+    layout, jobs = sel.layout, sel.jobs
+    resume = f"asyncwm run --root {layout.display}"
     print(f"root {layout.display}")
     for run in sel.runs:
         print(f"  runs of {describe(*run)}")
@@ -93,4 +103,3 @@ def cmd_status(args, sel) -> int:
         for line in failure_lines([(f["key"], names[f["key"]], f.get("reason", "?")) for f in fails],
                                   "`asyncwm status --json` lists them all"):
             print(line)
-    return 0

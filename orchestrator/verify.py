@@ -19,25 +19,29 @@ Files are moved only by whoever holds the root's driver lock: `run` once it hold
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from jobs.names import STAGES, STUDIES
+from orchestrator.log import get, say
 from store.integrity import Damage, check_job, quarantine
 from store.results import committed_index
 from workers.job import Job
+
+_log = get("verify")
 
 
 def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bool, by: str = "the next run") -> None:
     for d in damaged:
         label = names.get(d.key) or f"{d.study}/{d.stage}"
         for problem in d.problems:
-            print(f"asyncwm: damaged {d.key[:12]} {label}: {problem}", file=out)
+            say(out, f"damaged {d.key[:12]} {label}: {problem}", logging.WARNING, tag=None)
     if not damaged:
         return
     if moved:
         target = quarantine(layout, damaged)
-        print(f"asyncwm: moved {len(damaged)} damaged job(s) aside to {target}; they count as not done and are "
-              f"recomputed by {by}", file=out, flush=True)
+        say(out, f"moved {len(damaged)} damaged job(s) aside to {target}; they count as not done and are "
+              f"recomputed by {by}", logging.WARNING, tag=None)
 
 
 def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, mlflow: bool = False,
@@ -65,8 +69,7 @@ def set_aside_if_free(layout, jobs: list[Job], damaged: list[Damage], out=sys.st
     except (LockHeld, OSError) as exc:
         _report(layout, damaged, {j.key: j.name for j in jobs}, out, moved=False)
         why = "a driver holds the root" if isinstance(exc, LockHeld) else f"the root's lock: {exc}"
-        print(f"asyncwm: not moved ({why}): the next `asyncwm run` there sets them aside and recomputes them",
-              file=out, flush=True)
+        say(out, f"not moved ({why}): the next `asyncwm run` there sets them aside and recomputes them", logging.WARNING, tag=None)
         return False
     try:
         set_aside(layout, jobs, damaged, out, mlflow=True)
@@ -102,11 +105,12 @@ def inspect_done(layout, jobs: list[Job], done: set[str], full_inputs: bool = Tr
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from orchestrator.selection import subcommand
+    from orchestrator.selection import add_format_args, subcommand
     p = subcommand(subparsers, "verify", "check every committed job of a root: readable results, artifact checksums",
                    ["asyncwm verify", "asyncwm verify --root asyncwm-runs/smoke --dry-run",
                     "asyncwm verify --root asyncwm-runs/paper --study act3 --stage train",
-                    "asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke"],
+                    "asyncwm verify --root asyncwm-runs/smoke && asyncwm run --root asyncwm-runs/smoke",
+                    "asyncwm verify --format json | jq '.damaged[].key'"],
                    "Read every committed result file in full and compare each job's artifacts with the sha256 "
                    "and size its commit recorded. Damaged jobs are moved to <root>/quarantine/<time>/ (never "
                    "deleted) so that the next `run` recomputes them; exit status 1 when any was found.")
@@ -116,6 +120,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="only the committed jobs of this study (default all: every study)")
     p.add_argument("--stage", default=None, choices=STAGES, help="only the committed jobs of this stage (default: every stage)")
     p.add_argument("--dry-run", action="store_true", help="report only; move nothing")
+    add_format_args(p)
     p.set_defaults(func=cmd_verify)
     return p
 
@@ -127,21 +132,42 @@ def cmd_verify(args) -> int:
     try:
         layout = Layout(root_arg(args))
     except ValueError as exc:
-        print(f"asyncwm: error: {redact(str(exc))}", file=sys.stderr)
+        _log.error(redact(str(exc)))
         return 2
     from store.layout import root_problem
     if (problem := root_problem(layout, must_exist=True)) is not None:
-        print(f"asyncwm: error: {problem[1]}", file=sys.stderr)
+        _log.error(problem[1])
         return problem[0]
     study = None if args.target_study == "all" else args.target_study
     index = {key: where for key, where in committed_index(layout).items()
              if study in (None, where[0]) and args.stage in (None, where[1])}
     damaged = [d for key, (study, stage) in sorted(index.items())
                if (d := check_job(layout, study, stage, key, full=True)) is not None]
-    moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, sys.stdout)
+    # the table lists the damage on stdout (it is the result); json and csv carry it, and the messages go to stderr
+    said = sys.stdout if args.fmt == "table" else sys.stderr
+    moved = False if args.dry_run else set_aside_if_free(layout, [], damaged, said)
     if args.dry_run:
-        _report(layout, damaged, {}, sys.stdout, moved=False)
-    scope = " ".join(f"{name} {value}" for name, value in (("study", study), ("stage", args.stage)) if value)
-    print(f"verified {len(index)} committed jobs{' of ' + scope if scope else ''} under {layout.display}: "
-          + (f"{len(damaged)} damaged" + ("" if moved else " (nothing moved)") if damaged else "all intact"))
+        _report(layout, damaged, {}, said, moved=False)
+    return _verified(args, layout, index, damaged, moved, study)
+
+
+def _verified(args, layout, index: dict, damaged: list[Damage], moved: bool, study: str | None) -> int:
+    """The result in --format's form; the exit status (1 when any job is damaged)."""
+    import json
+
+    from orchestrator.selection import write_csv
+    problems = {d.key: d.problems for d in damaged}
+    rows = [{"key": key, "study": st, "stage": sg, "state": "damaged" if key in problems else "intact",
+             "problems": "; ".join(problems.get(key, []))} for key, (st, sg) in sorted(index.items())]
+    if args.fmt == "json":
+        json.dump({"root": layout.display, "study": study, "stage": args.stage, "verified": len(index),
+                   "damaged": [{**row, "problems": problems[row["key"]]} for row in rows if row["key"] in problems],
+                   "moved": bool(damaged) and moved}, sys.stdout, indent=1)
+        print()
+    elif args.fmt == "csv":
+        write_csv(rows, fields=["key", "study", "stage", "state", "problems"])
+    else:
+        scope = " ".join(f"{name} {value}" for name, value in (("study", study), ("stage", args.stage)) if value)
+        print(f"verified {len(index)} committed jobs{' of ' + scope if scope else ''} under {layout.display}: "
+              + (f"{len(damaged)} damaged" + ("" if moved else " (nothing moved)") if damaged else "all intact"))
     return 1 if damaged else 0

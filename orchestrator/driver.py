@@ -204,7 +204,10 @@ def _runnable(ctx: Context, todo: list[Job], failed_before: dict, summary: RunSu
 def _run(ctx: Context, executor, done: set[str], failed_before: dict, todo: list[Job],
          summary: RunSummary) -> RunSummary:
     measured = measured_means(ctx.layout, ctx.jobs)   # mean walls of this plan's jobs committed by earlier runs
-    progress = Progress(ctx.jobs, done, out=ctx.out, measured=measured, t0=ctx.t_start)   # its slots: once up
+    from orchestrator.estimates import estimates
+    shipped, said = estimates(ctx.cfg.name)   # the first run's ETA: job times measured on this CPU kind
+    progress = Progress(ctx.jobs, done, out=ctx.out, measured=measured, t0=ctx.t_start, estimates=shipped,
+                        estimated=said)   # its slots: once the cluster is up
     runnable, blocked = _runnable(ctx, todo, failed_before, summary, progress, executor.local)
     if not runnable:   # only failed or refused jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)

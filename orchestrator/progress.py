@@ -1,4 +1,19 @@
-"""Live progress of a sweep: counts per study/stage, running jobs, ETA (to stderr)."""
+"""Progress of a sweep on stderr: counts per study/stage, running jobs, ETA.
+
+Where stderr is a terminal, a compact live view (`rich`), redrawn in place within 80 columns:
+one row per study/stage still running or pending (done / total, running, failed, the mean job
+time it is timed with), and a footer with the totals, the elapsed time and the ETA. Elsewhere
+(CI logs, files) a plain progress line every `every` seconds. What shows (:mod:`orchestrator.log`):
+
+- ``-q``: only the closing summary (and the CLI's failure list after it);
+- default: the "plan:" line, the view (or the periodic lines), a line per failed job, the summary;
+- ``-v``: also one line per finished job.
+
+The ETA counts each stage's remaining jobs at its mean job time over the slots: this run's mean
+once it has timed the stage, else the mean of the root's jobs committed by earlier runs, else
+the job time shipped with the profile for this CPU kind (:mod:`orchestrator.estimates`); a
+stage with none of these is named as untimed.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +21,10 @@ import sys
 import time
 from collections import Counter, defaultdict
 
+from orchestrator import log
 from workers.job import Job
+
+WIDTH = 80   # the live view's widest line
 
 
 def fmt_s(s: float) -> str:
@@ -14,23 +32,38 @@ def fmt_s(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def is_terminal(out) -> bool:
+    """Whether `out` is an interactive terminal that can be redrawn (not a file, a pipe or TERM=dumb)."""
+    import os
+    try:
+        return bool(out.isatty()) and os.environ.get("TERM", "") != "dumb"
+    except (AttributeError, ValueError):
+        return False
+
+
 class Progress:
-    """Prints one line per finished job and a summary line at most every `every` seconds."""
+    """What a run shows while it runs: see the module docstring."""
 
     def __init__(self, jobs: list[Job], done: set[str], out=sys.stderr, every: float = 15.0, slots: float = 1.0,
                  measured: dict[tuple[str, str], float] | None = None, clock=time.perf_counter,
-                 t0: float | None = None) -> None:
+                 t0: float | None = None, estimates: dict[tuple[str, str], float] | None = None,
+                 estimated: str = "", live: bool | None = None, verbosity: int | None = None) -> None:
         """`measured`: mean job wall per (study, stage) from earlier runs of this plan (committed
-        jobs), used for the ETA until this run has timed that stage itself. `clock`: seconds. `t0`:
-        when the run started on that clock (default now): "elapsed" counts from there, as the
-        closing line's run time does, cluster start-up included."""
+        jobs), used for the ETA until this run has timed that stage itself; `estimates`: the
+        shipped job times used where neither has (`estimated`: where they come from). `clock`:
+        seconds. `t0`: when the run started on that clock (default now): "elapsed" counts from
+        there, as the closing line's run time does, cluster start-up included. `live`: the live
+        view (default: where `out` is a terminal); `verbosity`: log.QUIET/NORMAL/VERBOSE (default:
+        the CLI's -q / -v)."""
         self.out, self.every, self.slots = out, every, slots
+        self.verbosity = log.verbosity() if verbosity is None else verbosity
         self.total = Counter((j.study, j.stage) for j in jobs)
         self.done = Counter((j.study, j.stage) for j in jobs if j.key in done)
         self.failed: Counter = Counter()
         # per (study, stage): a stage name alone is not a duration (act1/train ~4 s, act3/train ~90 s locally)
         self.walls: dict[tuple[str, str], list[float]] = defaultdict(list)
         self.measured = dict(measured or {})
+        self.estimates, self.estimated = dict(estimates or {}), estimated
         self.remaining = Counter((j.study, j.stage) for j in jobs if j.key not in done)
         self.n_total, self.n_done0 = len(jobs), len(done)
         self.clock = clock
@@ -39,7 +72,18 @@ class Progress:
         self.running = 0
         self.inflight: dict[str, tuple[tuple[str, str], float]] = {}   # key -> ((study, stage), started at)
         self.reasons: dict[str, int] = {}   # a failure reason -> the line number that printed it in full
-        print(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run", file=out)
+        self.live = None
+        if self.verbosity > log.QUIET:
+            self.say(f"plan: {len(jobs)} jobs, {len(done)} already committed, {len(jobs) - len(done)} to run")
+            if (is_terminal(out) if live is None else live) and len(done) < len(jobs):
+                self.live = LiveView(self, out)
+
+    def say(self, line: str) -> None:
+        """A line above the live view, or on `out`."""
+        if self.live is not None:
+            self.live.print(line)
+        else:
+            print(line, file=self.out, flush=True)
 
     def started(self, job: Job) -> None:
         self.running += 1
@@ -67,13 +111,22 @@ class Progress:
             reason = res.get("reason", "?")
             first = self.reasons.setdefault(reason, n)
             status = f"FAILED: {reason}" if first == n else f"FAILED: the reason of [{first}] above"
-        print(f"[{n:>4}/{self.n_total}] {job.name} {status}", file=self.out, flush=True)
+        if self.verbosity >= log.VERBOSE or (res["status"] != "done" and self.verbosity > log.QUIET):
+            self.say(f"[{n:>4}/{self.n_total}] {job.name} {status}")
         self.tick(self.running, force=False)
 
     def mean_wall(self, stage: tuple[str, str]) -> float | None:
-        """This run's mean job wall of (study, stage), else the earlier runs' (`measured`), else None."""
+        """This run's mean job wall of (study, stage), else the earlier runs' (`measured`), else the shipped
+        estimate, else None."""
         walls = self.walls.get(stage)
-        return sum(walls) / len(walls) if walls else self.measured.get(stage)
+        if walls:
+            return sum(walls) / len(walls)
+        return self.measured.get(stage, self.estimates.get(stage))
+
+    def timed_by(self, stage: tuple[str, str]) -> str:
+        """Where `mean_wall(stage)` comes from: "run", "root" (earlier runs), "shipped", or "" (untimed)."""
+        return ("run" if self.walls.get(stage) else "root" if stage in self.measured else
+                "shipped" if stage in self.estimates else "")
 
     def eta(self) -> tuple[float, list[str]] | None:
         """(remaining jobs of timed stages x their mean wall / slots, "study/stage" of those not timed yet).
@@ -86,33 +139,109 @@ class Progress:
             return None
         work = sum(n * means[s] for s, n in left.items() if means[s] is not None)
         now = self.clock()
-        work -= sum(min(now - t, means[s]) for s, t in self.inflight.values() if means.get(s) is not None)
+        work -= sum(min(now - t, means[s]) for s, t in list(self.inflight.values()) if means.get(s) is not None)
         unseen = sorted(f"{st}/{sg}" for (st, sg), m in means.items() if m is None)
         return work / max(1.0, self.slots), unseen
 
-    def line(self) -> str:
-        parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
-                 for (st, sg), n in sorted(self.total.items())]
+    def eta_text(self) -> str:
+        """"ETA 4m10s", with "~" while a stage left is timed only by shipped estimates; "" when untimed."""
         eta = self.eta()
-        el = fmt_s(self.clock() - self.t0)
-        tail = ""
-        if eta is not None:
-            tail = f" | ETA {fmt_s(eta[0])}" + (f" + untimed stages ({', '.join(eta[1])})" if eta[1] else "")
-        return f"progress: {' | '.join(parts)} | in flight {self.running} (slots {self.slots:g}) | elapsed {el}{tail}"
+        if eta is None:
+            return ""
+        rough = any(self.timed_by(s) == "shipped" for s, n in self.remaining.items() if n > 0)
+        return (f"ETA {'~' if rough else ''}{fmt_s(eta[0])}"
+                + (f" + untimed stages ({', '.join(eta[1])})" if eta[1] else ""))
+
+    def line(self) -> str:
+        """The plain progress line: the totals, then each stage with jobs left, the elapsed time and the ETA."""
+        n_done, n_failed = sum(self.done.values()), sum(self.failed.values())
+        head = f"progress: {n_done}/{self.n_total} done" + (f", {n_failed} failed" if n_failed else "")
+        parts = [f"{st}/{sg} {self.done[(st, sg)]}/{n}" + (f" ({self.failed[(st, sg)]} failed)" if self.failed[(st, sg)] else "")
+                 for (st, sg), n in sorted(self.total.items()) if self.remaining[(st, sg)] > 0]
+        eta = self.eta_text()
+        return (" | ".join([head, *parts, f"in flight {self.running} (slots {self.slots:g})",
+                            f"elapsed {fmt_s(self.clock() - self.t0)}"]) + (f" | {eta}" if eta else ""))
 
     def tick(self, running: int, force: bool = False) -> None:
         self.running = running
+        if self.verbosity <= log.QUIET:
+            return
         now = self.clock()
-        if force or now - self.last >= self.every:
+        if self.live is not None:
+            if force or now - self.last >= 1.0:
+                self.last = now
+                self.live.refresh()
+        elif force or now - self.last >= self.every:
             self.last = now
             print(self.line(), file=self.out, flush=True)
 
     def close(self, summary) -> None:
-        print(self.line(), file=self.out)
+        if self.live is not None:
+            self.live.stop()
+            self.live = None
+        elif self.verbosity > log.QUIET:
+            print(self.line(), file=self.out)
         verb = (f"stopped by {summary.cancelled} after" if getattr(summary, "cancelled", None) else
                 "stopped after" if getattr(summary, "stopped", None) else "finished in")
         print(f"{verb} {fmt_s(summary.wall_s)}: {len(summary.done)} ran, {summary.skipped} skipped, "
               f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)
+
+
+class LiveView:
+    """The terminal view of a `Progress`, redrawn in place by `rich` (at most `WIDTH` columns)."""
+
+    def __init__(self, progress: Progress, out) -> None:
+        import shutil
+
+        from rich.console import Console
+        from rich.live import Live
+        self.progress = progress
+        self.console = Console(file=out, width=min(WIDTH, shutil.get_terminal_size((WIDTH, 24)).columns),
+                               highlight=False)
+        # redrawn from the driver's loop (`tick`), not from a thread of rich's: the counters change only there
+        self.live = Live(self.render(), console=self.console, auto_refresh=False, transient=False,
+                         redirect_stdout=True, redirect_stderr=True)
+        self.live.start()
+
+    def print(self, line: str) -> None:
+        self.console.print(line, markup=False, highlight=False, soft_wrap=False, overflow="ellipsis", crop=True)
+
+    def refresh(self) -> None:
+        self.live.update(self.render(), refresh=True)
+
+    def stop(self) -> None:
+        self.live.update(self.render(), refresh=True)
+        self.live.stop()
+
+    def render(self):
+        from rich.console import Group
+        from rich.table import Table
+        from rich.text import Text
+        p = self.progress
+        table = Table(box=None, pad_edge=False, show_edge=False, header_style="bold", expand=False)
+        for name, justify in (("study/stage", "left"), ("done", "right"), ("run", "right"), ("fail", "right"),
+                              ("job time", "right")):
+            table.add_column(name, justify=justify, no_wrap=True, overflow="ellipsis")
+        running = Counter(stage for stage, _ in list(p.inflight.values()))
+        left = [(s, n) for s, n in sorted(p.total.items()) if p.remaining[s] > 0]
+        for (st, sg), n in left:
+            mean, by = p.mean_wall((st, sg)), p.timed_by((st, sg))
+            timed = "" if mean is None else f"{'~' if by == 'shipped' else ''}{mean:.1f}s"
+            table.add_row(f"{st}/{sg}", f"{p.done[(st, sg)]}/{n}", str(running[(st, sg)] or ""),
+                          str(p.failed[(st, sg)] or ""), timed)
+        finished = len(p.total) - len(left)
+        n_done, n_failed = sum(p.done.values()), sum(p.failed.values())
+        eta = p.eta_text() or "ETA once a job has run"
+        eta, _, untimed = eta.partition(" + ")
+        lines = [f"{n_done}/{p.n_total} done" + (f", {n_failed} failed" if n_failed else "")
+                 + f" · {p.running} running, {p.slots:g} slots · {fmt_s(p.clock() - p.t0)} elapsed · {eta}"]
+        notes = ([f"{finished} stage{'s' if finished > 1 else ''} finished"] if finished else []) + \
+            ([f"~ {p.estimated}"] if "~" in eta else [])
+        if notes:
+            lines.append("; ".join(notes))
+        if untimed:
+            lines.append(f"+ {untimed}")
+        return Group(table, *(Text(line, overflow="fold", no_wrap=False) for line in lines))
 
 
 def failure_lines(failures: list[tuple[str, str, str]], more: str, shown: int = 3) -> list[str]:

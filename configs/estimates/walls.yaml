@@ -1,0 +1,60 @@
+# Mean wall of one job (seconds) per study/stage, per profile and CPU kind: what `asyncwm run`'s
+# first ETA uses until the run has timed a stage itself (orchestrator/estimates.py; then the run's
+# own means take over, and a later run on the same root uses the root's committed jobs' walls).
+# Every number is the `mean` column of `asyncwm status` after a whole run of that profile on
+# that kind of 2-core machine with 2 slots; `source` says which run. A kind not listed under a
+# profile was never measured with it: the nearest measured kind's numbers are used and the
+# progress view says so. CPU kinds (from /proc/cpuinfo's flags):
+#   amx          Intel Xeon with AMX-BF16 (and AVX512-BF16)
+#   avx512_bf16  AVX512-BF16 without AMX (AMD EPYC)
+#   avx512       AVX-512 without bf16 instructions; measured as the Xeon with
+#                ONEDNN_MAX_CPU_ISA=AVX512_CORE (a stand-in; a real such Xeon was never run whole,
+#                and its training step is about 1.5x slower than the stand-in's)
+# Not measured at all: the `paper` profile (no whole run on any kind; benchmarks/device_check.py
+# estimates its grid at about 531 h on one 2-core AMX machine), and any kind other than these three.
+
+local:
+  amx:
+    source: "CHANGELOG.md, whole local run of 7522b5b, 2026-12-17, Xeon AMX, nothing else on the cores (run 42 m 13 s)"
+    stages:
+      act1/train_policy: 136.7
+      act1/collect: 9.9
+      act1/train: 3.9
+      act1/evaluate: 1.2
+      act2/control: 4.7
+      act2/reference_control: 6.9
+      act3/toy_data: 1.0
+      act3/train: 83.9
+      act3/probe: 1.0
+      finetune/finetune: 3.1
+      finetune/evaluate: 1.2
+  avx512_bf16:
+    source: "CHANGELOG.md, whole local run of 5e58b13, AMD EPYC AVX512-BF16, nothing else on the cores (run 40 m 20 s)"
+    stages:
+      act1/train_policy: 176.8
+      act1/collect: 9.4
+      act1/train: 3.2
+      act1/evaluate: 1.0
+      act2/control: 3.7
+      act2/reference_control: 6.7
+      act3/toy_data: 1.4
+      act3/train: 78.6
+      act3/probe: 0.8
+      finetune/finetune: 3.0
+      finetune/evaluate: 1.2
+  avx512:
+    source: "CHANGELOG.md, whole local run of c18f31b, 2026-12-17, Xeon with ONEDNN_MAX_CPU_ISA=AVX512_CORE (fp32), nothing else on the cores (run 1 h 10 m 38 s)"
+    stages:
+      act1/train_policy: 120.9
+      act1/collect: 9.4
+      act1/train: 5.1
+      act1/evaluate: 1.8
+      act2/control: 5.5
+      act2/reference_control: 7.9
+      act3/toy_data: 1.0
+      act3/train: 166.8
+      act3/probe: 1.2
+      finetune/finetune: 4.1
+      finetune/evaluate: 1.8
+
+paper: {}   # never run whole on any kind (see above)

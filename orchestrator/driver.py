@@ -214,7 +214,10 @@ def _run(ctx: Context, executor, done: set[str], failed_before: dict, todo: list
         summary.wall_s = time.perf_counter() - ctx.t_start
         progress.close(summary)
         return summary
-    return Run(ctx, executor, summary, progress, done, runnable, blocked, measured).execute()
+    try:
+        return Run(ctx, executor, summary, progress, done, runnable, blocked, measured).execute()
+    finally:
+        progress.abandon()   # after `close` nothing is left to give back
 
 
 class Run:

@@ -175,6 +175,12 @@ class Progress:
             self.last = now
             print(self.line(), file=self.out, flush=True)
 
+    def abandon(self) -> None:
+        """The run ended without a summary (an exception): give the terminal back as it was."""
+        if self.live is not None:
+            self.live.stop(final=False)
+            self.live = None
+
     def close(self, summary) -> None:
         if self.live is not None:
             self.live.stop()
@@ -200,7 +206,7 @@ class LiveView:
                                highlight=False)
         # redrawn from the driver's loop (`tick`), not from a thread of rich's: the counters change only there
         self.live = Live(self.render(), console=self.console, auto_refresh=False, transient=False,
-                         redirect_stdout=True, redirect_stderr=True)
+                         redirect_stdout=is_terminal(sys.stdout), redirect_stderr=True)
         self.live.start()
 
     def print(self, line: str) -> None:
@@ -209,9 +215,12 @@ class LiveView:
     def refresh(self) -> None:
         self.live.update(self.render(), refresh=True)
 
-    def stop(self) -> None:
-        self.live.update(self.render(), refresh=True)
+    def stop(self, final: bool = True) -> None:
+        if final:
+            self.live.update(self.render(), refresh=True)
         self.live.stop()
+        if not self.console.is_terminal:   # (a terminal's view ends its last line itself)
+            self.console.file.write("\n")
 
     def render(self):
         from rich.console import Group

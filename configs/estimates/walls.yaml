@@ -13,6 +13,24 @@
 # Not measured at all: the `paper` profile (no whole run on any kind; benchmarks/device_check.py
 # estimates its grid at about 531 h on one 2-core AMX machine), and any kind other than these three.
 
+smoke:
+  avx512_bf16:
+    source: "asyncwm run --profile smoke --root /tmp/cli-est (624 jobs, 3 m 33 s), code 18d09bd (job code as a425563), 2026-12-25, 2-core AMD EPYC AVX512-BF16 shared with another measurement (load average about 7): pessimistic"
+    stages:
+      act1/train_policy: 14.2
+      act1/collect: 0.7
+      act1/train: 0.36
+      act1/evaluate: 0.29
+      act2/control: 0.63
+      act2/reference_control: 1.0
+      act3/toy_data: 0.24
+      act3/train: 0.41
+      act3/probe: 0.25
+      finetune/finetune: 0.80
+      finetune/evaluate: 0.30
+  # amx and avx512: never measured per stage (the whole smoke grid took 1 m 11 s on the Xeon AMX kind,
+  # docs/BENCHMARKS.md); the avx512_bf16 numbers stand in
+
 local:
   amx:
     source: "CHANGELOG.md, whole local run of 7522b5b, 2026-12-17, Xeon AMX, nothing else on the cores (run 42 m 13 s)"

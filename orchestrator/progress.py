@@ -240,6 +240,9 @@ class LiveView:
                           str(p.failed[(st, sg)] or ""), timed)
         finished = len(p.total) - len(left)
         n_done, n_failed = sum(p.done.values()), sum(p.failed.values())
+        if not left:   # the last redraw: nothing runs or waits
+            return Text(f"{n_done}/{p.n_total} done" + (f", {n_failed} failed" if n_failed else "")
+                        + f" · {fmt_s(p.clock() - p.t0)} elapsed · all {finished} stages finished", overflow="fold")
         eta = p.eta_text() or "ETA once a job has run"
         eta, _, untimed = eta.partition(" + ")
         lines = [f"{n_done}/{p.n_total} done" + (f", {n_failed} failed" if n_failed else "")

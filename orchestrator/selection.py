@@ -118,7 +118,7 @@ def add_selection_args(p, study: bool = True) -> None:
     """--profile, --study, --root, --set: omitted, they come from what the root recorded."""
     p.add_argument("--profile", default=None,
                    help=f"one of {', '.join(PROFILES)}, or a FILE.yaml naming `base: <profile>` and the fields it "
-                        "changes (default: what the root recorded, else local)")
+                        "changes (default: what the root recorded, else local)").completer = complete_profile
     if study:
         p.add_argument("--study", default=None, choices=STUDY_CHOICES, type=choice("study", STUDY_CHOICES),
                        help="which study's grid (default: what the root recorded, else all)")
@@ -127,6 +127,13 @@ def add_selection_args(p, study: bool = True) -> None:
                         f"./{RUNS_DIR}/ that ran last)")
     p.add_argument("--set", dest="sets", action="append", default=None, metavar="KEY=VALUE",
                    help="override a profile field, e.g. --set train.epochs=3 (repeatable)")
+
+
+def complete_profile(prefix: str = "", **_) -> list[str]:
+    """Shell completion of --profile: the built-in names and the YAML files the prefix starts."""
+    import glob
+    return [*(name for name in PROFILES if name.startswith(prefix)),
+            *sorted(glob.glob(prefix + "*.yaml") + glob.glob(prefix + "*.yml") + glob.glob(prefix + "*/"))]
 
 
 def describe(profile: str, sets: list[str], study: str) -> str:

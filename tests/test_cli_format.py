@@ -176,3 +176,20 @@ def test_cpu_kinds_and_the_shipped_job_times_name_stages_of_the_plan():
         for kind in kinds:
             walls, said = estimates(profile, kind)
             assert said == f"job times shipped for {profile} on {kind}" and set(walls) == stages, (profile, kind)
+
+
+def test_the_shell_completes_commands_options_and_their_values():
+    """argcomplete, as bash asks it (COMP_LINE; the answer on fd 8)."""
+    import os
+    import subprocess
+    import sys
+
+    from orchestrator.selection import complete_profile
+    assert complete_profile("sm") == ["smoke"]
+    for line, want in (("asyncwm st", "status"), ("asyncwm status --format ", "table json csv"),
+                       ("asyncwm query --study ", "act1 act2 act3 finetune all")):
+        env = {**os.environ, "COMP_LINE": line, "COMP_POINT": str(len(line)), "_ARGCOMPLETE": "1",
+               "_ARGCOMPLETE_IFS": " "}
+        p = subprocess.run(["bash", "-c", f'"{sys.executable}" -m orchestrator.cli 8>&1 9>/dev/null'], env=env,
+                           capture_output=True, text=True, timeout=120)
+        assert p.stdout.split() == want.split(), (line, p.stdout, p.stderr)

@@ -294,7 +294,7 @@ def _tracking_for_run(args, layout) -> int | None:
         # a run that resumes a root whose last run logged to a server logs there too, not to a new sqlite file
         args.tracking_uri = server
         _log.info(f"logging to the MLflow server this root's last run used: {display_uri(server)} (pass "
-              "--tracking-uri to choose another)")
+                  "--tracking-uri to choose another)")
     try:
         if args.tracking_uri:
             check_uri(args.tracking_uri, "--tracking-uri")
@@ -303,17 +303,17 @@ def _tracking_for_run(args, layout) -> int | None:
         return 2
     if not layout.holds_database and not args.tracking_uri:
         _log.error("a filesystem URI --root needs --tracking-uri (an MLflow server every node reaches; "
-              "the default sqlite file lives under a local root)")
+                   "the default sqlite file lives under a local root)")
         return 2
     if args.address and (why := unreachable(ray_endpoint(args.address))):
         _log.error(f"no Ray cluster answers at {args.address} ({why}); start one there (`ray start "
-              "--head`) or leave out --address to run on a local cluster")
+                   "--head`) or leave out --address to run on a local cluster")
         return 1
     if args.tracking_uri and (why := unreachable(http_endpoint(args.tracking_uri))):
         other = (f"pass --tracking-uri {layout.mlflow_uri} to use the root's own database instead" if recorded_server
                  else "leave out --tracking-uri to use the root's own database")
         _log.error(f"no MLflow server answers at {display_uri(args.tracking_uri)} ({why}); start it "
-              f"(`mlflow server --host …`) or {other}")
+                   f"(`mlflow server --host …`) or {other}")
         return 1
     return None
 
@@ -334,7 +334,7 @@ def _begin_run(args, sel: Selection, lock, started: dict):
         if lock.previous:   # its driver died holding the root (kill -9, a crash): say that it is taken over
             dead = lock.previous
             _log.warning(f"took over {layout.display} from a holder that is gone (pid {dead.get('pid', '?')} on "
-                  f"{dead.get('host', '?')}, since {dead.get('since', '?')})")
+                         f"{dead.get('host', '?')}, since {dead.get('since', '?')})")
         for record in ledger.running(layout):   # we hold the root: their drivers are gone
             if layout.lock_covers_root or record.get("alive") is not None:
                 ledger.clear_running(layout, record["key"])
@@ -403,7 +403,7 @@ def _say_summary(args, sel: Selection, summary) -> int:
         return 130
     if summary.stopped:   # the cluster's fault: no job is recorded failed, so a plain run finishes the grid
         _log.warning(f"stopped: {summary.stopped}, not a failure of any job; {done}, committed results are intact; "
-              f"resume with: {resume_command(args, sel)}", extra={"tag": None})
+                     f"resume with: {resume_command(args, sel)}", extra={"tag": None})
     if summary.failed:
         print("failed jobs (re-run them with --retry-failed; a job refused for its resources runs once the "
               "`--set` its reason names is given):", file=sys.stderr)

@@ -372,7 +372,7 @@ class Run:
             self.requeue([job])
             return
         tell(self.ctx.out, f"{job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
-              f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", logging.WARNING, tag=None)
+             f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", logging.WARNING, tag=None)
         self.requeue([job])
 
     def recover(self, reason: str) -> bool:
@@ -389,7 +389,7 @@ class Run:
             return False
         self.restarts += 1
         tell(self.ctx.out, f"{where} failed ({reason}), not a failure of any job: starting a new one (restart "
-              f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", logging.WARNING, tag=None)
+             f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", logging.WARNING, tag=None)
         if self.exp_ids is None:   # it failed while starting: `start` starts it again
             self.executor.stop()
             return True

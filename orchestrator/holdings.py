@@ -69,16 +69,15 @@ def unrecorded_profile(layout, warn) -> tuple[str | None, str | None]:
     profile, named = chosen_profile(held)
     studies = sorted({study for study, _ in held})
     study = studies[0] if len(studies) == 1 else None
-    say(warn, f"note: {layout.display} has no manifest.json (a root written before roots recorded their runs, "
-          f"or results copied in); its committed results say what it holds:", logging.INFO)
-    for line in holding_lines(held):
-        print(line, file=warn)
+    say(warn, "\n".join([f"note: {layout.display} has no manifest.json (a root written before roots recorded "
+                          "their runs, or results copied in); its committed results say what it holds:",
+                          *holding_lines(held)]), logging.INFO)
     others = ", ".join(f"{p} ({n} jobs)" for p, n in named.most_common() if p != profile)
     if profile is None:
         say(warn, f"note: no built-in profile computed them ({others}): pass --profile FILE.yaml (and the "
-              "--set values of their run)", logging.INFO)
+            "--set values of their run)", logging.INFO)
         return None, study
     say(warn, f"note: planning with --profile {profile}{f' --study {study}' if study else ''}, the profile of "
-          f"{named[profile]} of its committed jobs" + (f" (the others: {others})" if others else "")
-          + "; pass --profile (and --set, --study) to plan another", logging.INFO)
+        f"{named[profile]} of its committed jobs" + (f" (the others: {others})" if others else "")
+        + "; pass --profile (and --set, --study) to plan another", logging.INFO)
     return profile, study

@@ -278,7 +278,7 @@ def cmd_query(args: argparse.Namespace) -> int:
 
     if why := tracking_server_down(tracking_uri):   # a dead server: MLflow's retries take minutes
         _log.error(f"no MLflow server answers at {display_uri(tracking_uri)} ({why}); start it, "
-              "or pass --tracking-uri")
+                   "or pass --tracking-uri")
         return 1
     try:
         df = query_runs(tracking_uri, None if args.study == "all" else args.study, filters, args.metrics,
@@ -292,12 +292,12 @@ def cmd_query(args: argparse.Namespace) -> int:
         if absent := [m for m in blank if m not in present]:
             # a misspelt name looks like missing data: say which columns no selected run has
             _log.warning(f"no selected run has metric {', '.join(absent)}; "
-                  f"metrics of these runs: {', '.join(present) or 'none'}")
+                         f"metrics of these runs: {', '.join(present) or 'none'}")
         if nan := [m for m in blank if m in present]:
             _log.info(f"note: no selected run has a value for metric {', '.join(nan)}: where logged, it "
-                  "is NaN (an undefined value, e.g. a score with nothing to score)")
+                      "is NaN (an undefined value, e.g. a score with nothing to score)")
     if df.empty and fmt == "table":
-        print("no runs match", file=sys.stderr)
+        _log.info("no runs match")
         return 0
     write_output(df, fmt, sys.stdout)
     return 0

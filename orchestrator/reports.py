@@ -93,7 +93,7 @@ def write_reports(layout: Layout, jobs: list[Job], cfg: Profile | None = None, r
     if down:
         from store.redact import display_uri
         _log.warning(f"no MLflow server answers at {display_uri(layout.mlflow_uri)} ({down}), where "
-              f"this root's runs logged: the training-curve figures are left out")
+                     f"this root's runs logged: the training-curve figures are left out")
     inputs = Inputs(
         results={read: StageResults(planned_results(layout, jobs, *read), planned_cells(jobs, *read))
                  for read in reads_of(studies)},

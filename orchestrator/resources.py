@@ -49,8 +49,8 @@ def warn_if_short(layout, jobs, todo, out=sys.stderr) -> None:
     need = estimate_bytes(layout, todo, {j.key: (j.study, j.stage) for j in jobs if j.key not in todo_keys})
     if free is not None and free < need:
         say(out, f"{free / 1e6:.1f} MB free at {layout.root}, and the {len(todo)} jobs to run "
-              f"are estimated to write about {need / 1e6:.1f} MB; the run stops cleanly (and resumes) if the disk "
-              "fills", logging.WARNING)
+            f"are estimated to write about {need / 1e6:.1f} MB; the run stops cleanly (and resumes) if the disk "
+            "fills", logging.WARNING)
 
 
 def raise_store_error(result: dict) -> None:
@@ -72,5 +72,5 @@ def stop_if_store_error(exc: BaseException, layout, jobs, out=sys.stderr) -> Non
     remedy = ("free space" if what.startswith(("no space", "disk quota")) else
               "start the server again" if what.startswith("the MLflow tracking server") else "make the store writable")
     say(out, f"stopped: {what}; {done} of {len(jobs)} jobs done, committed results are intact; "
-          f"{remedy}, then resume with: asyncwm run --root {layout.display}", logging.WARNING, tag=None)
+        f"{remedy}, then resume with: asyncwm run --root {layout.display}", logging.WARNING, tag=None)
     raise StoreUnwritable(1) from None

@@ -192,8 +192,8 @@ def select(args, command: str, layout, warn=None) -> Selection:
     recorded = read_runs(layout)
     if (why := problem(layout)) is not None:
         say(warn, f"{layout.display}/manifest.json cannot be read ({why}): the runs it recorded are "
-              "not known here, so the flags (or the defaults) plan the jobs; a `run` keeps that file as "
-              "manifest.json.unreadable-<time> before recording itself", logging.WARNING)
+            "not known here, so the flags (or the defaults) plan the jobs; a `run` keeps that file as "
+            "manifest.json.unreadable-<time> before recording itself", logging.WARNING)
     explicit = any(getattr(args, name, None) is not None for name in ("profile", "sets", "study"))
     if recorded and not explicit:
         entries = recorded[-1:] if command == "run" else recorded
@@ -216,7 +216,7 @@ def select(args, command: str, layout, warn=None) -> Selection:
         profile, last_sets, last_study = _record_of((same or recorded)[-1])
         sets, study = merge_sets(last_sets, sets), args.study or last_study
         say(warn, f"re-planning the last run recorded in {layout.display} with the flags given: "
-              f"{describe(profile, sets, study)}", logging.INFO)
+            f"{describe(profile, sets, study)}", logging.INFO)
     cfg = load_profile(profile, sets)
     jobs_list = plan(cfg, study)
     if recorded:
@@ -227,7 +227,7 @@ def select(args, command: str, layout, warn=None) -> Selection:
         if differs:
             shown = "; ".join(dict.fromkeys(describe(*r) for r in records))
             say(warn, f"{layout.display} records runs of [{shown}]; using the flags given "
-                  f"({describe(profile, sets, study)})", logging.WARNING)
+                f"({describe(profile, sets, study)})", logging.WARNING)
     return Selection(layout, cfg, jobs_list, [(profile, sets, study)], recorded)
 
 
@@ -270,8 +270,8 @@ def _recorded_union(entries: list[dict], layout, warn) -> tuple[Profile | None, 
     runs = [r for i, r in enumerate(runs) if i in set(owner.values())]   # a run whose jobs all went: gone
     for latest, n in notes.items():
         say(warn, f"note: {n} jobs of earlier recorded runs of {layout.display} are not shown: the later run "
-              f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
-              "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", logging.INFO)
+            f"[{latest}] plans their study differently" + (f", and {len(stale)} jobs computed from them are "
+            "left out too" if stale else "") + " (pass --profile/--set/--study to pick a run)", logging.INFO)
     return cfg, list(jobs.values()), runs
 
 

@@ -41,7 +41,7 @@ def _report(layout, damaged: list[Damage], names: dict[str, str], out, moved: bo
     if moved:
         target = quarantine(layout, damaged)
         say(out, f"moved {len(damaged)} damaged job(s) aside to {target}; they count as not done and are "
-              f"recomputed by {by}", logging.WARNING, tag=None)
+            f"recomputed by {by}", logging.WARNING, tag=None)
 
 
 def set_aside(layout, jobs: list[Job], damaged: list[Damage], out=sys.stderr, mlflow: bool = False,

@@ -77,7 +77,12 @@ class StopSignal:
             os.write(2, b"\nasyncwm: second interrupt: exiting now\n")
             os._exit(130)
         self.name = signal.Signals(signum).name
-        os.write(2, f"\nasyncwm: {self.name}: stopping (cancelling running jobs; again to exit at once)\n".encode())
+        said = f"\nasyncwm: {self.name}: stopping (cancelling running jobs; again to exit at once)\n"
+        if type(sys.stderr).__name__ == "FileProxy":   # the live progress view holds the terminal: above it
+            sys.stderr.write(said.lstrip("\n"))
+            sys.stderr.flush()
+        else:
+            os.write(2, said.encode())
 
     def install(self) -> StopSignal:
         if threading.current_thread() is threading.main_thread():
@@ -450,8 +455,8 @@ def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_u
         except Exception as exc:  # noqa: BLE001 - the cancel is done; MLflow's bookkeeping is the next run's
             why = redact(f"{type(exc).__name__}: {exc}")[:200]
         else:
-            print(f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out,
-                  flush=True)
+            tell(out, f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED",
+                 logging.WARNING, tag=None)
             return late
-    print(f"{said}; their MLflow runs stay open: {why}, and the next run closes them", file=out, flush=True)
+    tell(out, f"{said}; their MLflow runs stay open: {why}, and the next run closes them", logging.WARNING, tag=None)
     return late

@@ -307,7 +307,11 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
         from store.manifest import with_recorded_server
         layout = with_recorded_server(layout)
     try:
-        return select(args, command, layout, warn=err), None
+        sel = select(args, command, layout, warn=err)
+        from store.redact import display_uri
+        _log.debug(f"root {layout.display}, tracking {display_uri(layout.mlflow_uri)}: {len(sel.jobs)} jobs planned from "
+                   + "; ".join(describe(*run) for run in sel.runs))
+        return sel, None
     except ConfigError as exc:
         say(err, f"{exc}", logging.ERROR)
         return None, 2

@@ -308,9 +308,7 @@ def open_selection(args, command: str, must_exist: bool = False, err=None):
         layout = with_recorded_server(layout)
     try:
         sel = select(args, command, layout, warn=err)
-        from store.redact import display_uri
-        _log.debug(f"root {layout.display}, tracking {display_uri(layout.mlflow_uri)}: {len(sel.jobs)} jobs planned from "
-                   + "; ".join(describe(*run) for run in sel.runs))
+        _log.debug(f"{len(sel.jobs)} jobs planned on {layout.display}: " + "; ".join(describe(*r) for r in sel.runs))
         return sel, None
     except ConfigError as exc:
         say(err, f"{exc}", logging.ERROR)

@@ -132,7 +132,9 @@ def test_quiet_prints_only_the_summary_and_verbose_adds_a_line_per_job(tmp_path,
     assert not [x for x in default if "done in" in x]
     verbose = run_lines(monkeypatch, tmp_path, capsys, [], "-v")
     per_job = [x for x in verbose if re.match(r"^\[ +\d+/14\] .* done in \d+\.\ds$", x)]
-    assert len(per_job) == 14 and verbose[0] == default[0] and SUMMARY.match(verbose[-1])
+    assert len(per_job) == 14 and SUMMARY.match(verbose[-1])
+    assert re.match(r"^asyncwm: 14 jobs planned on .*: --profile smoke --study act3 --set ", verbose[0])   # a debug line
+    assert verbose[1] == default[0] and set(default) - set(verbose) <= {x for x in default if "elapsed" in x or "finished in" in x}
 
 
 def test_the_live_view_stays_within_80_columns(monkeypatch):

@@ -17,6 +17,7 @@ status 130. Workers' output goes to each job's log, not to this terminal.
 
 from __future__ import annotations
 
+import logging
 import socket
 import sys
 import time
@@ -28,6 +29,7 @@ from jobs.config import Profile
 from orchestrator.config import config_hash
 from orchestrator.executor import ClusterDown, RayExecutor, local_cpus, start_ray  # noqa: F401 - re-exported
 from orchestrator.lifecycle import RunSummary, StopSignal, cancel_pending, close_cancelled, code_version, refuse  # noqa: F401 - re-exported
+from orchestrator.log import say as tell
 from orchestrator.progress import Progress
 from orchestrator.resources import raise_store_error, stop_if_store_error, warn_if_short
 from orchestrator.schedule import Slots, dependents, measured_means, submission_order
@@ -127,14 +129,20 @@ def _runnable(ctx: Context, todo: list[Job], failed_before: dict, summary: RunSu
 def _run(ctx: Context, executor, done: set[str], failed_before: dict, todo: list[Job],
          summary: RunSummary) -> RunSummary:
     measured = measured_means(ctx.layout, ctx.jobs)   # mean walls of this plan's jobs committed by earlier runs
-    progress = Progress(ctx.jobs, done, out=ctx.out, measured=measured, t0=ctx.t_start)   # its slots: once up
+    from orchestrator.estimates import estimates
+    shipped, said = estimates(ctx.cfg.name)   # the first run's ETA: job times measured on this CPU kind
+    progress = Progress(ctx.jobs, done, out=ctx.out, measured=measured, t0=ctx.t_start, estimates=shipped,
+                        estimated=said)   # its slots: once the cluster is up
     runnable, blocked = _runnable(ctx, todo, failed_before, summary, progress, executor.local)
     if not runnable:   # only failed or refused jobs and their dependents are left: no cluster to start
         summary.blocked = sorted(blocked)
         summary.wall_s = time.perf_counter() - ctx.t_start
         progress.close(summary)
         return summary
-    return Run(ctx, executor, summary, progress, done, runnable, blocked, measured).execute()
+    try:
+        return Run(ctx, executor, summary, progress, done, runnable, blocked, measured).execute()
+    finally:
+        progress.abandon()   # after `close` nothing is left to give back
 
 
 class Run:
@@ -205,7 +213,7 @@ class Run:
         if self.slots.resize(cpus, gpus):
             self.progress.slots = max(1.0, cpus // self.per_job)   # the ETA follows the cluster's size
             if say:
-                print(f"asyncwm: the Ray cluster now has {cpus:g} CPU and {gpus:g} GPU", file=self.ctx.out, flush=True)
+                tell(self.ctx.out, f"the Ray cluster now has {cpus:g} CPU and {gpus:g} GPU", logging.INFO)
 
     def resize(self) -> None:
         """A cluster joined with --address gains and loses nodes while the run goes on (its workers may
@@ -288,8 +296,8 @@ class Run:
             self.halt = f"{job.name} lost its task {self.lost[job.key]} times ({reason})"
             self.requeue([job])
             return
-        print(f"asyncwm: {job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
-              f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", file=self.ctx.out, flush=True)
+        tell(self.ctx.out, f"{job.name}: its task was lost with its worker or node ({reason}), not a failure of the "
+             f"job: submitting it again ({self.lost[job.key]} of {LOST_RESUBMITS})", logging.WARNING, tag=None)
         self.requeue([job])
 
     def recover(self, reason: str) -> bool:
@@ -305,9 +313,8 @@ class Run:
             self.halt = f"{where} failed ({reason})" + (f" {self.restarts + 1} times" if self.restarts else "")
             return False
         self.restarts += 1
-        print(f"asyncwm: {where} failed ({reason}), not a failure of any job: starting a new one (restart "
-              f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", file=self.ctx.out,
-              flush=True)
+        tell(self.ctx.out, f"{where} failed ({reason}), not a failure of any job: starting a new one (restart "
+             f"{self.restarts} of {LOCAL_RESTARTS}) and submitting its {len(lost)} jobs again", logging.WARNING, tag=None)
         if self.exp_ids is None:   # it failed while starting: `start` starts it again
             self.executor.stop()
             return True

@@ -4,13 +4,16 @@ clean-up of cancelled jobs (their running records, their MLflow runs). Used by `
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
+import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from orchestrator.log import say as tell
 from orchestrator.progress import Progress
 from store import ledger
 from store.layout import Layout
@@ -47,7 +50,12 @@ class StopSignal:
             os.write(2, b"\nasyncwm: second interrupt: exiting now\n")
             os._exit(130)
         self.name = signal.Signals(signum).name
-        os.write(2, f"\nasyncwm: {self.name}: stopping (cancelling running jobs; again to exit at once)\n".encode())
+        said = f"\nasyncwm: {self.name}: stopping (cancelling running jobs; again to exit at once)\n"
+        if type(sys.stderr).__name__ == "FileProxy":   # the live progress view holds the terminal: above it
+            sys.stderr.write(said.lstrip("\n"))
+            sys.stderr.flush()
+        else:
+            os.write(2, said.encode())
 
     def install(self) -> StopSignal:
         if threading.current_thread() is threading.main_thread():
@@ -121,8 +129,8 @@ def close_cancelled(pending: dict, started: set[str], layout: Layout, tracking_u
         except Exception as exc:  # noqa: BLE001 - the cancel is done; MLflow's bookkeeping is the next run's
             why = redact(f"{type(exc).__name__}: {exc}")[:200]
         else:
-            print(f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED", file=out,
-                  flush=True)
+            tell(out, f"{said}; MLflow runs closed: {counts['killed']} KILLED, {counts['finished']} FINISHED",
+                 logging.WARNING, tag=None)
             return late
-    print(f"{said}; their MLflow runs stay open: {why}, and the next run closes them", file=out, flush=True)
+    tell(out, f"{said}; their MLflow runs stay open: {why}, and the next run closes them", logging.WARNING, tag=None)
     return late

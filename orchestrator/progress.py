@@ -17,6 +17,8 @@ stage with none of these is named as untimed.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 import time
 from collections import Counter, defaultdict
@@ -193,17 +195,25 @@ class Progress:
               f"{len(summary.failed)} failed, {len(summary.blocked)} blocked", file=self.out, flush=True)
 
 
+def terminal_columns(out) -> int:
+    """$COLUMNS, else the width of the terminal `out` is, else `WIDTH`."""
+    with contextlib.suppress(ValueError):
+        if (cols := int(os.environ.get("COLUMNS", "0"))) > 0:
+            return cols
+    try:
+        return os.get_terminal_size(out.fileno()).columns
+    except (AttributeError, OSError, ValueError):
+        return WIDTH
+
+
 class LiveView:
     """The terminal view of a `Progress`, redrawn in place by `rich` (at most `WIDTH` columns)."""
 
     def __init__(self, progress: Progress, out) -> None:
-        import shutil
-
         from rich.console import Console
         from rich.live import Live
         self.progress = progress
-        self.console = Console(file=out, width=min(WIDTH, shutil.get_terminal_size((WIDTH, 24)).columns),
-                               highlight=False)
+        self.console = Console(file=out, width=min(WIDTH, terminal_columns(out)), highlight=False)
         # redrawn from the driver's loop (`tick`), not from a thread of rich's: the counters change only there
         self.live = Live(self.render(), console=self.console, auto_refresh=False, transient=False,
                          redirect_stdout=is_terminal(sys.stdout), redirect_stderr=True)

@@ -314,7 +314,8 @@ def test_verdict_bounds_alone_are_not_another_config(tmp_path: Path) -> None:
 # -- the verdicts: the report's first screen is one picture of every verdict, then the table, reasons folded --------
 def _bounds():
     from jobs.config import VerdictSpec
-    return VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10)
+    return VerdictSpec(alpha=0.05, act3_bound_frac=0.10, act1_bound=0.01, act2_bound_frac=0.10, act2_planner_frac=0.5,
+                       act3_check_frac=0.30, finetune_gate_bound=0.002)
 
 
 class Order(HTMLParser):

@@ -14,7 +14,7 @@ SHARED_ROOT_GROUPS = {"test_e2e_act1": "smoke_act1", "test_e2e_act2": "smoke_act
 def pytest_collection_modifyitems(config, items):
     """The suite runs on two pytest-xdist workers with `--dist loadgroup` (pyproject's addopts); each
     module is one group, so its module-scoped fixtures are built once and its tests keep their order.
-    Most tests wait on subprocesses (Ray, MLflow, the CLI), so four workers keep two cores busy."""
+    Most tests wait on subprocesses (Ray, MLflow, the CLI), so two workers keep both cores busy."""
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1]
         item.add_marker(pytest.mark.xdist_group(SHARED_ROOT_GROUPS.get(module, module)))

@@ -107,7 +107,7 @@ def profile_note(profile: Mapping[str, Any], paper: Mapping[str, Any]) -> str:
              if profile.get("name") == "smoke" else "")
     return (f"**Profile {name}:** {len(diff)} budget and setting fields differ from the paper profile (listed "
             f"under Budgets, at the end). These verdicts judge this run at these budgets; each study's own check "
-            f"(Act 3's sensitivity check, the fine-tuning gate) says whether the models were good enough to "
+            f"(Act 3's sensitivity check, Act 1's latched control, Act 2's planner check, the fine-tuning gate) says whether the models were good enough to "
             f"judge at all.{smoke}")
 
 

@@ -85,11 +85,10 @@ class StoreFS:
     def is_dir(self, rel: str) -> bool:
         return self.info(rel).type == pafs.FileType.Directory
 
-    def read_bytes(self, rel: str) -> bytes:
-        """The file's bytes; FileNotFoundError when there is none."""
+    def _open(self, rel: str, opener):
+        """``opener(rel)``; FileNotFoundError when there is no file (some backends raise a plain OSError)."""
         try:
-            with self.fs.open_input_stream(rel) as f:
-                return f.read()
+            return opener(rel)
         except FileNotFoundError:
             raise
         except OSError:
@@ -97,16 +96,14 @@ class StoreFS:
                 raise FileNotFoundError(rel) from None
             raise
 
+    def read_bytes(self, rel: str) -> bytes:
+        """The file's bytes; FileNotFoundError when there is none."""
+        with self._open(rel, self.fs.open_input_stream) as f:
+            return f.read()
+
     def open_input_file(self, rel: str):
         """A random-access file (a Parquet footer read is a ranged read); FileNotFoundError when absent."""
-        try:
-            return self.fs.open_input_file(rel)
-        except FileNotFoundError:
-            raise
-        except OSError:
-            if not self.is_file(rel):
-                raise FileNotFoundError(rel) from None
-            raise
+        return self._open(rel, self.fs.open_input_file)
 
     def sizes(self, rel: str) -> dict[str, int]:
         """``{path relative to rel: size}`` of every file under the folder `rel` (one listing; {} when absent)."""

@@ -14,6 +14,7 @@ import sys
 from collections import Counter
 
 from orchestrator.config import PROFILES, is_profile_file
+from orchestrator.executor import EXECUTORS
 from orchestrator.log import get
 from orchestrator.run_cmd import cmd_run, resume_command  # noqa: F401 - resume_command re-exported
 from orchestrator.selection import (
@@ -111,7 +112,10 @@ def build_parser(chosen: str | None = None) -> argparse.ArgumentParser:
                                   "local one)"}),
                 (("--tracking-uri",), {"default": None, "help": "MLflow tracking URI (default "
                                        "sqlite:///<root>/mlflow.db)"}),
-                (("--retry-failed",), {"action": "store_true", "help": "re-run jobs recorded as failed"})],
+                (("--retry-failed",), {"action": "store_true", "help": "re-run jobs recorded as failed"}),
+                (("--executor",), {"default": None, "choices": EXECUTORS,
+                                   "help": "ray: jobs as Ray tasks (default, $ASYNCWM_EXECUTOR overrides); inline: "
+                                           "every job in this process, one at a time, no Ray (for a debugger)"})],
         "status": [],
         "report": [(("--reference",), {"action": "append", "default": [], "metavar": "FILE.csv",
                                        "help": "published numbers to show beside the report table keyed like it "

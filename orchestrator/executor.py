@@ -196,3 +196,73 @@ class RayExecutor:
         if self.started:
             ray.shutdown()   # a local cluster's workers die with it; a remote one's with their owner
             self.started = False
+
+
+class InlineExecutor:
+    """Every job in the driver's own process, one at a time, without Ray (`asyncwm run --executor inline`).
+
+    For stepping through a job with a debugger, and for what the store, MLflow and the report do with
+    real jobs where starting a Ray cluster (about 10 s on 2 cores) would be most of the time. A job runs
+    when the driver waits for it, the oldest submitted first, so the driver's order, blocking, failure
+    records and resume are the ones a Ray run makes. The cluster is this machine (`ray.num_cpus`, no GPU)
+    and never goes down; a Ctrl-C stops the run once the running job has ended (a job is not interrupted)."""
+
+    local = True
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.queue: dict[int, tuple] = {}
+        self.submitted = 0
+
+    def start(self) -> None:
+        pass
+
+    def capacity(self) -> tuple[float, float]:
+        return float(local_cpus(self.cfg)), 0.0
+
+    def open_tracking(self, args: tuple, num_cpus: float, warm_ups: tuple[int, float], stopped) -> dict | None:
+        from workers.runner import open_tracking
+        return open_tracking(*args)
+
+    def submit(self, job, args: tuple):
+        self.submitted += 1
+        self.queue[self.submitted] = args
+        return self.submitted
+
+    def wait(self, handles: list, timeout: float) -> list[tuple[object, Outcome]]:
+        import traceback
+
+        from workers.runner import execute
+        handle = min(handles)
+        args = self.queue.pop(handle)
+        try:
+            return [(handle, Outcome("result", result=execute(*args)))]
+        except Exception as exc:  # noqa: BLE001 - out of the job's code: the job's failure, as a RayTaskError is
+            return [(handle, Outcome("job", reason=one_line(exc), detail=traceback.format_exc()))]
+
+    def cancel(self, handles: list) -> None:
+        for handle in handles:
+            self.queue.pop(handle, None)
+
+    def restart(self) -> None:
+        self.queue.clear()
+
+    def stop(self) -> None:
+        pass
+
+
+EXECUTORS = ("ray", "inline")
+
+
+def make_executor(name: str | None, cfg, address: str | None):
+    """The executor `asyncwm run --executor NAME` runs its jobs on (no flag: `$ASYNCWM_EXECUTOR`, else ray):
+    an `InlineExecutor`, or None for ray (the driver's default, `driver.RayExecutor`)."""
+    if name is None:
+        name = os.environ.get("ASYNCWM_EXECUTOR") or "ray"
+        if name not in EXECUTORS:
+            raise ValueError(f"ASYNCWM_EXECUTOR={name!r} is not an executor: choose from {', '.join(EXECUTORS)}")
+    if name == "inline":
+        if address:
+            raise ValueError("--executor inline runs every job in this process: it takes no --address")
+        return InlineExecutor(cfg)
+    return None

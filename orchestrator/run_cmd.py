@@ -93,17 +93,24 @@ def _begin_run(args, sel: Selection, lock, started: dict):
 
 def cmd_run(args, sel: Selection) -> int:
     from orchestrator.driver import run_grid
+    from orchestrator.executor import make_executor
     from store import manifest
     from store.lock import DriverLock, LockHeld
     from workers.runner import TrackingUnavailable
     layout = sel.layout
+    try:
+        executor = make_executor(args.executor, sel.cfg, args.address)
+    except ValueError as exc:
+        _log.error(str(exc))
+        return 2
     if (status := _tracking_for_run(args, layout)) is not None:
         return status
     lock, started = DriverLock(layout.root), {}
     outcome, summary = "crashed", None
     try:
         summary = run_grid(sel.cfg, sel.jobs, layout, address=args.address, tracking_uri=args.tracking_uri,
-                           retry_failed=args.retry_failed, before_work=_begin_run(args, sel, lock, started))
+                           retry_failed=args.retry_failed, before_work=_begin_run(args, sel, lock, started),
+                           executor=executor)
         outcome = ("cancelled" if summary.cancelled else "stopped" if summary.stopped else
                    "finished" if summary.ok else "failed")
     except (LockHeld, manifest.ManifestUnreadable) as exc:

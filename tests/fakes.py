@@ -98,6 +98,7 @@ def install(monkeypatch, **fake) -> list[FakeExecutor]:
     real_run_grid = driver.run_grid
 
     def run_grid(cfg, jobs, layout, *args, **kwargs):
+        kwargs.pop("executor", None)   # the CLI's (--executor) gives way to the fake
         made.append(FakeExecutor(layout, **fake))
         return real_run_grid(cfg, jobs, layout, *args, executor=made[-1], **kwargs)
     monkeypatch.setattr(driver, "run_grid", run_grid)

@@ -20,6 +20,11 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")   # read when ra
 import pandas as pd
 import pytest
 
+# a real cluster of nodes (about 55 s on 2 cores): the decision it exercises (what fits follows the joined
+# cluster's size) is the default suite's, on the scripted executor: test_driver_decisions.py::
+# test_a_joined_cluster_that_grows_admits_more_at_once
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture
 def head(monkeypatch):

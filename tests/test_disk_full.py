@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 GRID = ["--profile", "smoke", "--study", "act3", "--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
 
 

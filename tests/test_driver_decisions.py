@@ -275,3 +275,43 @@ def test_what_ends_a_task_is_classified_job_lost_or_down(index):
 
 def test_cluster_down_is_a_runtime_error_with_its_line():
     assert str(ClusterDown("the raylet died")) == "the raylet died" and issubclass(ClusterDown, RuntimeError)
+
+
+# -- the inline executor (`asyncwm run --executor inline`) ------------------------------------------------------
+def test_the_inline_executor_runs_each_job_here_oldest_first_and_a_raising_job_is_its_failure(tmp_path, monkeypatch):
+    """Real jobs in this process, no Ray: submitted in the driver's order, run oldest first when it waits;
+    one raising out of the worker's code is the job's failure (recorded, its probe blocked) as on Ray."""
+    from orchestrator.executor import InlineExecutor
+    from workers import runner
+    cfg, jobs = reveal_jobs()
+    names = {j.key: short(j) for j in jobs}
+    ran, real_execute = [], runner.execute
+
+    def execute(job_json, *args):
+        ran.append(names[job_json["key"]])
+        if ran[-1] == "train F-blind":
+            raise KeyError("x")
+        return real_execute(job_json, *args)
+    monkeypatch.setattr(runner, "execute", execute)
+    layout = Layout(tmp_path / "root")
+    layout.ensure()
+    summary = driver.run_grid(cfg, jobs, layout, tracking_uri=f"sqlite:///{tmp_path}/mlflow.db", out=io.StringIO(),
+                              executor=InlineExecutor(cfg))
+    assert ran == ["toy", "train A-ZOH", "train F-blind", "probe A-ZOH", "train F", "probe F"]   # two slots' order
+    assert summary.failed == {next(k for k, n in names.items() if n == "train F-blind"): "KeyError: 'x'"}
+    assert len(summary.done) == 5 and len(summary.blocked) == 1
+    assert committed_keys(layout) == {k for k, n in names.items() if n not in ("train F-blind", "probe F-blind")}
+    (failure,) = ledger.failures(layout)
+    assert failure["reason"] == "KeyError: 'x'" and "Traceback" in failure["traceback"]
+    assert ledger.running(layout) == []
+
+
+def test_inline_takes_no_address_and_a_bad_executor_variable_is_said(tmp_path, capsys, monkeypatch):
+    from orchestrator.cli import main
+    args = ["run", "--profile", "smoke", "--study", "act3", "--root", str(tmp_path / "r")]
+    assert main([*args, "--executor", "inline", "--address", "127.0.0.1:6379"]) == 2
+    assert "--executor inline runs every job in this process: it takes no --address" in capsys.readouterr().err
+    monkeypatch.setenv("ASYNCWM_EXECUTOR", "threads")
+    assert main(args) == 2
+    assert "ASYNCWM_EXECUTOR='threads' is not an executor: choose from ray, inline" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

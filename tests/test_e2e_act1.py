@@ -38,6 +38,18 @@ def values(root: Path) -> dict:
 
 
 def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
+    """One cell run alone in a fresh root, every job in the driver's process (`--executor inline`), gives
+    the same keys, bit for bit, as the whole grid's root run on Ray."""
+    one = tmp_path / "one"
+    cli("run", "--profile", "smoke", "--study", "act1", "--root", str(one), *ONE, "--executor", "inline")
+    va, vall = values(one), values(smoke_act1[0])
+    assert len(va) == 7        # train_policy, collect, train, evaluate; the latched control's collect, train, evaluate
+    assert set(va) <= set(vall)                            # the same job keys ...
+    assert va == {name: vall[name] for name in va}         # ... and bit-identical values
+
+
+@pytest.mark.slow   # a second SAC run on Ray (about 45 s); SAC's resume is exact in test_policy, a Ray retry in test_fault_worker
+def test_a_sac_worker_sigkilled_mid_training_resumes_and_ends_where_the_grid_did(tmp_path, smoke_act1):
     """One cell run alone in a fresh root gives the same keys, bit for bit, as in the whole grid's root,
     though its SAC worker is SIGKILLed mid-training: the retried job continues from the last resume
     point (smoke: every 150 of 300 steps) and still ends where the uninterrupted one did."""

@@ -16,7 +16,7 @@ from store.layout import Layout
 from store.results import read_results
 from workers.stages import STAGES, StageContext
 
-ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 
 
 def test_paper_act2_plan_72_control_9_reference_on_three_seed_checkpoints():

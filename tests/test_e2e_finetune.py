@@ -10,7 +10,7 @@ from conftest import assert_no_null_holds, copy_root
 from orchestrator.config import load_profile
 from orchestrator.grid import plan
 
-ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 SMALL = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "seeds=[0, 1]"]
 
 

@@ -10,10 +10,19 @@ against a scripted executor in tests/test_driver_decisions.py; each keeps one re
 - refusal before a cluster starts: tests/test_e2e_act3.py::test_what_waits_behind_a_blocked_job_is_blocked_too
   (its first run; the re-run that fits moved to the fake);
 - a job's own exception stays its failure, its dependents blocked: tests/test_e2e_act3.py's `nan_run`;
-- cancel on SIGINT: tests/test_operate.py::test_sigint_cancels_cleanly_a_second_exits_at_once_then_resume_completes;
+- cancel on SIGINT: tests/test_operate.py::test_sigint_cancels_cleanly_then_resume_completes;
 - a worker lost and retried by Ray: tests/test_fault_worker.py;
-- a joined cluster that grows: tests/test_cluster_grows.py; a node lost (`-m slow`): tests/test_fault_cluster.py;
+- a joined cluster that grows (`-m slow`): tests/test_cluster_grows.py; a node lost (`-m slow`):
+  tests/test_fault_cluster.py;
 - the cluster restarted after its raylet died: this module.
+
+Every stage's code runs on Ray in the smoke grids of tests/test_e2e_act1.py (Act 1 with its latched
+control) and tests/test_e2e_act3.py. Tests whose subject is the store, the manifest, the lock, the
+bucket, the report or the secrets run their jobs with `--executor inline` (in the driver's process,
+no cluster start): tests/test_operate.py (but its Ctrl-C test), test_disk_full.py,
+test_report_during_run.py, test_remote_root.py, test_secrets.py, test_integrity.py's run, and the
+Act 2 and fine-tuning end-to-end runs; tests/test_e2e_act1.py::test_same_job_key_twice_gives_identical_metrics
+checks that an inline run's rows equal the Ray grid's, bit for bit.
 """
 
 from __future__ import annotations

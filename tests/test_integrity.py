@@ -15,7 +15,7 @@ from store.integrity import artifact_folder, check_job, checksum_folder, quarant
 from store.layout import Layout
 from store.results import DamagedResultWarning, committed_keys, read_results, write_result
 
-ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 VALUES = ["key", "study", "stage", "world", "schedule", "rung", "seed", "protocol", "horizon", "metric", "value"]
 
 

@@ -30,8 +30,11 @@ from store.layout import Layout
 from store.lock import DriverLock, LockHeld, holder
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = {k: v for k, v in os.environ.items() if k != "ASYNCWM_ROOT"} | {
+RAY_ENV = {k: v for k, v in os.environ.items() if k not in ("ASYNCWM_ROOT", "ASYNCWM_EXECUTOR")} | {
     "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "PYTHONPATH": str(REPO)}
+# runs whose subject is the store, the manifest or the lock, not Ray: every job in the driver's process
+# (`--executor inline`, the same jobs and rows without a cluster's start); the Ctrl-C test runs on Ray
+ENV = RAY_ENV | {"ASYNCWM_EXECUTOR": "inline"}
 TINY = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12", "--set", "act3.schedules=[periodic]"]
 GRID28 = ["--set", "seeds=[0]", "--set", "act3.toy.episodes=12"]   # 4 toy_data + 12 train + 12 probe
 
@@ -44,8 +47,8 @@ def cli(*args, cwd=None, env=None, check=True, timeout=600):
     return p
 
 
-def start(*args, log: Path, cwd=None) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=ENV, cwd=cwd,
+def start(*args, log: Path, cwd=None, env=None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=env or ENV, cwd=cwd,
                             stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -430,7 +433,7 @@ def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     keys = planned_keys(root, *GRID28)
     assert len(keys) == 28
     log = tmp_path / "driver.log"
-    proc = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log)
+    proc = start("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, log=log, env=RAY_ENV)
     try:
         assert wait_for(lambda: len(result_files(root)) >= 6, proc), log.read_text()
         os.kill(proc.pid, signal.SIGINT)
@@ -450,7 +453,7 @@ def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     assert resume[:2] == ["asyncwm", "run"]
 
     # (a second Ctrl-C while the driver stops: test_a_second_interrupt_exits_at_once)
-    p = cli(*resume[1:])
+    p = cli(*resume[1:], env=RAY_ENV)
     assert "resuming the last run recorded" in p.stderr
     after = result_files(root)
     assert set(after) == keys                                             # the grid completes

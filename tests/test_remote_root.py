@@ -106,7 +106,8 @@ def cli(*args, env, timeout=600):
 
 def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
     uri, fs, name = bucket
-    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a")}
+    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a"),
+           "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver: the bucket is the subject, not Ray
     small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
              "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
     p = cli("run", *small, "--root", uri, env=env)
@@ -197,7 +198,8 @@ def test_damage_on_s3_root_is_found_set_aside_in_the_bucket_and_recomputed(bucke
     that reads the checkpoint runs, recomputes both, and the rows equal the clean run's."""
     from store.results import read_results
     uri, fs, name = bucket
-    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a")}
+    env = {**os.environ, **CREDS, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(tmp_path / "node-a"),
+           "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver: the bucket is the subject, not Ray
     small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
              "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
     track = ["--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]

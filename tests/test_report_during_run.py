@@ -7,7 +7,7 @@ import time
 
 import pandas as pd
 
-ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 ARGS = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0, 1]", "--set", "act3.toy.episodes=12"]
 
 

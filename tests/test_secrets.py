@@ -57,7 +57,8 @@ def planted(tmp_path_factory):
     """Run every command with the secret planted everywhere; yields (root, outputs, places)."""
     tmp = tmp_path_factory.mktemp("secrets")
     root, cache = tmp / "root", tmp / "cache"
-    env = {**os.environ, **SECRET_ENV, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(cache)}
+    env = {**os.environ, **SECRET_ENV, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_CACHE": str(cache),
+           "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
     env.pop(UMASK_ENV, None)
     outputs: list[tuple[str, subprocess.CompletedProcess]] = []
     places: list[str] = []

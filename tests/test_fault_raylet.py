@@ -3,18 +3,19 @@
 A dead cluster is no job's failure (docs/OPERATING.md): the driver starts a new local cluster, submits
 what the old one held again, and the grid completes with no failure recorded; `status` shows none.
 
-This is the real-Ray test of the driver's restart path. The driver's other decisions are tested
-against a scripted executor in tests/test_driver_decisions.py; each keeps one real-Ray test:
+This is the real-Ray test of the driver's restart path. Every decision of the driver is tested in the
+default suite against a scripted executor (tests/test_driver_decisions.py); each keeps one real-Ray
+test, those with a cluster of their own under `pytest -m slow`:
 
 - submission order and warm-up: every real run (tests/test_e2e_act3.py's smoke grid);
 - refusal before a cluster starts: tests/test_e2e_act3.py::test_what_waits_behind_a_blocked_job_is_blocked_too
   (its first run; the re-run that fits moved to the fake);
 - a job's own exception stays its failure, its dependents blocked: tests/test_e2e_act3.py's `nan_run`;
-- cancel on SIGINT: tests/test_operate.py::test_sigint_cancels_cleanly_then_resume_completes;
-- a worker lost and retried by Ray: tests/test_fault_worker.py;
+- cancel on SIGINT (`-m slow`): tests/test_operate.py::test_sigint_cancels_cleanly_then_resume_completes;
+- a worker lost and retried by Ray (`-m slow`): tests/test_fault_worker.py;
 - a joined cluster that grows (`-m slow`): tests/test_cluster_grows.py; a node lost (`-m slow`):
   tests/test_fault_cluster.py;
-- the cluster restarted after its raylet died: this module.
+- the cluster restarted after its raylet died (`-m slow`): this module.
 
 Every stage's code runs on Ray in the smoke grids of tests/test_e2e_act1.py (Act 1 with its latched
 control) and tests/test_e2e_act3.py. Tests whose subject is the store, the manifest, the lock, the
@@ -35,8 +36,14 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from store import ledger
 from store.layout import Layout
+
+# a real raylet killed (about 50 s): the decisions (restart, resubmit, bounded, the stop line and a plain run that
+# finishes) are the default suite's on the scripted executor (test_driver_decisions.py)
+pytestmark = pytest.mark.slow
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 ONE_CELL = ["--set", "seeds=[0]", "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]",

@@ -10,7 +10,13 @@ import subprocess
 import sys
 import time
 
+import pytest
 from mlflow import MlflowClient
+
+# a real Ray worker killed (about 25 s): the driver's side (a lost task submitted again, bounded) is the default
+# suite's on the scripted executor (test_driver_decisions.py::test_a_task_lost_with_its_node_is_submitted_again_bounded),
+# a training's resume from its epoch checkpoint is test_train.py's
+pytestmark = pytest.mark.slow
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 ONE_CELL = ["--set", "seeds=[0]", "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]",

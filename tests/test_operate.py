@@ -426,6 +426,9 @@ def test_manifest_defaults_logs_and_union(tmp_path):
         assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
 
 
+@pytest.mark.slow   # a real Ray run cancelled (about 50 s); the decision is the default suite's on the scripted
+# executor (test_driver_decisions.py::test_a_sigint_stops_submitting_and_cancels_what_runs), MLflow's side in
+# test_close_cancelled_clears_a_record_left_by_a_job_that_committed_before_its_worker_stopped below
 def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     """Ctrl-C stops the run cleanly (exit 130, nothing left running, the resume command printed); the
     resume completes the grid, rewriting nothing committed."""
@@ -453,7 +456,7 @@ def test_sigint_cancels_cleanly_then_resume_completes(tmp_path):
     assert resume[:2] == ["asyncwm", "run"]
 
     # (a second Ctrl-C while the driver stops: test_a_second_interrupt_exits_at_once)
-    p = cli(*resume[1:], env=RAY_ENV)
+    p = cli(*resume[1:])   # inline: what the resume must do (finish, commit nothing twice) is the store's
     assert "resuming the last run recorded" in p.stderr
     after = result_files(root)
     assert set(after) == keys                                             # the grid completes

@@ -3,13 +3,16 @@
 One distinctive secret is planted in every place a user could pass one: the root URI (user info,
 each credential query key, a mistyped query key, an unparseable URI), the tracking URI (user info,
 a query key) and the credential environment variables (the supported way). Every CLI command
-(plan, run, status, report, query) runs as a subprocess; then every file under the store root
+(plan, run, status, report, query) runs as a subprocess with the credentials in its environment, and
+again in this process with each credential-bearing URI it must refuse; then every file under the store root
 (the MLflow database included) and every captured stdout/stderr is searched for the secret: zero
 hits. The same smoke root shows the file modes (files 0600, folders 0700) and the override.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import stat
@@ -52,6 +55,21 @@ def cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
                           timeout=600, env=env, cwd=REPO)
 
 
+def refused(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    """`asyncwm ARGS` in this process (a refusal ends before any work; half a second saved a call), its
+    stdout and stderr captured as `cli`'s are."""
+    from orchestrator.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        for k, v in env.items():
+            mp.setenv(k, v)
+        try:
+            code = main(list(args))
+        except SystemExit as exc:   # argparse's own refusals
+            code = exc.code
+    return subprocess.CompletedProcess(["asyncwm", *args], code, out.getvalue(), err.getvalue())
+
+
 @pytest.fixture(scope="module")
 def planted(tmp_path_factory):
     """Run every command with the secret planted everywhere; yields (root, outputs, places)."""
@@ -81,7 +99,7 @@ def planted(tmp_path_factory):
             runs = [["run", *SMALL, "--root", str(root), "--tracking-uri", bad_tracking],
                     ["query", "--profile", "smoke", "--tracking-uri", bad_tracking]]
         for argv in runs:
-            p = cli(*argv, env=env)
+            p = refused(*argv, env=env)
             assert p.returncode == 2, (place, argv[0], p.stderr)
             assert "Traceback" not in p.stderr and "credentials inside the URI are refused" in p.stderr, p.stderr
             assert "environment" in p.stderr and ("AWS_SECRET_ACCESS_KEY" in p.stderr or
@@ -90,7 +108,7 @@ def planted(tmp_path_factory):
         places.append(f"{place} ({', '.join(a[0] for a in runs)}: exit 2)")
     for place, bad_root in BAD_URIS:
         for cmd in ("plan", "status"):
-            p = cli(cmd, *SMALL, "--root", bad_root, env=env)
+            p = refused(cmd, *SMALL, "--root", bad_root, env=env)
             assert p.returncode == 2 and "Traceback" not in p.stderr and "cannot open store root" in p.stderr, \
                 p.stderr
             outputs.append((f"{place}: {cmd}", p))

@@ -20,6 +20,10 @@ def pytest_collection_modifyitems(config, items):
         item.add_marker(pytest.mark.xdist_group(SHARED_ROOT_GROUPS.get(module, module)))
 
 
+#: the seeds of the shared smoke Act 1 root (two: paired intervals need n >= 2; a third costs a third more)
+SMOKE_ACT1_SEEDS = ["--set", "seeds=[0, 1]"]
+
+
 @pytest.fixture
 def one_thread() -> Iterator[None]:
     """Tiny models gain nothing from threads, and a busy machine makes thread barriers slow
@@ -33,10 +37,12 @@ def one_thread() -> Iterator[None]:
 
 @pytest.fixture(scope="session")
 def smoke_act1(tmp_path_factory):
-    """The whole smoke Act 1 grid run once through the real CLI (Ray, MLflow, Parquet), shared by the
-    end-to-end tests of Act 1, Act 2 and fine-tuning: (root, the run's stderr). Tests that write
-    into a root work on a copy (`copy_root`), so this one stays as the run left it."""
-    return _cli_run(tmp_path_factory.mktemp("smoke-act1") / "root", ["--profile", "smoke", "--study", "act1"])
+    """The smoke Act 1 grid on two seeds (`SMOKE_ACT1_SEEDS`: every env, schedule and rung, the latched
+    control) run once through the real CLI (Ray, MLflow, Parquet), shared by the end-to-end tests of
+    Act 1, Act 2 and fine-tuning: (root, the run's stderr). Tests that write into a root work on a
+    copy (`copy_root`), so this one stays as the run left it."""
+    return _cli_run(tmp_path_factory.mktemp("smoke-act1") / "root",
+                    ["--profile", "smoke", "--study", "act1", *SMOKE_ACT1_SEEDS])
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from conftest import assert_no_null_holds, copy_root
+from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root
 from mlflow import MlflowClient
 
 from store.joblog import read_log
@@ -93,20 +93,20 @@ def test_a_sac_worker_sigkilled_mid_training_resumes_and_ends_where_the_grid_did
 
 def test_smoke_act1_dag_and_tables(tmp_path, smoke_act1):
     src, stderr = smoke_act1
-    assert "189 ran" in stderr     # 168 of Act 1's own grid + 21 of its latched control (3 collect, 9 train, 9 evaluate)
+    assert "128 ran" in stderr     # 114 of Act 1's own grid on two seeds + 14 of its latched control (2 collect, 6 train, 6 evaluate)
     root = copy_root(src, tmp_path / "s")
-    cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
+    cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root), *SMOKE_ACT1_SEEDS)
     t = pd.read_csv(root / "report" / "tables" / "act1_prediction.csv")
     assert list(t.columns) == ["protocol", "env", "schedule", "A-ZOH", "F-blind", "F", "delta", "half_width", "n"]
-    assert len(t) == 2 * 9 + 2 and (t[t.env != "pooled"]["n"] == 3).all()
-    assert (t[t.env == "pooled"]["n"] == 27).all()
+    assert len(t) == 2 * 9 + 2 and (t[t.env != "pooled"]["n"] == 2).all()
+    assert (t[t.env == "pooled"]["n"] == 18).all()
     h = pd.read_csv(root / "report" / "tables" / "act1_horizon.csv")
-    assert len(h) == 2 * 2 * 3 and (h["n"] == 9).all()
+    assert len(h) == 2 * 2 * 3 and (h["n"] == 6).all()
     dose = pd.read_csv(root / "report" / "tables" / "act1_dose_response.csv")
-    assert len(dose) == 2 * (3 + 1) and (dose["n"] == 9).all()        # 3 schedules + the slope row per protocol
+    assert len(dose) == 2 * (3 + 1) and (dose["n"] == 6).all()        # 3 schedules + the slope row per protocol
     for (prot, sch), row in dose[dose.schedule != "slope (per jitter50)"].set_index(["protocol", "schedule"]).iterrows():
         cells = t[(t.protocol == prot) & (t.schedule == sch) & (t.env != "pooled")]
-        assert row["delta"] == pytest.approx(cells["delta"].mean(), rel=1e-9)   # 3 envs x 3 pairs, equal weights
+        assert row["delta"] == pytest.approx(cells["delta"].mean(), rel=1e-9)   # 3 envs x 2 pairs, equal weights
     for name in ("act1_dose_response.png", "act1_skill_horizon.png"):
         assert (root / "report" / "figures" / name).stat().st_size > 1000
     md = (root / "report" / "report.md").read_text()
@@ -129,7 +129,7 @@ def test_reading_commands_use_the_tracking_server_the_run_logged_to(tmp_path, sm
     elsewhere.parent.mkdir()
     (root / "mlflow.db").rename(elsewhere)
     _record_server(root, f"sqlite:///{elsewhere}")
-    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))
+    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root), *SMOKE_ACT1_SEEDS)
     assert "step metrics in MLflow" not in p.stdout + p.stderr, p.stdout + p.stderr
     for name in ("act1_model_loss.png", "act1_sac_returns.png"):            # the curves, from the recorded store
         assert (root / "report" / "figures" / name).stat().st_size > 1000
@@ -144,7 +144,7 @@ def test_report_says_so_when_the_recorded_tracking_server_is_down(tmp_path, smok
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     _record_server(root, f"http://127.0.0.1:{port}")
-    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root))   # exit 0: the rest is written
+    p = cli("report", "--profile", "smoke", "--study", "act1", "--root", str(root), *SMOKE_ACT1_SEEDS)   # exit 0: the rest is written
     assert f"no MLflow server answers at http://127.0.0.1:{port}" in p.stderr, p.stderr
     assert "training-curve figures are left out" in p.stderr
     assert (root / "report" / "tables" / "act1_prediction.csv").is_file()

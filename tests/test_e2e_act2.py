@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pandas as pd
-from conftest import assert_no_null_holds, copy_root
+from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root
 from mlflow import MlflowClient
 
 from orchestrator.config import load_profile
@@ -60,9 +60,9 @@ def test_smoke_act2_to_control_table_and_episode_resume(tmp_path, smoke_act1):
     root = copy_root(smoke_act1[0], tmp_path / "a2")     # Act 1's jobs committed: Act 2 reuses their keys
     for args in (["run"], ["report"]):
         p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study", "act2",
-                            "--root", str(root)], capture_output=True, text=True, timeout=900, env=ENV)
+                            "--root", str(root), *SMOKE_ACT1_SEEDS], capture_output=True, text=True, timeout=900, env=ENV)
         assert p.returncode == 0, p.stdout + p.stderr
-    cfg = load_profile("smoke")
+    cfg = load_profile("smoke", [SMOKE_ACT1_SEEDS[1]])
     t = pd.read_csv(root / "report" / "tables" / "act2_control.csv")
     assert list(t.columns) == ["env", "schedule", "A-ZOH", "F-blind", "F", "delta", "half_width", "n", "reference"]
     assert len(t) == 3 * 2 + 2                                       # env x schedule + pooled per schedule

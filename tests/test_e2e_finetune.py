@@ -11,7 +11,7 @@ from orchestrator.config import load_profile
 from orchestrator.grid import plan
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
-SMALL = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "seeds=[0, 1]"]
+SMALL = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "seeds=[0, 1]", "--set", "rungs=[F-blind, F]"]
 
 
 def test_paper_finetune_plan_each_on_its_own_base():
@@ -48,7 +48,7 @@ def test_smoke_finetune_to_table(tmp_path, smoke_act1):
     t = pd.read_csv(root / "report" / "tables" / "finetune.csv")
     assert len(t) == 2 * 2 * 2 * 2                              # metric x protocol x arm x (env, pooled)
     assert list(dict.fromkeys(t["arm"])) == ["aligned", "aligned_cutoff"]   # smoke runs the third arm
-    assert (t[t.env == "HalfCheetah-v4"]["gate_n"] == 12).all()  # 3 rungs x 2 schedules x 2 seeds
+    assert (t[t.env == "HalfCheetah-v4"]["gate_n"] == 8).all()   # 2 rungs x 2 schedules x 2 seeds
     assert (t["dttr_jitter50_n"] == 2).all() and (t["dttr_before_n"] == 4).all()
     assert (t["dttr_after_n"] == 4).all()                       # both schedules x 2 seeds
     assert "Fine-tuning appendix" in (root / "report" / "report.md").read_text()

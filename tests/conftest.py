@@ -86,3 +86,39 @@ def assert_no_null_holds(root, prefix: str) -> None:
     rows = nulls_of(root, prefix)
     assert rows, f"no null rows of {prefix!r} in the report"
     assert all(v != "holds" for _, _, v, _ in rows), [r for r in rows if r[2] == "holds"]
+
+
+def run_here(*args: str, env: dict[str, str] | None = None, cwd=None, check: bool = True):
+    """`asyncwm ARGS` in this process with `--executor inline` (every job here too): what a subprocess
+    run does, without its imports (torch, MLflow: about 6 s a process on 2 cores). For tests whose
+    subject is the store, not the process: nothing here is killed. `env` entries are set for the call
+    (and `ASYNCWM_EXECUTOR=inline`; `ASYNCWM_ROOT` is unset unless given); the signal handlers, torch's threads and the cwd are restored after.
+    Returns a CompletedProcess (stdout, stderr captured)."""
+    import contextlib
+    import io
+    import signal
+    import subprocess
+
+    from orchestrator.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    threads = torch.get_num_threads()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        if "ASYNCWM_ROOT" not in (env or {}):
+            mp.delenv("ASYNCWM_ROOT", raising=False)
+        for k, v in {**(env or {}), "ASYNCWM_EXECUTOR": "inline"}.items():
+            mp.setenv(k, v)
+        if cwd is not None:
+            mp.chdir(cwd)
+        try:
+            code = main(list(args))
+        except SystemExit as exc:
+            code = exc.code
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            torch.set_num_threads(threads)
+    p = subprocess.CompletedProcess(["asyncwm", *args], code, out.getvalue(), err.getvalue())
+    if check and code != 0:
+        raise AssertionError(f"asyncwm {' '.join(args)} -> {code}\n{p.stdout}\n{p.stderr}")
+    return p

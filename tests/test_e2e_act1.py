@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root
+from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root, run_here
 from mlflow import MlflowClient
 
 from store.joblog import read_log
@@ -41,7 +41,7 @@ def test_same_job_key_twice_gives_identical_metrics(tmp_path, smoke_act1):
     """One cell run alone in a fresh root, every job in the driver's process (`--executor inline`), gives
     the same keys, bit for bit, as the whole grid's root run on Ray."""
     one = tmp_path / "one"
-    cli("run", "--profile", "smoke", "--study", "act1", "--root", str(one), *ONE, "--executor", "inline")
+    run_here("run", "--profile", "smoke", "--study", "act1", "--root", str(one), *ONE)   # inline, in this process
     va, vall = values(one), values(smoke_act1[0])
     assert len(va) == 7        # train_policy, collect, train, evaluate; the latched control's collect, train, evaluate
     assert set(va) <= set(vall)                            # the same job keys ...

@@ -2,12 +2,10 @@
 
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
-from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root
+from conftest import SMOKE_ACT1_SEEDS, assert_no_null_holds, copy_root, run_here
 from mlflow import MlflowClient
 
 from orchestrator.config import load_profile
@@ -59,9 +57,7 @@ def test_paper_act2_plan_72_control_9_reference_on_three_seed_checkpoints():
 def test_smoke_act2_to_control_table_and_episode_resume(tmp_path, smoke_act1):
     root = copy_root(smoke_act1[0], tmp_path / "a2")     # Act 1's jobs committed: Act 2 reuses their keys
     for args in (["run"], ["report"]):
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study", "act2",
-                            "--root", str(root), *SMOKE_ACT1_SEEDS], capture_output=True, text=True, timeout=900, env=ENV)
-        assert p.returncode == 0, p.stdout + p.stderr
+        run_here(*args, "--profile", "smoke", "--study", "act2", "--root", str(root), *SMOKE_ACT1_SEEDS, env=ENV)
     cfg = load_profile("smoke", [SMOKE_ACT1_SEEDS[1]])
     t = pd.read_csv(root / "report" / "tables" / "act2_control.csv")
     assert list(t.columns) == ["env", "schedule", "A-ZOH", "F-blind", "F", "delta", "half_width", "n", "reference"]

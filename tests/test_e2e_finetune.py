@@ -1,11 +1,9 @@
 """The fine-tuning appendix through every layer (tiny budgets, one env, one seed)."""
 
 import os
-import subprocess
-import sys
 
 import pandas as pd
-from conftest import assert_no_null_holds, copy_root
+from conftest import assert_no_null_holds, copy_root, run_here
 
 from orchestrator.config import load_profile
 from orchestrator.grid import plan
@@ -41,10 +39,7 @@ def test_local_finetune_plan_adds_the_cutoff_arm_on_the_same_bases():
 def test_smoke_finetune_to_table(tmp_path, smoke_act1):
     root = copy_root(smoke_act1[0], tmp_path / "ft")     # the base checkpoints: Act 1's committed jobs
     for args in (["run"], ["report"]):
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args, "--profile", "smoke", "--study",
-                            "finetune", "--root", str(root), *SMALL], capture_output=True, text=True, timeout=900,
-                           env=ENV)
-        assert p.returncode == 0, p.stdout + p.stderr
+        run_here(*args, "--profile", "smoke", "--study", "finetune", "--root", str(root), *SMALL, env=ENV)
     t = pd.read_csv(root / "report" / "tables" / "finetune.csv")
     assert len(t) == 2 * 2 * 2 * 2                              # metric x protocol x arm x (env, pooled)
     assert list(dict.fromkeys(t["arm"])) == ["aligned", "aligned_cutoff"]   # smoke runs the third arm

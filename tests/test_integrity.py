@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from conftest import copy_root
+from conftest import copy_root, run_here
 
 from store.integrity import artifact_folder, check_job, checksum_folder, quarantine
 from store.layout import Layout
@@ -127,7 +127,7 @@ def test_damaged_and_invalidated_jobs_are_set_aside_and_recomputed_in_one_run(tm
     assert {k for k, st in runs.items() if ("FINISHED", None) in st} == {j["key"] for j in jobs} - removed
     assert all(runs[k] == [("KILLED", "invalidated")] for k in removed)
 
-    p = cli("run", "--root", str(root))
+    p = run_here("run", "--root", str(root), env=ENV)
     for key in damaged:
         assert f"damaged {key[:12]}" in p.stderr
     assert "11 ran" in p.stderr                                            # 4 damaged + 7 invalidated

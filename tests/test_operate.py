@@ -17,6 +17,7 @@ from pathlib import Path
 
 import fakes
 import pytest
+from conftest import run_here
 from mlflow import MlflowClient
 
 from orchestrator.cli import build_parser, main
@@ -394,9 +395,9 @@ def test_manifest_defaults_logs_and_union(tmp_path):
     """Two runs with different --set, then plain status/plan/report/query/logs see both as they ran."""
     a = [*TINY, "--set", "act3.worlds=[reveal]"]
     b = [*TINY, "--set", "act3.worlds=[causal]", "--set", "train.epochs=1"]
-    p = cli("run", "--profile", "smoke", "--study", "act3", *a, cwd=tmp_path)
+    p = run_here("run", "--profile", "smoke", "--study", "act3", *a, cwd=tmp_path, env=ENV)
     assert "(execute pid=" not in p.stdout + p.stderr          # worker output goes to job logs
-    cli("run", "--profile", "smoke", "--study", "act3", *b, cwd=tmp_path)
+    run_here("run", "--profile", "smoke", "--study", "act3", *b, cwd=tmp_path, env=ENV)
     root = tmp_path / "asyncwm-runs" / "smoke"
     runs = manifest.read_runs(Layout(root))
     assert [r["sets"] for r in runs] == [a[1::2], b[1::2]] and all(r["outcome"] == "finished" for r in runs)
@@ -515,7 +516,7 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
         assert "interrupted" in st.stdout and f"resume with `asyncwm run --root {root}`" in st.stdout
         status_json = json.loads(cli("status", "--root", str(root), "--json").stdout)
         assert {r["key"] for r in status_json["interrupted"]} == left and status_json["running"] == []
-    p = cli("run", "--root", str(root))                         # takes the dead driver's lock over
+    p = run_here("run", "--root", str(root), env=ENV)           # takes the dead driver's lock over
     assert "0 failed, 0 blocked" in p.stderr
     assert [r.get("outcome") for r in manifest.read_runs(Layout(root))] == ["interrupted", "finished"]
     keys = planned_keys(root, *GRID28)

@@ -12,6 +12,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.fs as pafs
 import pytest
+from conftest import run_here
 
 from store import ledger
 from store.layout import Layout
@@ -110,10 +111,10 @@ def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
            "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver: the bucket is the subject, not Ray
     small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
              "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
-    p = cli("run", *small, "--root", uri, env=env)
+    p = run_here("run", *small, "--root", uri, env=env, check=False)
     assert p.returncode == 2 and "--tracking-uri" in p.stderr                 # sqlite under a node cache: refused
     track = f"sqlite:///{tmp_path}/mlflow.db"
-    p = cli("run", *small, "--root", uri, "--tracking-uri", track, env=env)
+    p = run_here("run", *small, "--root", uri, "--tracking-uri", track, env=env)
     assert p.returncode == 0, p.stdout + p.stderr
     results = [i.path for i in fs.get_file_info(pafs.FileSelector(f"{name}/runs/results", recursive=True))
                if i.type == pafs.FileType.File]
@@ -123,7 +124,7 @@ def test_cli_sweep_on_s3_root_two_caches(bucket, tmp_path):
     assert len(ckpts) == 3
     # "another node": an empty cache; a probe re-keyed by its budget must pull the checkpoints from S3
     env_b = {**env, "ASYNCWM_CACHE": str(tmp_path / "node-b")}
-    p = cli("run", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--tracking-uri", track, env=env_b)
+    p = run_here("run", *small, "--set", "act3.probe.pairs=3", "--root", uri, "--tracking-uri", track, env=env_b)
     assert p.returncode == 0, p.stdout + p.stderr
     assert "3 ran, 4 skipped, 0 failed" in p.stderr
     pulled = list((tmp_path / "node-b").rglob("best.safetensors"))
@@ -203,7 +204,7 @@ def test_damage_on_s3_root_is_found_set_aside_in_the_bucket_and_recomputed(bucke
     small = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0]", "--set", "act3.toy.episodes=20",
              "--set", "act3.worlds=[causal]", "--set", "act3.schedules=[jitter50]"]     # 1 toy_data, 3 train, 3 probe
     track = ["--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
-    assert cli("run", *small, "--root", uri, *track, env=env).returncode == 0
+    assert run_here("run", *small, "--root", uri, *track, env=env).returncode == 0
     values = ["key", "stage", "rung", "protocol", "metric", "value"]
     rows = lambda: read_results(Layout(uri))[values].sort_values(values[:5]).reset_index(drop=True)  # noqa: E731
     before = rows()
@@ -227,7 +228,7 @@ def test_damage_on_s3_root_is_found_set_aside_in_the_bucket_and_recomputed(bucke
     assert f"damaged {probe['key'][:12]}" in p.stdout and "unreadable result file s3://" in p.stdout
     assert f"damaged {train[:12]}" in p.stdout and "sha256 differs" in p.stdout
 
-    p = cli("run", "--root", uri, *track, env=env)
+    p = run_here("run", "--root", uri, *track, env=env, check=False)
     assert p.returncode == 0, p.stdout + p.stderr
     assert f"damaged {probe['key'][:12]}" in p.stderr and f"damaged {train[:12]}" in p.stderr
     assert "2 ran, 5 skipped, 0 failed" in p.stderr and "Traceback" not in p.stderr

@@ -11,10 +11,19 @@ SHARED_ROOT_GROUPS = {"test_e2e_act1": "smoke_act1", "test_e2e_act2": "smoke_act
                       "test_e2e_act3": "smoke_act3", "test_integrity": "smoke_act3"}
 
 
+# The longest groups first (xdist hands out groups in collection order): a long one taken last would run
+# alone while the other worker has nothing left to do.
+LONGEST_FIRST = ("test_e2e_act1", "test_e2e_act2", "test_e2e_finetune", "test_e2e_act3", "test_integrity",
+                 "test_secrets", "test_operate", "test_report_during_run", "test_disk_full", "test_mlflow_ui",
+                 "test_remote_root", "test_store_tracking")
+
+
 def pytest_collection_modifyitems(config, items):
     """The suite runs on two pytest-xdist workers with `--dist loadgroup` (pyproject's addopts); each
     module is one group, so its module-scoped fixtures are built once and its tests keep their order.
     Most tests wait on subprocesses (Ray, MLflow, the CLI), so two workers keep both cores busy."""
+    rank = {m: i for i, m in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))   # stable
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1]
         item.add_marker(pytest.mark.xdist_group(SHARED_ROOT_GROUPS.get(module, module)))

@@ -3,17 +3,17 @@
 import os
 import shutil
 import subprocess
-import sys
 
 import pytest
+from conftest import run_here
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 GRID = ["--profile", "smoke", "--study", "act3", "--set", "act3.toy.episodes=12", "--set", "seeds=[0]"]
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
-                          timeout=900, env=ENV)
+    """`asyncwm ARGS` in this process (conftest.run_here; its jobs inline)."""
+    return run_here(*args, env=ENV, check=False)
 
 
 def _can_mount() -> bool:
@@ -45,8 +45,7 @@ def test_full_disk_stops_with_one_line_then_resumes(tmp_path):
         assert "free space, then resume" in stops[0]
         committed = sorted((root / "results").rglob("*.parquet"))
         subprocess.run(["mount", "-o", "remount,size=256m", str(mnt)], check=True)   # space is there again
-        assert subprocess.run([sys.executable, "-m", "orchestrator.cli", "verify", "--root", str(root)],
-                              capture_output=True, text=True, env=ENV).returncode == 0   # committed stayed intact
+        assert cli("verify", "--root", str(root)).returncode == 0   # committed stayed intact
         p = cli("run", "--root", str(root))
         assert p.returncode == 0, p.stderr
         assert len(list((root / "results").rglob("*.parquet"))) == 28

@@ -22,10 +22,8 @@ ONE = ["--set", "act1.envs=[HalfCheetah-v4]", "--set", "act1.schedules=[jitter50
 
 
 def cli(*args):
-    p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True, timeout=900,
-                       env=ENV)
-    assert p.returncode == 0, f"{p.stdout}\n{p.stderr}"
-    return p
+    """`asyncwm ARGS` in this process (conftest.run_here), exit 0 asserted."""
+    return run_here(*args, env=ENV)
 
 
 def values(root: Path) -> dict:

@@ -48,6 +48,11 @@ def cli(*args, cwd=None, env=None, check=True, timeout=600):
     return p
 
 
+def here(*args, cwd=None, env=None, check=True):
+    """`cli`'s call in this process (conftest.run_here): for commands nothing kills or runs beside."""
+    return run_here(*args, cwd=cwd, env=env or ENV, check=check)
+
+
 def start(*args, log: Path, cwd=None, env=None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], env=env or ENV, cwd=cwd,
                             stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
@@ -401,29 +406,29 @@ def test_manifest_defaults_logs_and_union(tmp_path):
     root = tmp_path / "asyncwm-runs" / "smoke"
     runs = manifest.read_runs(Layout(root))
     assert [r["sets"] for r in runs] == [a[1::2], b[1::2]] and all(r["outcome"] == "finished" for r in runs)
-    st = cli("status", cwd=tmp_path)
+    st = here("status", cwd=tmp_path)
     assert str(root) in st.stdout and st.stdout.count("runs of") == 2 and not st.stderr
-    plan_json = json.loads(cli("plan", "--json", cwd=tmp_path).stdout)
+    plan_json = json.loads(here("plan", "--json", cwd=tmp_path).stdout)
     assert plan_json["states"] == {"done": 14}                                  # 2 x (1 + 3 + 3)
-    rep = cli("report", cwd=tmp_path).stdout
+    rep = here("report", cwd=tmp_path).stdout
     assert "act3_probe: 4 rows, 0 missing cells" in rep                        # both worlds, 2 protocols
-    q = cli("query", "--study", "act3", "--stage", "probe", "--filter", "rung=F", "--metric", "peak_separation",
+    q = here("query", "--study", "act3", "--stage", "probe", "--filter", "rung=F", "--metric", "peak_separation",
             "--format", "csv", cwd=tmp_path).stdout
     assert len(q.strip().splitlines()) == 3                                     # header + one per world
     other = tmp_path / "elsewhere"
     other.mkdir()
-    st = json.loads(cli("status", "--json", cwd=other, env={**ENV, "ASYNCWM_ROOT": str(root)}).stdout)
+    st = json.loads(run_here("status", "--json", cwd=other, env={**ENV, "ASYNCWM_ROOT": str(root)}).stdout)
     assert st["root"] == str(root) and sum(c["done"] for c in st["coverage"]) == 14
-    warned = cli("status", "--profile", "smoke", "--study", "act3", cwd=tmp_path)
+    warned = here("status", "--profile", "smoke", "--study", "act3", cwd=tmp_path)
     assert warned.stderr.count("warning") == 1 and "records runs of" in warned.stderr
     keys = [j["key"] for j in plan_json["jobs"]]
     toy = next(j["key"] for j in plan_json["jobs"] if j["stage"] == "toy_data")
-    out = cli("logs", toy[:8], cwd=tmp_path).stdout
+    out = here("logs", toy[:8], cwd=tmp_path).stdout
     assert "state    done" in out and "attempts 1" in out and "job.log" in out and "=== asyncwm attempt" in out
     shared = max(((x, y) for x in keys for y in keys if x < y), key=lambda xy: len(os.path.commonprefix(xy)))
     prefix = os.path.commonprefix(shared)
     if prefix:
-        amb = cli("logs", prefix, cwd=tmp_path, check=False)
+        amb = here("logs", prefix, cwd=tmp_path, check=False)
         assert amb.returncode == 2 and shared[0][:16] in amb.stderr and shared[1][:16] in amb.stderr
 
 
@@ -495,12 +500,12 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     try:
         running = root / "ledger" / "running"
         assert wait_for(lambda: len(result_files(root)) >= 2 and any(running.glob("*.json")), first), log.read_text()
-        second = cli("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, check=False)
+        second = here("run", "--profile", "smoke", "--study", "act3", "--root", str(root), *GRID28, check=False)
         assert second.returncode == 1
         assert f"pid {first.pid}" in second.stderr and "since" in second.stderr and "host" in second.stderr
         assert ": asyncwm run --profile smoke --study act3" in second.stderr     # what the holder runs
         done_now = result_files(root)
-        inv = cli("invalidate", "--root", str(root), "--study", "act3", "--stage", "toy_data", "--yes", check=False)
+        inv = here("invalidate", "--root", str(root), "--study", "act3", "--stage", "toy_data", "--yes", check=False)
         assert inv.returncode == 1 and f"pid {first.pid}" in inv.stderr and "nothing removed" in inv.stderr
         assert set(done_now) <= set(result_files(root))         # nothing removed under the live driver
         os.killpg(first.pid, signal.SIGKILL)                   # the driver and its cluster die at once
@@ -510,11 +515,11 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     workers_gone(root)   # a worker can outlive its killed driver and raylet by a moment
     # a job killed between its commit and clearing its record is done, not interrupted
     left = {p.stem for p in running.glob("*.json")} - set(result_files(root))
-    st = cli("status", "--root", str(root))
+    st = here("status", "--root", str(root))
     assert " running:" not in st.stdout and "\nrunning:" not in st.stdout
     if left:
         assert "interrupted" in st.stdout and f"resume with `asyncwm run --root {root}`" in st.stdout
-        status_json = json.loads(cli("status", "--root", str(root), "--json").stdout)
+        status_json = json.loads(here("status", "--root", str(root), "--json").stdout)
         assert {r["key"] for r in status_json["interrupted"]} == left and status_json["running"] == []
     p = run_here("run", "--root", str(root), env=ENV)           # takes the dead driver's lock over
     assert "0 failed, 0 blocked" in p.stderr
@@ -522,7 +527,7 @@ def test_two_drivers_one_root_then_killed_driver_shows_interrupted(tmp_path):
     keys = planned_keys(root, *GRID28)
     assert len(keys) == 28 and set(result_files(root)) == keys
     assert len(list((root / "results").rglob("*.parquet"))) == 28           # no key committed twice
-    assert json.loads(cli("plan", "--root", str(root), "--json").stdout)["states"] == {"done": 28}
+    assert json.loads(here("plan", "--root", str(root), "--json").stdout)["states"] == {"done": 28}
     assert not list(running.glob("*.json"))
     runs = mlflow_runs(root)
     assert set(runs) == keys and all(v.count("FINISHED") == 1 and "RUNNING" not in v for v in runs.values())

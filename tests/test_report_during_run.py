@@ -6,14 +6,15 @@ import sys
 import time
 
 import pandas as pd
+from conftest import run_here
 
 ENV = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "ASYNCWM_EXECUTOR": "inline"}   # jobs in the driver (no Ray: not the subject)
 ARGS = ["--profile", "smoke", "--study", "act3", "--set", "seeds=[0, 1]", "--set", "act3.toy.episodes=12"]
 
 
-def cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "orchestrator.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=ENV)
+def cli(*args):
+    """`report` / `status` in this process (conftest.run_here) while the run's own process writes."""
+    return run_here(*args, env=ENV, check=False)
 
 
 def test_report_and_status_while_a_run_writes(tmp_path):

@@ -41,9 +41,11 @@ def head(monkeypatch):
 
 
 def overlaps(rows: pd.DataFrame) -> int:
-    """Pairs of jobs whose [started_at, finished_at] intervals overlap."""
-    spans = sorted(zip(pd.to_datetime(rows.started_at), pd.to_datetime(rows.finished_at), strict=True))
-    return sum(1 for (_, end), (start, _) in zip(spans, spans[1:], strict=False) if start < end)
+    """Jobs whose [started_at, finished_at] interval overlaps another job's (a long training beside a
+    run of short probes counts each of them, not only the pair that starts next to each other)."""
+    spans = list(zip(pd.to_datetime(rows.started_at), pd.to_datetime(rows.finished_at), strict=True))
+    return sum(1 for i, (s, e) in enumerate(spans)
+               if any(s < e2 and s2 < e for j, (s2, e2) in enumerate(spans) if j != i))
 
 
 def test_a_node_that_joins_during_the_run_gets_jobs(tmp_path, head):

@@ -58,8 +58,12 @@ def smoke_act1(tmp_path_factory):
 def smoke_act3(tmp_path_factory):
     """The whole smoke Act 3 grid (84 jobs: 12 toy_data, 36 train, 36 probe) run once through the real
     CLI, shared by its end-to-end test and the test that damages, invalidates and recomputes a
-    finished root (on a `copy_root`): (root, the run's stderr)."""
-    return _cli_run(tmp_path_factory.mktemp("smoke-act3") / "root", ["--profile", "smoke", "--study", "act3"])
+    finished root (on a `copy_root`): (root, the run's stderr). Its jobs run inline in this process
+    (`run_here`): the shared Act 1 root above is the grid that goes through Ray, and an inline run's
+    rows equal a Ray run's (tests/test_e2e_act1.py::test_same_job_key_twice_gives_identical_metrics)."""
+    root = tmp_path_factory.mktemp("smoke-act3") / "root"
+    return root, run_here("run", "--profile", "smoke", "--study", "act3", "--root", str(root),
+                          env={"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}).stderr
 
 
 def _cli_run(root, args):

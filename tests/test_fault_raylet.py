@@ -7,7 +7,7 @@ This is the real-Ray test of the driver's restart path. Every decision of the dr
 default suite against a scripted executor (tests/test_driver_decisions.py); each keeps one real-Ray
 test, those with a cluster of their own under `pytest -m slow`:
 
-- submission order and warm-up: every real run (tests/test_e2e_act3.py's smoke grid);
+- submission order and warm-up: every real run (tests/conftest.py's smoke Act 1 grid);
 - refusal before a cluster starts: tests/test_e2e_act3.py::test_what_waits_behind_a_blocked_job_is_blocked_too
   (its first run; the re-run that fits moved to the fake);
 - a job's own exception stays its failure, its dependents blocked: tests/test_e2e_act3.py's `nan_run`;
@@ -17,8 +17,9 @@ test, those with a cluster of their own under `pytest -m slow`:
   tests/test_fault_cluster.py;
 - the cluster restarted after its raylet died (`-m slow`): this module.
 
-Every stage's code runs on Ray in the smoke grids of tests/test_e2e_act1.py (Act 1 with its latched
-control) and tests/test_e2e_act3.py. Tests whose subject is the store, the manifest, the lock, the
+Every job goes through the same `workers.runner.execute` on either executor; on Ray in the default
+suite: the smoke Act 1 grid (tests/conftest.py `smoke_act1`: SAC, collection, training, evaluation,
+the latched control) and Act 3's failing run (`nan_run`); the smoke Act 3 grid runs inline. Tests whose subject is the store, the manifest, the lock, the
 bucket, the report or the secrets run their jobs with `--executor inline` (in the driver's process,
 no cluster start): tests/test_operate.py (but its Ctrl-C test), test_disk_full.py,
 test_report_during_run.py, test_remote_root.py, test_secrets.py, test_integrity.py's run, and the

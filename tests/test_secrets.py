@@ -11,8 +11,6 @@ hits. The same smoke root shows the file modes (files 0600, folders 0700) and th
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import stat
@@ -21,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import run_here
 
 from store import ledger
 from store.layout import UMASK_ENV, Layout, store_umask
@@ -55,21 +54,6 @@ def cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
                           timeout=600, env=env, cwd=REPO)
 
 
-def refused(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
-    """`asyncwm ARGS` in this process (a refusal ends before any work; half a second saved a call), its
-    stdout and stderr captured as `cli`'s are."""
-    from orchestrator.cli import main
-    out, err = io.StringIO(), io.StringIO()
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        for k, v in env.items():
-            mp.setenv(k, v)
-        try:
-            code = main(list(args))
-        except SystemExit as exc:   # argparse's own refusals
-            code = exc.code
-    return subprocess.CompletedProcess(["asyncwm", *args], code, out.getvalue(), err.getvalue())
-
-
 @pytest.fixture(scope="module")
 def planted(tmp_path_factory):
     """Run every command with the secret planted everywhere; yields (root, outputs, places)."""
@@ -99,7 +83,7 @@ def planted(tmp_path_factory):
             runs = [["run", *SMALL, "--root", str(root), "--tracking-uri", bad_tracking],
                     ["query", "--profile", "smoke", "--tracking-uri", bad_tracking]]
         for argv in runs:
-            p = refused(*argv, env=env)
+            p = run_here(*argv, env=env, check=False)
             assert p.returncode == 2, (place, argv[0], p.stderr)
             assert "Traceback" not in p.stderr and "credentials inside the URI are refused" in p.stderr, p.stderr
             assert "environment" in p.stderr and ("AWS_SECRET_ACCESS_KEY" in p.stderr or
@@ -108,7 +92,7 @@ def planted(tmp_path_factory):
         places.append(f"{place} ({', '.join(a[0] for a in runs)}: exit 2)")
     for place, bad_root in BAD_URIS:
         for cmd in ("plan", "status"):
-            p = refused(cmd, *SMALL, "--root", bad_root, env=env)
+            p = run_here(cmd, *SMALL, "--root", bad_root, env=env, check=False)
             assert p.returncode == 2 and "Traceback" not in p.stderr and "cannot open store root" in p.stderr, \
                 p.stderr
             outputs.append((f"{place}: {cmd}", p))

@@ -5,21 +5,22 @@ name: local
 device: cpu
 precision: auto       # bf16 where this CPU's bf16 matmul beats fp32 (AMX), else fp32 (inherited from paper; stated here)
 eval: {stride: 25}    # rollout start points every 25 steps of the test episodes (paper 10)
-act1:                 # reduced budgets (stated in the README/report): SAC 10K steps, 150 x 400-step episodes, d_model 64 / 2 layers, 10 epochs
-  policy: {steps: 10000, checkpoint_every: 5000, eval_every: 5000, eval_episodes: 2}
-  collect: {episodes: 150, max_steps: 400}
-  model: {d_model: 64, n_layer: 2, n_head: 4}
-  train: {epochs: 10}
+act1:                 # the paper's world model, optimizer and 15 epochs (inherited); less data and a shorter SAC:
+                      # SAC 50K steps (paper 300K), 200 x 400-step episodes (paper 400 x 1000), two schedules
+  schedules: [periodic, jitter50]   # the paper's jitter10 dropped (time); the dose-response is then two-point
+  policy: {steps: 50000, checkpoint_every: 25000, eval_every: 25000, eval_episodes: 2}
+  collect: {episodes: 200, max_steps: 400}
 act2:                  # reduced (stated in the report): 1 episode of 60 steps, 64 candidates x 3 iterations, horizon 6
   episodes: 1
   max_steps: 60
   cem: {candidates: 64, elites: 12, iterations: 3}
   horizon: {Ant-v4: 6, HalfCheetah-v4: 6, Walker2d-v4: 6}
-finetune:              # reduced: 1 epoch of 8 optimizer steps per arm
+finetune:              # reduced: jitter50 only (paper: periodic and jitter50), 1 epoch of 40 optimizer steps per arm
+  schedules: [jitter50]
   arms: [aligned, teacher_forced, aligned_cutoff]   # + the cutoff-rollout arm (paper: off)
   epochs: 1
   rollout_batch: 16
-  steps_per_epoch: 8
+  steps_per_epoch: 40
 resources:             # every stage on one core of this machine
   train: {num_cpus: 1, num_gpus: 0}
   probe: {num_cpus: 1, num_gpus: 0}

@@ -177,7 +177,7 @@ def test_builtin_profiles_are_deltas_of_paper():
     for name in ("local", "smoke"):
         assert yaml.safe_load((CONFIG_DIR / f"{name}.yaml").read_text())["base"] == "paper"
     local = load_profile("local")
-    assert local.model.d_model == 128 and local.act1.model.d_model == 64 and local.finetune.steps_per_epoch == 8
+    assert local.model.d_model == 128 and local.act1.model.d_model == 128 and local.finetune.steps_per_epoch == 40
     assert load_profile("paper").finetune.steps_per_epoch is None   # no sentinel: null = a full epoch
 
 

@@ -30,9 +30,9 @@ def test_local_finetune_plan_adds_the_cutoff_arm_on_the_same_bases():
     paper = {j.key for j in plan(load_profile("paper"), "finetune")}
     jobs = plan(load_profile("local"), "finetune")
     ft = [j for j in jobs if j.stage == "finetune"]
-    assert len(ft) == 162 and sum(j.cell["arm"] == "aligned_cutoff" for j in ft) == 54
+    assert len(ft) == 81 and sum(j.cell["arm"] == "aligned_cutoff" for j in ft) == 27   # jitter50 only in local
     bases = [j.deps["model"].key for j in ft]
-    assert len(set(bases)) == 54 and all(bases.count(b) == 3 for b in set(bases))
+    assert len(set(bases)) == 27 and all(bases.count(b) == 3 for b in set(bases))
     assert paper.isdisjoint(j.key for j in ft if j.cell["arm"] == "aligned_cutoff")
 
 

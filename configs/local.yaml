@@ -19,7 +19,7 @@ finetune:              # reduced: jitter50 only (paper: periodic and jitter50), 
   schedules: [jitter50]
   arms: [aligned, teacher_forced, aligned_cutoff]   # + the cutoff-rollout arm (paper: off)
   epochs: 1
-  rollout_batch: 16
+  rollout_batch: 8         # paper 32; the aligned arms cost about 40 s (aligned) and 75 s (aligned_cutoff) at 16
   steps_per_epoch: 40
 resources:             # every stage on one core of this machine
   train: {num_cpus: 1, num_gpus: 0}

@@ -122,8 +122,8 @@ REPORTS: tuple[StudyReport, ...] = (
               "by seed with its 95% t half-width; pooled rows pool every (env, schedule, seed) pair of a protocol.",
               lambda r: prediction_table(*r[ACT1]),
               (Figure("act1_dose_response", lambda r, table, path: figures.dose_response_figure(table, path),
-                      "Δ(ttr) = F − F-blind in slow-tier ZOH skill at k=50 per env and protocol, periodic → jitter10 → "
-                      "jitter50; bars: 95 % paired-t intervals over seeds."),
+                      "Δ(ttr) = F − F-blind in slow-tier ZOH skill at k=50 per env and protocol across the schedules "
+                      "run (the paper: periodic → jitter10 → jitter50); bars: 95 % paired-t intervals over seeds."),
                Figure("act1_skill_horizon",
                       lambda r, table, path: figures.skill_horizon_figure(ordinary(r[ACT1].rows), path),
                       "Slow-tier ZOH skill against rollout horizon k per rung and protocol, the mean over envs, "
@@ -138,7 +138,7 @@ REPORTS: tuple[StudyReport, ...] = (
                       "over schedules and seeds."))),
         Table("act1_dose_response", "Act 1 — dose-response: Δ(ttr) from periodic to jitter50",
               "Act 1 dose-response: delta(ttr) in slow-tier ZOH skill at k=50 per protocol and schedule, pooling "
-              "the (env, seed) pairs of each, periodic -> jitter10 -> jitter50; the slope row: the least-squares "
+              "the (env, seed) pairs of each, over the schedules run (the paper: periodic -> jitter10 -> jitter50); the slope row: the least-squares "
               "slope of delta on the jitter (periodic 0, jitter10 0.2, jitter50 1) per (env, seed), its mean and "
               "95% t half-width over the (env, seed) slopes.",
               lambda r: dose_response_table(*r[ACT1])),

@@ -99,7 +99,7 @@ def act1_verdicts(table: pd.DataFrame | None, rows: pd.DataFrame | None, spec: V
                              act.interval(act.row(protocol=protocol, env=POOLED, schedule=POOLED)), equivalent,
                              {"protocol": protocol})
         dose = act.verdict(Verdict("Act 1: no dose-response", f"{protocol} / per (env, seed)",
-                                   "slope of delta(ttr) over periodic -> jitter10 -> jitter50 (per jitter50)",
+                                   "slope of delta(ttr) over the schedules run (dose periodic 0, jitter10 0.2, jitter50 1)",
                                    f"not above 0 ({level}), one-sided t < +bound", bound, rule),
                            _slopes(seeds[seeds["protocol"] == protocol], spec.alpha), not_positive,
                            {"protocol": protocol})

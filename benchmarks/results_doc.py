@@ -8,7 +8,8 @@ Each study the root has results for replaces its own block of docs/RESULTS.md (b
 (the rows' ``hardware`` and ``precision``; the CPU kind and flags of this host when it is the host the rows name),
 the per-stage job times, the report's tables for that study and its verdict rows. Blocks of studies the root has no
 results for are left as they are (they say which run they came from). With Act 3 in the root, the README's headline
-block (``<!-- headline begin -->``) gets the Act 3 probe's Δ(ttr) rows and the verdict tally, and
+block (``<!-- headline begin -->``) gets the Act 3 probe's Δ(ttr) rows, the verdict tally of Act 3 and of every study, the
+report's reading line (which nulls are validated, by which instrument check), and
 ``docs/img/act3_trajectories.png`` (the probe's first pair) is copied from the report. Nothing here is typed in: every number is read from ROOT.
 """
 
@@ -26,7 +27,7 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from analysis.registry import REPORTS, verdict_tally  # noqa: E402
+from analysis.registry import REPORTS, verdict_reading, verdict_tally  # noqa: E402
 from analysis.render import format_value, to_markdown  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,8 +138,13 @@ def headline(root: Path, verdicts: pd.DataFrame | None, rows: pd.DataFrame) -> s
     tally = verdict_tally(verdicts[verdicts["prediction"].astype(str).str.startswith("Act 3")]) \
         if verdicts is not None else ""
     complete = completeness(root)
+    every = ""
+    if verdicts is not None and not verdicts.empty:   # every study's tally and the report's reading line
+        every = (f"\n\nEvery study of that run: {verdict_tally(verdicts).removeprefix('**Tally** — ')}"
+                 + (f"\n\n{reading}" if (reading := verdict_reading(verdicts)) else ""))
     return (to_markdown(t) + f"\n\nAct 3 at the `{'`, `'.join(sorted(rows['profile'].astype(str).unique()))}` "
-            f"budgets, code `{code}`, {hw}, {when:%Y-%m-%d}" + (f" ({complete})" if complete else "") + f". {tally}")
+            f"budgets, code `{code}`, {hw}, {when:%Y-%m-%d}" + (f" ({complete})" if complete else "") + f". {tally}"
+            + every)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,14 +24,17 @@ from collections import defaultdict
 from workers.job import Job
 
 #: Expected job wall in seconds per (study, stage), or per stage (any study); from a `local` run.
+#: (The means of the whole `local` run of 531e5ac on the 2-core EPYC AVX512-BF16 kind, rounded.)
 STAGE_WEIGHTS: dict[tuple[str, str] | str, float] = {
-    ("act3", "train"): 110.0, "toy_data": 1.5, "probe": 1.0,
-    "train_policy": 170.0, "collect": 15.0, ("act1", "train"): 7.0, "evaluate": 3.0,
-    "control": 6.5, "reference_control": 11.0, "finetune": 5.5,
+    ("act3", "train"): 90.0, "toy_data": 1.3, "probe": 0.9,
+    "train_policy": 856.0, "collect": 10.0, ("act1", "train"): 26.0, "evaluate": 5.0,
+    "control": 14.0, "reference_control": 6.0, "finetune": 22.0,
 }
 DEFAULT_WEIGHT = 5.0
-#: A job nothing depends on, expected to take at most this share of the plan's longest job, is submitted first.
-QUICK_LEAF_SHARE = 0.02
+#: A job nothing depends on, expected to take at most this share of the plan's longest job, is submitted first
+#: (on `local`: at most about 9 s against SAC's 856 s, so a probe, an evaluation or a reference-control job, not
+#: a 14 s control job).
+QUICK_LEAF_SHARE = 0.01
 
 
 def stage_weight(study: str, stage: str, measured: dict[tuple[str, str], float] | None = None) -> float:

@@ -146,7 +146,7 @@ def test_the_live_view_stays_within_80_columns(monkeypatch):
             for st, sg, n in (("finetune", "finetune", 162), ("act2", "reference_control", 9), ("act3", "train", 36))
             for i in range(n)]
     out = io.StringIO()
-    shipped, said = estimates("local", "amx")
+    shipped, said = estimates("local", "avx512_bf16")
     p = Progress(jobs, set(), out=out, slots=2, estimates={k: v for k, v in shipped.items() if k[1] != "train"},
                  estimated=said, live=True, verbosity=1)
     for j in jobs[:170]:
@@ -157,7 +157,7 @@ def test_the_live_view_stays_within_80_columns(monkeypatch):
     p.close(SimpleNamespace(cancelled=None, stopped=None, wall_s=3.0, done=[], skipped=0, failed={}, blocked=[]))
     text = out.getvalue()
     assert "act3/train" in text and "finetune/finetune" not in text.split("study/stage")[-1]   # a finished stage goes
-    assert "+ untimed stages (act3/train)" in text and "~ job times shipped for local on amx" in text
+    assert "+ untimed stages (act3/train)" in text and "~ job times shipped for local on avx512_bf16" in text
     assert max(len(line) for line in text.splitlines()) <= 80, [x for x in text.splitlines() if len(x) > 80]
 
 
@@ -172,7 +172,8 @@ def test_cpu_kinds_and_the_shipped_job_times_name_stages_of_the_plan():
     assert cpu_kind(flags.format("avx512_bf16 amx_bf16"), {"ONEDNN_MAX_CPU_ISA": "AVX512_CORE"}) == "avx512"
     assert cpu_kind("flags : fpu sse avx2\n", {}) == "other"
     assert estimates("paper") == ({}, "no job times shipped for profile paper")
-    assert estimates("local", "other")[1] == "job times shipped for local on avx512 (none measured on other)"
+    assert estimates("local", "other")[1] == "job times shipped for local on avx512_bf16 (none measured on other)"
+    assert estimates("local", "amx")[1] == "job times shipped for local on avx512_bf16 (none measured on amx)"
     for profile, kinds in _table().items():
         stages = {(j.study, j.stage) for j in plan(load_profile(profile), "all")}
         for kind in kinds:

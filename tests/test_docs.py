@@ -123,7 +123,7 @@ def test_results_doc_writes_each_study_block_from_the_root(tmp_path) -> None:
                                  "hardware": ["Test CPU"]}), f)
     results, readme = tmp_path / "RESULTS.md", tmp_path / "README.md"
     shutil.copy(REPO / "docs" / "RESULTS.md", results)
-    readme.write_text("intro\n<!-- headline begin -->\nold\n<!-- headline end -->\nend\n", encoding="utf-8")
+    readme.write_text("intro\n<!-- headline begin -->\nOLD HEADLINE\n<!-- headline end -->\nend\n", encoding="utf-8")
     before = results.read_text(encoding="utf-8")
     p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "results_doc.py"), str(root), "--results",
                         str(results), "--readme", str(readme), "--picture", str(tmp_path / "pic.png")],
@@ -141,7 +141,8 @@ def test_results_doc_writes_each_study_block_from_the_root(tmp_path) -> None:
     probe = pd.read_csv(root / "report" / "tables" / "act3_probe.csv")
     assert (root / "report" / "tables" / "act3_probe.md").read_text(encoding="utf-8").strip().splitlines()[-1] in act3
     head = readme.read_text(encoding="utf-8")
-    assert "old" not in head and head.startswith("intro\n") and head.endswith("end\n")
+    assert "OLD HEADLINE" not in head and head.startswith("intro\n") and head.endswith("end\n")
+    assert "\n\nEvery study of that run: Act 3: " in head and "\n\n**Reading** — " in head   # tally and reading line
     from analysis.render import format_value
     assert all(format_value(d) in head for d in probe["delta"])
     assert (tmp_path / "pic.png").is_file()

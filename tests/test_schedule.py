@@ -34,10 +34,11 @@ def test_quick_leaves_go_first_then_the_most_work_downstream():
     measured = {("s", "policy"): 100.0, ("s", "train"): 50.0, ("s", "probe"): 1.0, ("s", "control"): 10.0}
     jobs = [job("p", "s", "policy"), job("t1", "s", "train", ("p",)), job("t2", "s", "train", ("p",)),
             job("pr1", "s", "probe", ("t1",)), job("pr2", "s", "probe", ("t2",)), job("c", "s", "control", ("t1",))]
-    # leaves: pr1, pr2 (1 s <= 2 % of the longest, 100 s) and c (10 s > 2 s); t1, t2, p have dependents
+    # leaves: pr1, pr2 (1 s <= 1 % of the longest, 100 s) and c (10 s > 1 s); t1, t2, p have dependents
     assert quick_leaves(jobs, measured) == {"pr1", "pr2"}
     assert quick_leaves(jobs, measured, share=0.005) == set()
-    assert quick_leaves(jobs, {**measured, ("s", "control"): 2.0}) == {"pr1", "pr2", "c"}
+    assert quick_leaves(jobs, {**measured, ("s", "control"): 1.0}) == {"pr1", "pr2", "c"}
+    assert quick_leaves(jobs, {**measured, ("s", "control"): 1.5}) == {"pr1", "pr2"}
     # then by priority: p 100 + 2 x 50 + 2 x 1 + 10 = 212, t1 50 + 1 + 10 = 61, t2 51, c 10
     assert [j.key for j in submission_order(jobs, jobs, measured)] == ["pr1", "pr2", "p", "t1", "t2", "c"]
     assert [j.key for j in submission_order(jobs, jobs[3:], measured)] == ["pr1", "pr2", "c"]
@@ -48,8 +49,8 @@ def test_local_probes_and_evaluations_are_quick_leaves_sac_and_control_are_not()
     from orchestrator.config import load_profile
     from orchestrator.grid import plan
     jobs = plan(load_profile("local"), "all")
-    quick = {(j.study, j.stage) for j in jobs if j.key in quick_leaves(jobs)}   # table weights, longest SAC 170 s
-    assert quick == {("act3", "probe"), ("act1", "evaluate"), ("finetune", "evaluate")}
+    quick = {(j.study, j.stage) for j in jobs if j.key in quick_leaves(jobs)}   # table weights, longest SAC 856 s
+    assert quick == {("act3", "probe"), ("act1", "evaluate"), ("finetune", "evaluate"), ("act2", "reference_control")}
 
 
 def test_weights_fall_back_from_measured_to_table_to_default():

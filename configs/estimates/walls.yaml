@@ -32,47 +32,21 @@ smoke:
   # docs/BENCHMARKS.md); the avx512_bf16 numbers stand in
 
 local:
-  amx:
-    source: "CHANGELOG.md, whole local run of 7522b5b, 2026-12-17, Xeon AMX, nothing else on the cores (run 42 m 13 s)"
-    stages:
-      act1/train_policy: 136.7
-      act1/collect: 9.9
-      act1/train: 3.9
-      act1/evaluate: 1.2
-      act2/control: 4.7
-      act2/reference_control: 6.9
-      act3/toy_data: 1.0
-      act3/train: 83.9
-      act3/probe: 1.0
-      finetune/finetune: 3.1
-      finetune/evaluate: 1.2
   avx512_bf16:
-    source: "CHANGELOG.md, whole local run of 5e58b13, AMD EPYC AVX512-BF16, nothing else on the cores (run 40 m 20 s)"
+    source: "whole local run of 531e5ac from a clean clone, 2026-12-25, AMD EPYC AVX512-BF16, nothing else on the cores (run 1 h 33 m 40 s)"
     stages:
-      act1/train_policy: 176.8
-      act1/collect: 9.4
-      act1/train: 3.2
-      act1/evaluate: 1.0
-      act2/control: 3.7
-      act2/reference_control: 6.7
-      act3/toy_data: 1.4
-      act3/train: 78.6
-      act3/probe: 0.8
-      finetune/finetune: 3.0
-      finetune/evaluate: 1.2
-  avx512:
-    source: "CHANGELOG.md, whole local run of c18f31b, 2026-12-17, Xeon with ONEDNN_MAX_CPU_ISA=AVX512_CORE (fp32), nothing else on the cores (run 1 h 10 m 38 s)"
-    stages:
-      act1/train_policy: 120.9
-      act1/collect: 9.4
-      act1/train: 5.1
-      act1/evaluate: 1.8
-      act2/control: 5.5
-      act2/reference_control: 7.9
-      act3/toy_data: 1.0
-      act3/train: 166.8
-      act3/probe: 1.2
-      finetune/finetune: 4.1
-      finetune/evaluate: 1.8
+      act1/train_policy: 855.6
+      act1/collect: 10.3
+      act1/train: 26.2
+      act1/evaluate: 5.7
+      act2/control: 14.1
+      act2/reference_control: 6.2
+      act3/toy_data: 1.3
+      act3/train: 90.4
+      act3/probe: 0.9
+      finetune/finetune: 22.4
+      finetune/evaluate: 4.4
+  # amx and avx512: not measured at these budgets (their runs of the earlier, smaller Act 1 are in
+  # CHANGELOG.md); the avx512_bf16 numbers stand in, and the progress view says so
 
 paper: {}   # never run whole on any kind (see above)

@@ -1,4 +1,5 @@
-# A candidate `local` Act 1 instrument, measured on HalfCheetah alone with its latched control:
+# Act 1's instrument on HalfCheetah alone with its latched control, on data from a 30K-step policy (`local`
+# itself now uses 50K steps; override with --set act1.policy.steps=50000 or 100000):
 #   asyncwm run --profile benchmarks/profiles/act1_instrument.yaml --study act1 --root R
 # then vary the training length with --set act1.train.epochs=45 (and --set 'rungs=[F-blind, F]' for the
 # control's delta alone). docs/BENCHMARKS.md ("Act 1's instrument") has what it measured.

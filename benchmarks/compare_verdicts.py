@@ -18,6 +18,10 @@ from pathlib import Path
 
 import pandas as pd
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from analysis.render import to_markdown  # noqa: E402  (the project's pipe tables: escapes | in cells)
+
 
 def read(where: str) -> pd.DataFrame:
     path = Path(where)
@@ -41,16 +45,13 @@ def compare(a: pd.DataFrame, b: pd.DataFrame, labels: tuple[str, str]) -> tuple[
     """(Markdown table, verdicts that differ, rows)."""
     x, y = labels
     m = a.merge(b, on=["prediction", "setting"], how="outer", suffixes=(f"_{x}", f"_{y}"))
-    lines = [f"| prediction | setting | {x} | {x} estimate (interval) | {y} | {y} estimate (interval) | same |",
-             "|---|---|---|---|---|---|---|"]
-    differ = 0
-    for _, r in m.iterrows():
-        same = r[f"verdict_{x}"] == r[f"verdict_{y}"]
-        differ += not same
-        vx, vy = (("—" if pd.isna(r[f"verdict_{s}"]) else r[f"verdict_{s}"]) for s in (x, y))
-        lines.append(f"| {r['prediction']} | {r['setting']} | {vx} | {shown(r, x)} | "
-                     f"{vy} | {shown(r, y)} | {'yes' if same else '**no**'} |")
-    return "\n".join(lines), differ, len(m)
+    same = m[f"verdict_{x}"] == m[f"verdict_{y}"]
+    t = pd.DataFrame({"prediction": m["prediction"], "setting": m["setting"]})
+    for side in (x, y):
+        t[side] = m[f"verdict_{side}"].fillna("—")
+        t[f"{side} estimate (interval)"] = [shown(r, side) for _, r in m.iterrows()]
+    t["same"] = same.map({True: "yes", False: "**no**"})
+    return to_markdown(t), int((~same).sum()), len(m)
 
 
 def main(argv: list[str] | None = None) -> int:
